@@ -1,0 +1,14 @@
+"""How the kernels are compiled, and why.
+
+* Parallel kernels are ``prange`` loops over fixed blocks of ``BLOCK`` items, each block handled by a
+  serial worker. The worker's helpers are inlined at numba IR level (``inline="always"``); inside a
+  parfor body numba's array analysis rejects such inlined helpers, and a helper left as an LLVM call
+  receives its namedtuple of arrays by value (hundreds of bytes per call). Blocks do not depend on the
+  thread count, and each item is computed on its own, so results do not either.
+* Hot kernels are compiled without numba's reference counting (``_nrt=False``): they allocate nothing,
+  and with it numba emits atomic incref/decref pairs for every array handed to an inlined helper
+  (measured: 60x slower wall loop).
+* Arrays written in a parfor body must be bound to locals first: numba 0.68 drops writes made through
+  a namedtuple attribute inside a parfor body (reproduced in ``tests/test_determinism.py``).
+"""
+BLOCK = 256

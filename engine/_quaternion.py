@@ -1,0 +1,95 @@
+"""Scalar quaternion and vector helpers for the numba kernels.
+
+Quaternions are unit quaternions ``(w, x, y, z)`` passed as four floats, vectors as three floats, so
+that kernels never allocate. A sphere's orientation ``q`` maps body-frame vectors to the lab frame:
+``v_lab = q v_body q*``.
+"""
+import math
+
+from numba import njit
+
+
+@njit(cache=True, inline="always")
+def qmul(aw, ax, ay, az, bw, bx, by, bz):
+    """Hamilton product a*b."""
+    return (
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    )
+
+
+@njit(cache=True, inline="always")
+def qconj_mul(aw, ax, ay, az, bw, bx, by, bz):
+    """conj(a)*b: the rotation of b seen from the frame a."""
+    return qmul(aw, -ax, -ay, -az, bw, bx, by, bz)
+
+
+@njit(cache=True, inline="always")
+def qrotate(qw, qx, qy, qz, vx, vy, vz):
+    """Rotate v by the unit quaternion q: v + 2w (u x v) + 2 u x (u x v)."""
+    tx = 2.0 * (qy * vz - qz * vy)
+    ty = 2.0 * (qz * vx - qx * vz)
+    tz = 2.0 * (qx * vy - qy * vx)
+    return (
+        vx + qw * tx + (qy * tz - qz * ty),
+        vy + qw * ty + (qz * tx - qx * tz),
+        vz + qw * tz + (qx * ty - qy * tx),
+    )
+
+
+@njit(cache=True, inline="always")
+def qrotate_inv(qw, qx, qy, qz, vx, vy, vz):
+    """Rotate v by conj(q) (lab frame -> body frame of q)."""
+    return qrotate(qw, -qx, -qy, -qz, vx, vy, vz)
+
+
+@njit(cache=True, inline="always")
+def qlog(w, x, y, z):
+    """Rotation vector (axis * angle, angle in [0, pi]) of the unit quaternion (w, x, y, z)."""
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    s2 = x * x + y * y + z * z
+    inv_w = 1.0 / w if w > 0.0 else math.inf
+    t2 = s2 * inv_w * inv_w
+    if t2 < 2.5e-3:
+        # 2 atan(t)/s with t = s/w: (2/w)(1 - t^2/3 + t^4/5 - t^6/7 + t^8/9 - t^10/11 + t^12/13); the first
+        # term left out is t^14/15 < 1.1e-19 for t < 0.05 (rotations below 0.1 rad, every bond at rest).
+        f = (2.0 * inv_w) * (1.0 - t2 * (1.0 / 3.0 - t2 * (0.2 - t2 * (1.0 / 7.0 - t2 * (1.0 / 9.0 - t2 * (
+            1.0 / 11.0 - t2 / 13.0))))))
+    else:
+        s = math.sqrt(s2)
+        f = 2.0 * math.atan2(s, w) / s
+    return f * x, f * y, f * z
+
+
+@njit(cache=True, inline="always")
+def qsqrt(w, x, y, z):
+    """Half rotation of the unit quaternion (w >= 0 assumed by the caller): normalize(1 + q)."""
+    w1 = 1.0 + w
+    n = 1.0 / math.sqrt(w1 * w1 + x * x + y * y + z * z)
+    return w1 * n, x * n, y * n, z * n
+
+
+@njit(cache=True, inline="always")
+def qexp_rotvec(rx, ry, rz):
+    """Unit quaternion of the rotation vector r (angle |r| about r/|r|).
+
+    Small angles (every DEM step) use the Taylor series of cos(a/2) and sin(a/2)/a, exact to rounding for
+    |r| < 1e-2; larger angles use the trigonometric form.
+    """
+    a2 = rx * rx + ry * ry + rz * rz
+    if a2 < 1e-4:
+        c = 1.0 - a2 / 8.0 + a2 * a2 / 384.0
+        s = 0.5 - a2 / 48.0 + a2 * a2 / 3840.0
+    else:
+        a = math.sqrt(a2)
+        c = math.cos(0.5 * a)
+        s = math.sin(0.5 * a) / a
+    return c, s * rx, s * ry, s * rz
+
+
+@njit(cache=True, inline="always")
+def cross(ax, ay, az, bx, by, bz):
+    return ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx

@@ -1,0 +1,16 @@
+"""Errors the engine raises with enough context to act on."""
+
+
+class StabilityError(RuntimeError):
+    """A stability guard stopped the run: names the step, the sphere and the likely cause."""
+
+    def __init__(self, step, sphere, cause, value):
+        self.step = step
+        self.sphere = sphere
+        self.cause = cause
+        self.value = value
+        super().__init__(f"stability guard tripped at step {step}, sphere {sphere}: {cause}")
+
+
+class TimeStepError(ValueError):
+    """A requested time step is above the stable limit."""

@@ -1,0 +1,298 @@
+"""Time integration: velocity Verlet with an exponential-map rotation update, and the step loop.
+
+Order of one step (Verlet, in kick-drift-kick form; Allen & Tildesley 2017, sec. 3.2)::
+
+    v += F/m dt/2,  w += T/I dt/2          half kick
+    x += v dt,      q = exp(w dt) q        drift (q rotated by the rotation vector w dt)
+    walls move; pair list rebuilt if a sphere moved more than skin/2 since the last build
+    F, T = bonds + contacts + walls + body forces + applied loads     (velocity terms use the half-step v)
+    v += F/m dt/2,  w += T/I dt/2          half kick
+
+Spheres have isotropic inertia I = 2/5 m R^2, so Euler's equations reduce to I dw/dt = T (no gyroscopic
+term) and the rotation over a step at constant half-step w is exactly exp(w dt): the scheme is second
+order and time-reversible for conservative torques (Omelyan 1998, Comput. Phys. 12:97, for the
+rotational leapfrog of this form). Inside a chunk the closing half kick of one step and the opening half
+kick of the next are fused into one pass.
+
+Body forces (thesis Appendix I): ``F = m g - gamma v`` and ``T = -gamma_rot w``.
+Constraints per sphere: translation fixed (it moves with its prescribed velocity, zero for a clamp),
+rotation fixed (prescribed angular velocity), applied force and torque.
+
+Every kernel writes only what its iteration owns: per-bond and per-pair loads first, then a per-sphere
+gather in a fixed order, so results are bitwise the same on any number of threads.
+"""
+import math
+from collections import namedtuple
+
+import numpy as np
+from numba import njit, prange
+
+from ._jit import BLOCK
+from ._quaternion import qexp_rotvec, qmul
+from .bonds import _bond_forces_block, compute_bond_forces, gather_bond_load, max_bond_strain
+from .contact_hertz_mindlin import _pair_forces_block, compute_pair_forces, gather_pair_load, max_overlap_ratio
+from .walls import wall_load
+
+Particles = namedtuple(
+    "Particles",
+    [
+        "position", "velocity",              # [n, 3] m, m/s
+        "orientation", "angular_velocity",   # [n, 4] unit quaternion (w, x, y, z), [n, 3] rad/s
+        "force", "torque",                   # [n, 3] N, N m: loads of the last force evaluation
+        "radius", "mass", "inertia",         # [n] m, kg, kg m^2
+        "inv_mass", "inv_inertia",           # [n]
+        "position_at_build",                 # [n, 3] positions at the last pair-list build
+        "block_displacement2",               # [n_blocks] largest squared displacement since the last
+                                             # build, per block of BLOCK spheres
+    ],
+)
+
+Body = namedtuple("Body", ["gx", "gy", "gz", "damping", "angular_damping"])
+
+Constraints = namedtuple(
+    "Constraints",
+    [
+        "fixed_translation", "fixed_rotation",                  # [n] uint8
+        "prescribed_velocity", "prescribed_angular_velocity",   # [n, 3]
+        "applied_force", "applied_torque",                      # [n, 3]
+    ],
+)
+
+# Outcomes of a chunk.
+DONE = 0
+REBUILD = 1
+GUARD = 2
+# Guard codes.
+GUARD_NONFINITE = 1
+GUARD_OVERLAP = 2
+GUARD_SPEED = 3
+GUARD_BOND = 4
+
+
+@njit(cache=True, _nrt=False, inline="always")
+def _drift_sphere(i, ps, constraints, dt):
+    if constraints is not None:
+        if constraints.fixed_translation[i]:
+            for k in range(3):
+                ps.velocity[i, k] = constraints.prescribed_velocity[i, k]
+        if constraints.fixed_rotation[i]:
+            for k in range(3):
+                ps.angular_velocity[i, k] = constraints.prescribed_angular_velocity[i, k]
+    d2 = 0.0
+    for k in range(3):
+        ps.position[i, k] += ps.velocity[i, k] * dt
+        dk = ps.position[i, k] - ps.position_at_build[i, k]
+        d2 += dk * dk
+    rw, rx, ry, rz = qexp_rotvec(ps.angular_velocity[i, 0] * dt, ps.angular_velocity[i, 1] * dt,
+                                 ps.angular_velocity[i, 2] * dt)
+    q = ps.orientation[i]
+    qw, qx, qy, qz = qmul(rw, rx, ry, rz, q[0], q[1], q[2], q[3])
+    inv = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    q[0] = qw * inv
+    q[1] = qx * inv
+    q[2] = qy * inv
+    q[3] = qz * inv
+    return d2
+
+
+@njit(cache=True, _nrt=False)
+def _kick_drift_block(blk, lo, hi, ps, constraints, kick, dt):
+    worst = 0.0
+    for i in range(lo, hi):
+        for k in range(3):
+            ps.velocity[i, k] += ps.force[i, k] * ps.inv_mass[i] * kick
+            ps.angular_velocity[i, k] += ps.torque[i, k] * ps.inv_inertia[i] * kick
+        worst = max(worst, _drift_sphere(i, ps, constraints, dt))
+    ps.block_displacement2[blk] = worst
+
+
+@njit(cache=True, _nrt=False, parallel=True)
+def kick_drift(ps, constraints, kick, dt):
+    """Half kick with the stored loads, then drift: the first half of a step."""
+    n = ps.position.shape[0]
+    for blk in prange((n + BLOCK - 1) // BLOCK):
+        _kick_drift_block(blk, blk * BLOCK, min(n, (blk + 1) * BLOCK), ps, constraints, kick, dt)
+
+
+@njit(cache=True, _nrt=False)
+def _gather_block(blk, lo, hi, ps, bonds, pairs, walls, wall_history, constraints, body, kick, drift, dt):
+    worst = 0.0
+    velocity = ps.velocity
+    angular_velocity = ps.angular_velocity
+    force = ps.force
+    torque = ps.torque
+    for i in range(lo, hi):
+        m = ps.mass[i]
+        fx = m * body.gx - body.damping * velocity[i, 0]
+        fy = m * body.gy - body.damping * velocity[i, 1]
+        fz = m * body.gz - body.damping * velocity[i, 2]
+        tx = -body.angular_damping * angular_velocity[i, 0]
+        ty = -body.angular_damping * angular_velocity[i, 1]
+        tz = -body.angular_damping * angular_velocity[i, 2]
+        if bonds is not None:
+            a = gather_bond_load(i, bonds)
+            fx += a[0]
+            fy += a[1]
+            fz += a[2]
+            tx += a[3]
+            ty += a[4]
+            tz += a[5]
+        if pairs is not None:
+            a = gather_pair_load(i, pairs)
+            fx += a[0]
+            fy += a[1]
+            fz += a[2]
+            tx += a[3]
+            ty += a[4]
+            tz += a[5]
+        if walls is not None:
+            a = wall_load(i, ps.position, ps.velocity, ps.angular_velocity, ps.radius, ps.mass, walls,
+                          wall_history, dt)
+            fx += a[0]
+            fy += a[1]
+            fz += a[2]
+            tx += a[3]
+            ty += a[4]
+            tz += a[5]
+        if constraints is not None:
+            fx += constraints.applied_force[i, 0]
+            fy += constraints.applied_force[i, 1]
+            fz += constraints.applied_force[i, 2]
+            tx += constraints.applied_torque[i, 0]
+            ty += constraints.applied_torque[i, 1]
+            tz += constraints.applied_torque[i, 2]
+        force[i, 0] = fx
+        force[i, 1] = fy
+        force[i, 2] = fz
+        torque[i, 0] = tx
+        torque[i, 1] = ty
+        torque[i, 2] = tz
+        s = ps.inv_mass[i] * kick
+        r = ps.inv_inertia[i] * kick
+        velocity[i, 0] += fx * s
+        velocity[i, 1] += fy * s
+        velocity[i, 2] += fz * s
+        angular_velocity[i, 0] += tx * r
+        angular_velocity[i, 1] += ty * r
+        angular_velocity[i, 2] += tz * r
+        if constraints is not None:
+            if constraints.fixed_translation[i]:
+                for k in range(3):
+                    velocity[i, k] = constraints.prescribed_velocity[i, k]
+            if constraints.fixed_rotation[i]:
+                for k in range(3):
+                    angular_velocity[i, k] = constraints.prescribed_angular_velocity[i, k]
+        if drift:
+            worst = max(worst, _drift_sphere(i, ps, constraints, dt))
+    if drift:
+        ps.block_displacement2[blk] = worst
+
+
+@njit(cache=True, _nrt=False, parallel=True)
+def gather_kick_drift(ps, bonds, pairs, walls, wall_history, constraints, body, kick, drift, dt):
+    """Loads on each sphere, then a kick of ``kick`` seconds and, if ``drift``, the next drift."""
+    n = ps.position.shape[0]
+    for blk in prange((n + BLOCK - 1) // BLOCK):
+        _gather_block(blk, blk * BLOCK, min(n, (blk + 1) * BLOCK), ps, bonds, pairs, walls, wall_history,
+                      constraints, body, kick, drift, dt)
+
+
+@njit(cache=True, _nrt=False, parallel=True)
+def compute_interactions(ps, bonds, bond_damping, pairs, law, history, box_length, dt):
+    """Bond and contact loads in one parallel pass: bond blocks first, then pair blocks."""
+    nb = 0 if bonds is None else bonds.i.shape[0]
+    npairs = 0 if pairs is None else pairs.i.shape[0]
+    bond_blocks = (nb + BLOCK - 1) // BLOCK
+    pair_blocks = (npairs + BLOCK - 1) // BLOCK
+    for blk in prange(bond_blocks + pair_blocks):
+        if blk < bond_blocks:
+            if bonds is not None:
+                _bond_forces_block(blk * BLOCK, min(nb, (blk + 1) * BLOCK), ps.position, ps.velocity,
+                                   ps.orientation, ps.angular_velocity, bonds, bond_damping, box_length)
+        else:
+            if pairs is not None:
+                p = blk - bond_blocks
+                _pair_forces_block(p * BLOCK, min(npairs, (p + 1) * BLOCK), ps.position, ps.velocity,
+                                   ps.angular_velocity, ps.radius, ps.mass, pairs, law, history,
+                                   box_length, dt)
+
+
+@njit(cache=True, _nrt=False)
+def _move_walls(walls, dt):
+    if walls is not None:
+        for w in range(walls.origin.shape[0]):
+            for k in range(3):
+                walls.origin[w, k] += walls.velocity[w, k] * dt
+
+
+@njit(cache=True)
+def check_guards(ps, bonds, pairs, box_length, dt, max_overlap, max_step_fraction, max_bond_stretch):
+    """(code, sphere, value) of the first failed stability guard, or (0, -1, 0.0)."""
+    n = ps.position.shape[0]
+    fastest = 0.0
+    who = -1
+    for i in range(n):
+        ok = True
+        for k in range(3):
+            if not (math.isfinite(ps.position[i, k]) and math.isfinite(ps.velocity[i, k])
+                    and math.isfinite(ps.angular_velocity[i, k])):
+                ok = False
+        if not ok:
+            return GUARD_NONFINITE, i, np.nan
+        v2 = ps.velocity[i, 0] ** 2 + ps.velocity[i, 1] ** 2 + ps.velocity[i, 2] ** 2
+        frac = math.sqrt(v2) * dt / ps.radius[i]
+        if frac > fastest:
+            fastest = frac
+            who = i
+    if fastest > max_step_fraction:
+        return GUARD_SPEED, who, fastest
+    if pairs is not None:
+        worst, where = max_overlap_ratio(ps.position, ps.radius, pairs, box_length)
+        if worst > max_overlap:
+            return GUARD_OVERLAP, where, worst
+    if bonds is not None:
+        worst, where = max_bond_strain(ps.position, ps.orientation, bonds, box_length)
+        if worst > max_bond_stretch:
+            return GUARD_BOND, bonds.i[where], worst
+    return 0, -1, 0.0
+
+
+@njit(cache=True)
+def run_chunk(ps, bonds, bond_damping, pairs, law, history, walls, wall_history, constraints, body,
+              box_length, half_skin, dt, nsteps, mid_step, guard_every, guard_limits):
+    """Advance up to ``nsteps`` steps. Returns (outcome, steps_done, guard_code, sphere, value).
+
+    Entry: velocities synchronised with positions and ``ps.force`` holding the last loads, unless
+    ``mid_step`` (the call follows a REBUILD return, the drift of the current step already done).
+    Exit DONE: ``nsteps`` steps done, state synchronised. REBUILD: the pair list must be rebuilt before
+    the forces of step ``steps_done``; call again with ``mid_step=True``. GUARD: a stability guard failed.
+    """
+    if not mid_step:
+        kick_drift(ps, constraints, 0.5 * dt, dt)
+        _move_walls(walls, dt)
+    limit2 = half_skin * half_skin
+    for s in range(nsteps):
+        if pairs is not None:
+            worst = 0.0
+            for blk in range(ps.block_displacement2.shape[0]):
+                worst = max(worst, ps.block_displacement2[blk])
+            if worst > limit2:
+                # A blown-up state must stop here, not reach the pair-list build.
+                code, sphere, value = check_guards(ps, bonds, pairs, box_length, dt, guard_limits[0],
+                                                   guard_limits[1], guard_limits[2])
+                if code != 0:
+                    return GUARD, s, code, sphere, value
+                return REBUILD, s, 0, -1, 0.0
+        compute_interactions(ps, bonds, bond_damping, pairs, law, history, box_length, dt)
+        last = s == nsteps - 1
+        if last:
+            gather_kick_drift(ps, bonds, pairs, walls, wall_history, constraints, body, 0.5 * dt, False, dt)
+        else:
+            gather_kick_drift(ps, bonds, pairs, walls, wall_history, constraints, body, dt, True, dt)
+            _move_walls(walls, dt)
+        if last or (s + 1) % guard_every == 0:
+            code, sphere, value = check_guards(ps, bonds, pairs, box_length, dt, guard_limits[0],
+                                               guard_limits[1], guard_limits[2])
+            if code != 0:
+                return GUARD, s + 1, code, sphere, value
+    return DONE, nsteps, 0, -1, 0.0

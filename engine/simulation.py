@@ -1,0 +1,292 @@
+"""Simulation: turns a Scene into kernel arrays and advances it.
+
+Order of one step (written once, here; the kernels are in ``engine.integrator``)::
+
+    half kick -> drift (spheres, walls) -> pair list rebuilt if needed -> contact loads -> bond loads
+    -> gather loads per sphere (+ walls, body forces, applied loads) -> half kick
+    every ``guard_every`` steps: stability guards
+
+A feature a scene does not use costs nothing: its arrays are passed to the kernels as ``None`` and numba
+compiles that specialisation without the feature's code (no friction: no tangential history; no walls:
+no wall loop; no contact partners: no pair kernel).
+"""
+import math
+import time
+
+import numpy as np
+
+from . import integrator as itg
+from ._jit import BLOCK
+from .bonds import bond_damping, bond_energies, make_bonds, section_stiffness
+from .contact_hertz_mindlin import contact_energy, contact_law
+from .errors import StabilityError, TimeStepError
+from .neighbors import build_pairs, carry_history, refresh_bond_images, wrap_positions
+from .timestep import (bond_critical_time_step, critical_time_step, damping_factor, hertz_time_step,
+                       rayleigh_time_step)
+from .walls import make_walls, wall_contact_energy, wall_totals
+
+_GUARD_CAUSES = {
+    itg.GUARD_NONFINITE: "a position or velocity is NaN or infinite (time step too large, or a force law "
+                         "evaluated outside its range)",
+    itg.GUARD_OVERLAP: "contact overlap {value:.3g} x radius exceeds the limit {limit:.3g} (time step too "
+                       "large for the impact speed, or contacts far too soft)",
+    itg.GUARD_SPEED: "sphere moves {value:.3g} x its radius per step, above {limit:.3g}: kinetic energy is "
+                     "blowing up (time step above the stable limit, or an unbounded load)",
+    itg.GUARD_BOND: "bond stretch {value:.3g} x rest length exceeds {limit:.3g} (bond blow-up: time step "
+                    "too large or loads far beyond the elastic range)",
+}
+
+
+class Simulation:
+    """Advance a ``Scene``. ``dt=None`` takes ``safety_factor`` x the critical step; a given dt above the
+    critical step is refused. ``skin`` (m) defaults to half the largest radius."""
+
+    def __init__(self, scene, dt=None, safety_factor=0.5, skin=None, guard_every=100,
+                 max_overlap_ratio=0.1, max_step_fraction=0.1, max_bond_stretch=0.5):
+        self.scene = scene
+        n = scene.n_spheres
+        mat = scene.material
+        box_length = np.array(scene.box.length, dtype=np.float64)
+        periodic = np.array(scene.box.periodic, dtype=np.uint8)
+        self.box_length = box_length
+        self.periodic = periodic
+        radius = np.ascontiguousarray(scene.radius, dtype=np.float64)
+        mass = scene.mass()
+        inertia = 0.4 * mass * radius**2
+        self.skin = float(0.5 * radius.max()) if (skin is None and n) else float(skin or 0.0)
+        if n:
+            cut = 2.0 * radius.max() + self.skin
+            for k in range(3):
+                if periodic[k] and box_length[k] <= 2.0 * cut:
+                    raise ValueError(f"box.length[{k}] = {box_length[k]:.4g} m must exceed twice the "
+                                     f"contact cutoff 2 x (2 R_max + skin) = {2 * cut:.4g} m")
+        position = np.array(scene.position, dtype=np.float64).reshape(n, 3)
+        wrap_positions(position, box_length, periodic)
+        orientation = np.zeros((n, 4))
+        orientation[:, 0] = 1.0
+        velocity = np.zeros((n, 3)) if scene.velocity is None else np.array(scene.velocity, dtype=np.float64)
+        angular_velocity = (np.zeros((n, 3)) if scene.angular_velocity is None
+                            else np.array(scene.angular_velocity, dtype=np.float64))
+        self.particles = itg.Particles(
+            position, velocity, orientation, angular_velocity, np.zeros((n, 3)), np.zeros((n, 3)),
+            radius, mass, inertia, 1.0 / mass, 1.0 / inertia, position.copy(),
+            np.zeros((n + BLOCK - 1) // BLOCK))
+
+        # Bonds.
+        self.bonds = None
+        self.bond_damping = None
+        if len(scene.bond_pairs):
+            pairs = np.asarray(scene.bond_pairs, dtype=np.int64)
+            r_bond = np.minimum(radius[pairs[:, 0]], radius[pairs[:, 1]])
+            lengths = np.linalg.norm(position[pairs[:, 1]] - position[pairs[:, 0]], axis=1)
+            stiffness = np.array([section_stiffness(r, l, mat.bond_modulus, mat.poisson_ratio)
+                                  for r, l in zip(r_bond, lengths)]).reshape(-1, 4)
+            self.bonds = make_bonds(pairs, position, orientation, stiffness, box_length, periodic)
+            if mat.bond_damping_ratio > 0.0:
+                self.bond_damping = bond_damping(self.bonds, mass, inertia, mat.bond_damping_ratio)
+
+        # Contacts.
+        self.law = contact_law(mat.contact_modulus, mat.poisson_ratio, mat.contact_modulus,
+                               mat.poisson_ratio, mat.friction, mat.restitution)
+        self.friction = mat.friction > 0.0
+        self.pairs = build_pairs(position, radius, self.skin, self.bonds, box_length, periodic) if n else None
+        self.history = np.zeros((self.pairs.i.shape[0], 3)) if (self.friction and n) else None
+
+        # Walls.
+        self.walls = None
+        self.wall_history = None
+        if scene.walls:
+            laws = [contact_law(mat.contact_modulus, mat.poisson_ratio, w.modulus, w.poisson_ratio,
+                                w.friction, w.restitution) for w in scene.walls]
+            self.walls = make_walls([w.origin for w in scene.walls], [w.normal for w in scene.walls],
+                                    [w.velocity for w in scene.walls], laws, n)
+            if any(w.friction > 0.0 for w in scene.walls):
+                self.wall_history = np.zeros((len(scene.walls), n, 3))
+
+        # Constraints and body forces.
+        self.constraints = None
+        if scene.fixed_translation is not None or scene.applied_force is not None:
+            scene._ensure_constraints()
+            self.constraints = itg.Constraints(
+                np.asarray(scene.fixed_translation, dtype=np.uint8),
+                np.asarray(scene.fixed_rotation, dtype=np.uint8),
+                np.asarray(scene.prescribed_velocity, dtype=np.float64).reshape(n, 3),
+                np.asarray(scene.prescribed_angular_velocity, dtype=np.float64).reshape(n, 3),
+                np.asarray(scene.applied_force, dtype=np.float64).reshape(n, 3),
+                np.asarray(scene.applied_torque, dtype=np.float64).reshape(n, 3),
+            )
+        g = scene.gravity
+        self.body = itg.Body(float(g[0]), float(g[1]), float(g[2]), float(scene.damping),
+                             float(scene.angular_damping))
+
+        # Time step.
+        self.critical_dt, self.critical_dt_limit = self._critical_time_step(max_overlap_ratio)
+        if dt is None:
+            self.dt = safety_factor * self.critical_dt
+        else:
+            if not dt > 0.0:
+                raise TimeStepError(f"dt must be positive, got {dt}")
+            if dt > self.critical_dt:
+                raise TimeStepError(
+                    f"dt = {dt:.4g} s is above the stable limit {self.critical_dt:.4g} s "
+                    f"(set by {self.critical_dt_limit}); use dt <= {self.critical_dt:.4g} s or dt = auto")
+            self.dt = float(dt)
+        self.guard_every = int(guard_every)
+        self.guard_limits = np.array([max_overlap_ratio, max_step_fraction, max_bond_stretch])
+        self.step = 0
+        self.time = 0.0
+        self.rebuilds = 0
+        self._loads_known = False
+
+    # -- time step ---------------------------------------------------------------------------------
+    def _critical_time_step(self, max_overlap_ratio):
+        ps = self.particles
+        mat = self.scene.material
+        candidates = {}
+        if ps.radius.shape[0] == 0:
+            return math.inf, "nothing (empty scene)"
+        if self.bonds is not None:
+            # One estimate per distinct bond (sphere pair and stiffness); fibres share a few.
+            keys = {}
+            for b in range(self.bonds.i.shape[0]):
+                i, j = self.bonds.i[b], self.bonds.j[b]
+                c = (0.0,) * 4 if self.bond_damping is None else tuple(self.bond_damping[b])
+                key = (min(ps.mass[i], ps.mass[j]), min(ps.inertia[i], ps.inertia[j]),
+                       round(self.bonds.length0[b], 15), tuple(self.bonds.stiffness[b]), c)
+                keys[key] = True
+            candidates["bonds (chain modes)"] = min(
+                bond_critical_time_step(m, I, l, k, c, self.body.damping, self.body.angular_damping)
+                for (m, I, l, k, c) in keys)
+        r_min = float(ps.radius.min())
+        # Damping ratio of a Hertz contact with the calibrated dashpot, as of a linear spring with the
+        # same restitution: -ln e / sqrt(pi^2 + ln^2 e).
+        log_e = math.log(max(mat.restitution, 1e-12))
+        contact_factor = damping_factor(-log_e / math.sqrt(math.pi**2 + log_e**2))
+        g_mod = mat.contact_modulus / (2.0 * (1.0 + mat.poisson_ratio))
+        candidates["contact Rayleigh step"] = contact_factor * rayleigh_time_step(
+            r_min, mat.density, g_mod, mat.poisson_ratio)
+        candidates["Hertz contact stiffness at the overlap limit"] = contact_factor * hertz_time_step(
+            r_min, float(ps.mass.min()), self.law.e_eff, max_overlap_ratio)
+        if self.walls is not None:
+            # Sphere on a wall: R* = R and m* = m, twice the pair values.
+            e_w = float(self.walls.e_eff.max())
+            candidates["Hertz wall contact at the overlap limit"] = contact_factor * hertz_time_step(
+                2.0 * r_min, 2.0 * float(ps.mass.min()), e_w, 0.5 * max_overlap_ratio)
+        return critical_time_step(candidates)
+
+    # -- running -----------------------------------------------------------------------------------
+    def _rebuild(self):
+        ps = self.particles
+        wrap_positions(ps.position, self.box_length, self.periodic)
+        if self.bonds is not None:
+            refresh_bond_images(ps.position, self.bonds, self.box_length, self.periodic)
+        new = build_pairs(ps.position, ps.radius, self.skin, self.bonds, self.box_length, self.periodic)
+        if self.history is not None:
+            self.history = carry_history(self.pairs, self.history, new)
+        self.pairs = new
+        ps.position_at_build[:] = ps.position
+        ps.block_displacement2[:] = 0.0
+        self.rebuilds += 1
+
+    def _initial_loads(self):
+        """Loads at the current state without advancing: a zero-length kick."""
+        ps = self.particles
+        if self.pairs is not None:
+            itg.compute_pair_forces(ps.position, ps.velocity, ps.angular_velocity, ps.radius, ps.mass,
+                                    self.pairs, self.law, self.history, self.box_length, 0.0)
+        if self.bonds is not None:
+            itg.compute_bond_forces(ps.position, ps.velocity, ps.orientation, ps.angular_velocity,
+                                    self.bonds, self.bond_damping, self.box_length)
+        itg.gather_kick_drift(ps, self.bonds, self.pairs, self.walls, self.wall_history, self.constraints,
+                              self.body, 0.0, False, 0.0)
+        self._loads_known = True
+
+    def run(self, steps, chunk=1000, callback=None):
+        """Advance ``steps`` steps in chunks; ``callback(sim)`` after each chunk may return True to stop.
+        Returns the number of steps done. Raises StabilityError when a guard trips."""
+        if self.particles.position.shape[0] == 0:
+            self.step += steps
+            self.time += steps * self.dt
+            return steps
+        if not self._loads_known:
+            self._initial_loads()
+        done = 0
+        while done < steps:
+            todo = min(chunk, steps - done)
+            mid = False
+            progressed = 0
+            while True:
+                outcome, k, code, sphere, value = itg.run_chunk(
+                    self.particles, self.bonds, self.bond_damping, self.pairs, self.law, self.history,
+                    self.walls, self.wall_history, self.constraints, self.body, self.box_length,
+                    0.5 * self.skin, self.dt, todo - progressed, mid, self.guard_every, self.guard_limits)
+                progressed += k
+                if outcome == itg.REBUILD:
+                    self._rebuild()
+                    mid = True
+                    continue
+                break
+            self.step += progressed
+            self.time += progressed * self.dt
+            done += progressed
+            if outcome == itg.GUARD:
+                limit = {itg.GUARD_OVERLAP: self.guard_limits[0], itg.GUARD_SPEED: self.guard_limits[1],
+                         itg.GUARD_BOND: self.guard_limits[2]}.get(code, 0.0)
+                cause = _GUARD_CAUSES[code].format(value=value, limit=limit)
+                raise StabilityError(self.step, int(sphere), cause, float(value))
+            if callback is not None and callback(self):
+                break
+        return done
+
+    # -- observables (output steps only) -----------------------------------------------------------
+    def kinetic_energy(self):
+        ps = self.particles
+        trans = 0.5 * float(np.sum(ps.mass * np.sum(ps.velocity**2, axis=1)))
+        rot = 0.5 * float(np.sum(ps.inertia * np.sum(ps.angular_velocity**2, axis=1)))
+        return trans, rot
+
+    def energies(self):
+        """Energies (J): kinetic translational/rotational, bond modes, contact and wall contact."""
+        ps = self.particles
+        trans, rot = self.kinetic_energy()
+        out = {"kinetic_translational": trans, "kinetic_rotational": rot}
+        if self.bonds is not None:
+            e = bond_energies(ps.position, ps.orientation, self.bonds, self.box_length)
+        else:
+            e = np.zeros(4)
+        out.update(bond_normal=e[0], bond_shear=e[1], bond_twist=e[2], bond_bending=e[3])
+        out["contact"] = 0.0
+        if self.pairs is not None:
+            out["contact"], _ = contact_energy(ps.position, ps.radius, self.pairs, self.law, self.history,
+                                               self.box_length)
+        out["wall_contact"] = 0.0
+        if self.walls is not None:
+            out["wall_contact"], _ = wall_contact_energy(ps.position, ps.radius, self.walls,
+                                                         self.wall_history)
+        return {k: float(v) for k, v in out.items()}
+
+    def contacts(self):
+        """Number of touching sphere pairs (not bonded)."""
+        if self.pairs is None:
+            return 0
+        ps = self.particles
+        return int(contact_energy(ps.position, ps.radius, self.pairs, self.law, self.history,
+                                  self.box_length)[1])
+
+    def wall_forces(self):
+        """[nw, 3] total force of the spheres on each wall (N)."""
+        if self.walls is None:
+            return np.zeros((0, 3))
+        return wall_totals(self.walls)
+
+    def wall_pressures(self):
+        """Normal pressure on each wall (Pa): force along the wall's outward normal over the box area."""
+        f = self.wall_forces()
+        if f.shape[0] == 0:
+            return np.zeros(0)
+        area = self.box_length[0] * self.box_length[1]
+        return -np.einsum("wk,wk->w", f, self.walls.normal) / area
+
+    def total_force(self):
+        """Sum of all loads on the spheres (N), for momentum checks."""
+        return self.particles.force.sum(axis=0)

@@ -1,0 +1,121 @@
+"""The critical time step, computed from what each interaction demands.
+
+Velocity Verlet is stable for ``dt < 2 / omega_max`` (the highest angular frequency of the linearised
+system). For bonds we take omega_max of an infinite straight chain of the bond's spheres (Bloch waves,
+exact for the chain, a tight upper bound for finite fibres):
+
+* stretch and twist: ``omega^2 = 4 k_n / m`` and ``4 k_t / I`` (zone boundary);
+* shear and bending are coupled through the shear couple; per unit cell with transverse displacement W
+  and rotation Phi at wave number kappa, the shear strain is ``W (e^{i kappa} - 1) - l Phi (1 + e^{i kappa})/2``
+  and the bending strain ``Phi (e^{i kappa} - 1)``; omega_max is the largest eigenvalue of
+  ``M^-1/2 K(kappa) M^-1/2`` over kappa in [0, pi]. At kappa = 0 the spheres spin against the chord with
+  ``omega^2 = k_s l^2 / I``, which for the thesis' fibres is the fastest mode of all.
+
+For contacts the Rayleigh-wave step ``T_R = pi R sqrt(rho / G) / (0.1631 nu + 0.8766)`` (Li, Xu & Thornton
+2005, Powder Technol. 160:219) bounds the step of sphere packings; we also bound it by the Hertz normal
+stiffness at the largest overlap the guard allows, ``k = 2 E* sqrt(R* delta_max)``, acting on m* (that
+bound matters only for very stiff contacts).
+
+Damping lowers the limit: for the central-difference (Verlet) scheme with a dashpot of damping ratio
+zeta the limit is ``(2 / omega) (sqrt(1 + zeta^2) - zeta)`` (Belytschko, Liu & Moran 2000, Nonlinear Finite
+Elements for Continua and Structures, eq. 6.3.29). For bonds the damped chain's amplification matrix is
+checked per Bloch wave number directly; contacts use the factor with the damping ratio of their dashpot.
+
+``critical_time_step`` is the minimum of these; the automatic step is ``safety_factor`` times it.
+"""
+import math
+
+import numpy as np
+
+
+def chain_omega_max(mass, inertia, length, stiffness):
+    """Highest angular frequency (rad/s) of an infinite chain of spheres (mass, inertia) joined by bonds
+    of rest length ``length`` and stiffness ``[k_n, k_s, k_t, k_b]``."""
+    k_n, k_s, k_t, k_b = stiffness
+    omega2 = max(4.0 * k_n / mass, 4.0 * k_t / inertia)
+    minv = np.diag([1.0 / math.sqrt(mass), 1.0 / math.sqrt(inertia)])
+    for kappa in np.linspace(0.0, math.pi, 181):
+        z = np.exp(1j * kappa)
+        shear = np.array([z - 1.0, -length * (1.0 + z) / 2.0])
+        bend = np.array([0.0, z - 1.0])
+        k = k_s * np.outer(shear.conj(), shear) + k_b * np.outer(bend.conj(), bend)
+        omega2 = max(omega2, float(np.linalg.eigvalsh(minv @ k @ minv).max()))
+    return math.sqrt(omega2)
+
+
+def damping_factor(zeta):
+    """Reduction of the Verlet stability limit by a damping ratio zeta (Belytschko et al. 2000)."""
+    return math.sqrt(1.0 + zeta * zeta) - zeta
+
+
+def _bloch_matrices(length, coefficients, kappa):
+    """4x4 Hermitian matrix per unit cell for per-mode coefficients [normal, shear, twist, bending] (springs
+    or dashpots). DOFs: axial u, transverse w, rotation phi (bending plane), twist psi."""
+    c_n, c_s, c_t, c_b = coefficients
+    z = np.exp(1j * kappa)
+    mat = np.zeros((4, 4), dtype=complex)
+    axial = np.array([z - 1.0, 0, 0, 0])
+    shear = np.array([0, z - 1.0, -length * (1.0 + z) / 2.0, 0])
+    bend = np.array([0, 0, z - 1.0, 0])
+    twist = np.array([0, 0, 0, z - 1.0])
+    for c, a in ((c_n, axial), (c_s, shear), (c_b, bend), (c_t, twist)):
+        mat += c * np.outer(a.conj(), a)
+    return mat
+
+
+def _verlet_stable(kt, ct, dt):
+    """Spectral radius <= 1 of the kick-drift-kick map with dashpots on the half-step velocity."""
+    n = kt.shape[0]
+    eye = np.eye(n)
+    amp = np.block([[eye, eye], [-dt * dt * kt, eye - dt * ct - dt * dt * kt]])
+    return np.abs(np.linalg.eigvals(amp)).max() <= 1.0 + 1e-9
+
+
+def bond_critical_time_step(mass, inertia, length, stiffness, bond_damping=(0.0, 0.0, 0.0, 0.0),
+                            damping=0.0, angular_damping=0.0):
+    """Largest stable Verlet step of an infinite straight chain with these bonds, dashpots
+    ``bond_damping`` [c_n, c_s, c_t, c_b] and body damping gamma (N s/m), gamma_rot (N m s).
+
+    Undamped this is 2 / omega_max; with damping the amplification matrix of the scheme is checked per
+    Bloch wave number (the lagged-velocity dashpot lowers the limit as (2/omega)(sqrt(1+zeta^2) - zeta)
+    for a single mode: Belytschko, Liu & Moran 2000, eq. 6.3.29).
+    """
+    omega = chain_omega_max(mass, inertia, length, stiffness)
+    undamped = 2.0 / omega
+    if not any(bond_damping) and damping == 0.0 and angular_damping == 0.0:
+        return undamped
+    m_inv = np.diag([1.0 / mass, 1.0 / mass, 1.0 / inertia, 1.0 / inertia])
+    body = np.diag([damping, damping, angular_damping, angular_damping])
+    limit = undamped
+    for kappa in np.linspace(0.0, math.pi, 61):
+        kt = m_inv @ _bloch_matrices(length, stiffness, kappa)
+        ct = m_inv @ (_bloch_matrices(length, bond_damping, kappa) + body)
+        if _verlet_stable(kt, ct, limit):
+            continue
+        lo, hi = 0.0, limit
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            if _verlet_stable(kt, ct, mid):
+                lo = mid
+            else:
+                hi = mid
+        limit = lo
+    return limit
+
+
+def rayleigh_time_step(radius, density, shear_modulus, poisson_ratio):
+    return math.pi * radius * math.sqrt(density / shear_modulus) / (0.1631 * poisson_ratio + 0.8766)
+
+
+def hertz_time_step(radius, mass, e_eff, max_overlap_ratio):
+    """Bound from the Hertz stiffness of two equal spheres at the guard's largest overlap."""
+    r_eff = 0.5 * radius
+    m_eff = 0.5 * mass
+    k = 2.0 * e_eff * math.sqrt(r_eff * max_overlap_ratio * radius)
+    return 2.0 * math.sqrt(m_eff / k)
+
+
+def critical_time_step(candidates):
+    """Smallest of a dict of named limits; returns (dt, name of the binding limit)."""
+    name = min(candidates, key=candidates.get)
+    return candidates[name], name

@@ -1,0 +1,41 @@
+import math
+
+import numpy as np
+import pytest
+
+import engine
+
+D = 18e-6          # sphere diameter (thesis), m
+R = D / 2
+
+
+def straight_fibre(n_spheres, start=(0.0, 0.0, 0.0), direction=(1.0, 0.0, 0.0), spacing=D):
+    d = np.asarray(direction, dtype=float)
+    d /= np.linalg.norm(d)
+    return np.asarray(start, dtype=float) + np.arange(n_spheres)[:, None] * spacing * d
+
+
+def section(material=None):
+    """E, G, A, I, J of the thesis' fibre section."""
+    m = material or engine.FibreMaterial()
+    e = m.bond_modulus
+    g = e / (2 * (1 + m.poisson_ratio))
+    return e, g, math.pi * R**2, math.pi * R**4 / 4, math.pi * R**4 / 2
+
+
+def relax(sim, tol=1e-10, probe=None, chunk=2000, max_steps=2_000_000):
+    """Run until ``probe(sim)`` changes by less than ``tol`` relative between chunks."""
+    probe = probe or (lambda s: s.particles.position.copy())
+    prev = probe(sim)
+    while sim.step < max_steps:
+        sim.run(chunk)
+        cur = probe(sim)
+        if np.max(np.abs(cur - prev)) <= tol * max(np.max(np.abs(cur)), 1e-300):
+            return cur
+        prev = cur
+    raise AssertionError(f"did not settle in {max_steps} steps")
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(12345)

@@ -1,0 +1,235 @@
+"""Bond model against beam theory (closed forms cited in each test)."""
+import math
+
+import numpy as np
+import pytest
+
+import engine
+from conftest import D, R, relax, section, straight_fibre
+
+
+def _clamped_chain(n_bonds, damping_ratio=0.0, damping=0.0, angular_damping=0.0):
+    material = engine.FibreMaterial(bond_damping_ratio=damping_ratio)
+    scene = engine.Scene.from_fibres([straight_fibre(n_bonds + 1)], material=material, gravity=(0, 0, 0),
+                                     damping=damping, angular_damping=angular_damping)
+    scene.clamp([0])
+    return scene
+
+
+def _mass():
+    return 1000.0 * 4 / 3 * math.pi * R**3
+
+
+def test_axial_stiffness_of_a_chain():
+    """Series springs: tip displacement u = F L / (E A) (rod in tension). Tolerance 1e-6 relative."""
+    n = 10
+    e, g, a, i_, j_ = section()
+    scene = _clamped_chain(n, damping_ratio=1.0, damping=2e-4)
+    force = 1e-6
+    scene.apply_force([n], (force, 0.0, 0.0))
+    sim = engine.Simulation(scene)
+    relax(sim, tol=1e-12, probe=lambda s: s.particles.position[-1:, 0].copy())
+    u = sim.particles.position[-1, 0] - n * D
+    expected = force * n * D / (e * a)
+    assert u == pytest.approx(expected, rel=1e-6)
+
+
+def test_torsion_of_a_chain():
+    """Torsion of a rod: twist angle phi = T L / (G J). Tolerance 1e-6 relative."""
+    n = 10
+    e, g, a, i_, j_ = section()
+    scene = _clamped_chain(n, damping_ratio=1.0, angular_damping=1e-14)
+    torque = 1e-12
+    scene.apply_torque([n], (torque, 0.0, 0.0))
+    sim = engine.Simulation(scene)
+    relax(sim, tol=1e-12, probe=lambda s: s.particles.orientation[-1:].copy())
+    q = sim.particles.orientation[-1]
+    angle = 2 * math.atan2(q[1], q[0])
+    assert angle == pytest.approx(torque * n * D / (g * j_), rel=1e-6)
+
+
+def _cantilever_deflection(n):
+    """Tip deflection of a clamped chain of n bonds under a transverse tip force, and Timoshenko's value
+    w = F L^3 / (3 E I) + F L / (G A) (Timoshenko & Gere, Mechanics of Materials; shear factor 1 as in
+    the bond's k_s = G A / l)."""
+    e, g, a, i_, j_ = section()
+    length = n * D
+    force = 1e-9
+    m = _mass()
+    # Critically damp the first bending mode, omega_1 = 1.8751^2 sqrt(E I / (mu L^4)): the static answer
+    # does not depend on damping.
+    omega1 = 1.8751**2 * math.sqrt(e * i_ / (m / D * length**4))
+    scene = _clamped_chain(n, damping_ratio=0.3, damping=2 * m * omega1)
+    scene.apply_force([n], (0.0, 0.0, force))
+    sim = engine.Simulation(scene)
+    relax(sim, tol=1e-9, probe=lambda s: s.particles.position[-1:, 2].copy(), chunk=5000)
+    return sim.particles.position[-1, 2], force * length**3 / (3 * e * i_) + force * length / (g * a)
+
+
+def test_cantilever_tip_deflection_converges_to_timoshenko():
+    """Within 1 % for N >= 10, error shrinking as N grows. The chain's bending part is a trapezoid rule
+    over exact nodal rotations, so its error is -1/(4 N^2) of the bending deflection (derived in
+    engine/bonds.py); checked too, to 5 % of that error."""
+    e, g, a, i_, j_ = section()
+    errors = {}
+    for n in (5, 10, 20, 40):
+        w, expected = _cantilever_deflection(n)
+        errors[n] = w / expected - 1
+        bending = 1e-9 * (n * D) ** 3 / (3 * e * i_)
+        predicted = -bending / (4 * n * n) / expected
+        assert errors[n] == pytest.approx(predicted, rel=0.05, abs=2e-5)
+    for n in (10, 20, 40):
+        assert abs(errors[n]) < 0.01
+    assert abs(errors[5]) > abs(errors[10]) > abs(errors[20]) > abs(errors[40])
+
+
+def test_cantilever_first_natural_frequency():
+    """f_1 = 1.8751^2 / (2 pi) sqrt(E I / (mu L^4)) (Euler-Bernoulli cantilever) within 2 %.
+    mu = m / D (one sphere per diameter); L = (N + 1/2) D: the clamped sphere's centre is the root and the
+    free end carries the tip sphere's half diameter of fibre beyond its centre."""
+    n = 40
+    e, g, a, i_, j_ = section()
+    m = _mass()
+    scene = _clamped_chain(n)
+    # Initial shape: the static deflection under a small tip load, then released.
+    scene.apply_force([n], (0.0, 0.0, 1e-9))
+    sim = engine.Simulation(scene)
+    omega1 = 1.8751**2 * math.sqrt(e * i_ / (m / D * (n * D) ** 4))
+    relaxed = engine.Scene.from_fibres([straight_fibre(n + 1)], gravity=(0, 0, 0),
+                                       damping=2 * m * omega1, material=engine.FibreMaterial(bond_damping_ratio=0.3))
+    relaxed.clamp([0])
+    relaxed.apply_force([n], (0.0, 0.0, 1e-9))
+    rsim = engine.Simulation(relaxed, dt=sim.dt)
+    relax(rsim, tol=1e-9, probe=lambda s: s.particles.position[-1:, 2].copy(), chunk=5000)
+    sim.particles.position[:] = rsim.particles.position
+    sim.particles.orientation[:] = rsim.particles.orientation
+    sim.constraints.applied_force[:] = 0.0
+    tip = []
+    times = []
+    for _ in range(4000):
+        sim.run(25)
+        tip.append(sim.particles.position[-1, 2])
+        times.append(sim.time)
+    tip = np.array(tip) - np.mean(tip)
+    times = np.array(times)
+    crossings = []
+    for k in range(1, len(tip)):
+        if tip[k - 1] < 0 <= tip[k]:
+            crossings.append(times[k - 1] + (times[k] - times[k - 1]) * -tip[k - 1] / (tip[k] - tip[k - 1]))
+    period = np.mean(np.diff(crossings))
+    length = (n + 0.5) * D
+    expected = 1.8751**2 / (2 * math.pi) * math.sqrt(e * i_ / (m / D * length**4))
+    assert 1 / period == pytest.approx(expected, rel=0.02)
+
+
+def test_euler_buckling_of_a_clamped_column():
+    """Clamped-free column, P_cr = pi^2 E I / (4 L^2) (Euler; Timoshenko & Gere, Theory of Elastic
+    Stability, sec. 2.1). Below it, a lateral tip load H gives the tip deflection
+    delta = H (tan(kL) - kL) / (P k), k = sqrt(P / E I); we fit the bending stiffness that reproduces the
+    simulated delta at P = 0.9 P_cr and check the buckling load it implies within 3 %. Above P_cr
+    (1.05 P_cr) the straight column must buckle (tip deflection past L/10)."""
+    n = 20
+    e, g, a, i_, j_ = section()
+    length = n * D
+    p_cr = math.pi**2 * e * i_ / (4 * length**2)
+    m = _mass()
+    omega1 = 1.8751**2 * math.sqrt(e * i_ / (m / D * length**4))
+
+    def column(p, lateral, damping=2 * m * omega1):
+        scene = engine.Scene.from_fibres([straight_fibre(n + 1, direction=(0, 0, 1))], gravity=(0, 0, 0),
+                                         damping=damping,
+                                         material=engine.FibreMaterial(bond_damping_ratio=0.3))
+        scene.clamp([0])
+        scene.apply_force([n], (lateral, 0.0, -p))
+        return engine.Simulation(scene)
+
+    h = 1e-4 * p_cr
+    p = 0.9 * p_cr
+    sim = column(p, h)
+    relax(sim, tol=1e-9, probe=lambda s: s.particles.position[-1:, 0].copy(), chunk=5000)
+    delta = sim.particles.position[-1, 0]
+
+    def model(ei):
+        k = math.sqrt(p / ei)
+        return h * (math.tan(k * length) - k * length) / (p * k)
+
+    lo, hi = 0.5 * e * i_, 2.0 * e * i_
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        if math.sqrt(p / mid) * length >= math.pi / 2 or model(mid) > delta:
+            lo = mid
+        else:
+            hi = mid
+    p_cr_sim = math.pi**2 * lo / (4 * length**2)
+    assert p_cr_sim == pytest.approx(p_cr, rel=0.03)
+
+    sim = column(1.05 * p_cr, 1e-6 * p_cr, damping=0.2 * m * omega1)
+    for _ in range(500):
+        sim.run(2000)
+        if abs(sim.particles.position[-1, 0]) > length / 10:
+            break
+    assert abs(sim.particles.position[-1, 0]) > length / 10
+
+
+def test_curled_fibre_is_stress_free_and_bond_order_does_not_matter(rng):
+    """The rest state is the initial geometry: a curled, twisted fibre carries no load at rest. Listing
+    each bond's spheres the other way round gives the same loads (to rounding)."""
+    # A helix (radius 3 D, rising 0.8 D per turn of 1 rad) with a random kink: curled, twisted, no self-contact.
+    t = np.arange(13) * 0.3
+    centres = np.stack([3 * D * np.cos(t), 3 * D * np.sin(t), 0.8 * D * t], axis=1)
+    centres[7:] += rng.normal(size=3) * 0.2 * D
+    for k in range(1, 13):  # respace to one diameter, keeping directions
+        step = centres[k] - centres[k - 1]
+        centres[k:] += step / np.linalg.norm(step) * D - step
+    centres += 1e-4
+    scene = engine.Scene.from_fibres([centres], gravity=(0, 0, 0))
+    sim = engine.Simulation(scene)
+    sim._initial_loads()
+    assert sim.contacts() == 0
+    # Rounding of k_n ~ 6e4 N/m times positions ~ 1e-4 m * 1e-16.
+    assert np.abs(sim.particles.force).max() < 1e-14
+    # Rounding: 1/2 k_n (1e-20 m)^2 ~ 3e-36 J per bond.
+    assert sum(v for k, v in sim.energies().items() if k.startswith("bond")) < 1e-33
+
+    def loads(pairs):
+        s = engine.Scene.from_fibres([centres], gravity=(0, 0, 0))
+        s.bond_pairs = pairs
+        s.angular_velocity = np.zeros((13, 3))
+        s.angular_velocity[5] = (3e3, -2e3, 1e3)
+        s.velocity = np.zeros((13, 3))
+        s.velocity[7] = (0.01, 0.02, -0.01)
+        sim = engine.Simulation(s, dt=1e-9)
+        sim.run(50)
+        sim._initial_loads()
+        return sim.particles.force.copy(), sim.particles.torque.copy()
+
+    forward = scene.bond_pairs
+    f1, t1 = loads(forward)
+    f2, t2 = loads(forward[:, ::-1].copy())
+    # Strains are differences of positions ~1e-4 m whose last bit is 1.4e-20 m: loads agree to
+    # k_n x 100 ulp, not to the loads' own rounding.
+    k_n = engine.bonds.section_stiffness(R, D, 4e9, 0.3)[0]
+    ulp = np.spacing(np.abs(centres).max())
+    assert np.abs(f1 - f2).max() < 100 * k_n * ulp
+    assert np.abs(t1 - t2).max() < 100 * k_n * ulp * D
+
+
+def test_bond_damping_does_not_depend_on_dt():
+    """Bond dashpots are physical (c = 2 zeta sqrt(m_eff k)): the decay of a vibration over a fixed
+    time is the same at dt and dt/2 (to the integrator's O(dt^2), here < 1 %)."""
+    def decayed(dt):
+        scene = _clamped_chain(10, damping_ratio=0.05)
+        scene.velocity = np.zeros((11, 3))
+        scene.velocity[10] = (0.0, 0.0, 0.05)
+        sim = engine.Simulation(scene, dt=dt)
+        e0 = sim.kinetic_energy()[0]
+        steps = int(round(2e-5 / dt))
+        sim.run(steps)
+        e = sim.energies()
+        return (e["kinetic_translational"] + e["kinetic_rotational"] + e["bond_normal"] + e["bond_shear"]
+                + e["bond_twist"] + e["bond_bending"]) / e0
+
+    probe = engine.Simulation(_clamped_chain(10, damping_ratio=0.05))
+    dt = 0.4 * probe.critical_dt
+    assert decayed(dt) == pytest.approx(decayed(dt / 2), rel=0.01)
+    assert decayed(dt) < 0.9
