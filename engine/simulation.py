@@ -78,10 +78,11 @@ class Simulation:
         if len(scene.bond_pairs):
             pairs = np.asarray(scene.bond_pairs, dtype=np.int64)
             r_bond = np.minimum(radius[pairs[:, 0]], radius[pairs[:, 1]])
-            lengths = np.linalg.norm(position[pairs[:, 1]] - position[pairs[:, 0]], axis=1)
-            stiffness = np.array([section_stiffness(r, l, mat.bond_modulus, mat.poisson_ratio)
-                                  for r, l in zip(r_bond, lengths)]).reshape(-1, 4)
-            self.bonds = make_bonds(pairs, position, orientation, stiffness, box_length, periodic)
+            self.bonds = make_bonds(pairs, position, orientation, np.zeros((len(pairs), 4)), box_length,
+                                    periodic)
+            # Stiffness from the rest length, which make_bonds measures by minimum image.
+            for b, (r, l) in enumerate(zip(r_bond, self.bonds.length0)):
+                self.bonds.stiffness[b] = section_stiffness(r, l, mat.bond_modulus, mat.poisson_ratio)
             if mat.bond_damping_ratio > 0.0:
                 self.bond_damping = bond_damping(self.bonds, mass, inertia, mat.bond_damping_ratio)
 

@@ -1,0 +1,123 @@
+"""Hertz-Mindlin contacts and walls against closed forms."""
+import math
+
+import numpy as np
+import pytest
+
+import engine
+from engine.contact_hertz_mindlin import effective_moduli
+from conftest import D, R, relax
+
+MASS = 1000.0 * 4 / 3 * math.pi * R**3
+
+
+def _collision(speed, restitution, dt=None):
+    """Two free spheres approaching head-on at relative speed ``speed``; returns (duration, peak overlap,
+    measured restitution)."""
+    gap = 0.02 * D
+    centres = [np.array([[0.0, 0.0, 0.0]]), np.array([[D + gap, 0.0, 0.0]])]
+    scene = engine.Scene.from_fibres(centres, gravity=(0, 0, 0),
+                                     material=engine.FibreMaterial(restitution=restitution, friction=0.0))
+    scene.velocity = np.array([[speed / 2, 0, 0], [-speed / 2, 0, 0]])
+    e_eff, _ = effective_moduli(1e9, 0.3, 1e9, 0.3)
+    m_eff, r_eff = MASS / 2, R / 2
+    t_hertz = 2.868 * (m_eff**2 / (r_eff * e_eff**2 * speed)) ** 0.2
+    sim = engine.Simulation(scene, dt=dt or t_hertz / 500)
+    # Run up to first touch, then record overlap every step.
+    sim.run(max(int(gap / speed / sim.dt) - 5, 0))
+    overlaps, times = [], []
+    while True:
+        sim.run(1)
+        x = sim.particles.position
+        overlaps.append(D - (x[1, 0] - x[0, 0]))
+        times.append(sim.time)
+        if len(overlaps) > 10 and overlaps[-1] < 0 and max(overlaps) > 0:
+            break
+    overlaps = np.array(overlaps)
+    times = np.array(times)
+    inside = np.nonzero(overlaps > 0)[0]
+    a, b = inside[0], inside[-1]
+    # Touch and release instants by linear interpolation of the overlap's zero crossings.
+    t_in = times[a - 1] + (times[a] - times[a - 1]) * -overlaps[a - 1] / (overlaps[a] - overlaps[a - 1])
+    t_out = times[b] + (times[b + 1] - times[b]) * overlaps[b] / (overlaps[b] - overlaps[b + 1])
+    v = sim.particles.velocity
+    return t_out - t_in, overlaps.max(), (v[1, 0] - v[0, 0]) / speed, t_hertz, m_eff, r_eff, e_eff
+
+
+@pytest.mark.parametrize("speed", [0.01, 0.1, 1.0])
+def test_hertz_collision_duration_and_peak_overlap(speed):
+    """Head-on elastic impact (Johnson 1985, Contact Mechanics, eq. 11.24-11.25):
+    duration 2.868 (m*^2 / (R* E*^2 v))^(1/5), peak overlap (15 m* v^2 / (16 E* sqrt(R*)))^(2/5),
+    both within 1 %; undamped restitution 1 +- 1e-3."""
+    duration, peak, e, t_hertz, m_eff, r_eff, e_eff = _collision(speed, 1.0)
+    assert duration == pytest.approx(t_hertz, rel=0.01)
+    assert peak == pytest.approx((15 * m_eff * speed**2 / (16 * e_eff * math.sqrt(r_eff))) ** 0.4, rel=0.01)
+    assert e == pytest.approx(1.0, abs=1e-3)
+
+
+@pytest.mark.parametrize("speed", [0.01, 0.1, 1.0])
+@pytest.mark.parametrize("target", [0.3, 0.5, 0.9])
+def test_damped_collision_restitution(speed, target):
+    """The calibrated Tsuji-type dashpot gives the requested restitution within 2 %, at every speed."""
+    duration, peak, e = _collision(speed, target)[:3]
+    assert e == pytest.approx(target, rel=0.02)
+
+
+def _sphere_on_wall(gravity=-9.81, friction=0.3, restitution=0.3, fix_rotation=False):
+    scene = engine.Scene.from_fibres([np.array([[0.0, 0.0, 0.999 * R]])], gravity=(0, 0, gravity),
+                                     walls=[engine.Wall(friction=friction, restitution=restitution)],
+                                     material=engine.FibreMaterial(restitution=restitution))
+    if fix_rotation:
+        scene.prescribe_angular_velocity([0], (0.0, 0.0, 0.0))
+    return scene
+
+
+def test_sphere_resting_on_a_wall_sits_at_the_hertz_static_overlap():
+    """m g = 4/3 E* sqrt(R) delta^(3/2) (Hertz; sphere on a half-space, E* from the sphere's E_c, nu and
+    the wall's E_w = 10 GPa). Within 1e-6 relative once settled."""
+    g = 2e5
+    scene = _sphere_on_wall(gravity=-g)
+    sim = engine.Simulation(scene)
+    relax(sim, tol=1e-13, probe=lambda s: s.particles.position[:, 2].copy())
+    e_eff, _ = effective_moduli(1e9, 0.3, 10e9, 0.3)
+    delta = (3 * MASS * g / (4 * e_eff * math.sqrt(R))) ** (2 / 3)
+    assert R - sim.particles.position[0, 2] == pytest.approx(delta, rel=1e-6)
+    assert sim.wall_forces()[0, 2] == pytest.approx(-MASS * g, rel=1e-9)
+
+
+@pytest.mark.parametrize("ratio, slides", [(0.98, False), (1.02, True)])
+def test_sliding_starts_at_the_coulomb_limit(ratio, slides):
+    """A sphere pressed on a wall (rotation held, so it cannot roll) and pushed tangentially sticks while
+    F_t < mu F_n and slides once F_t > mu F_n (Coulomb): at 0.98 mu F_n it creeps less than 1e-3 R, at
+    1.02 mu F_n it slides more than R."""
+    g = 2e5
+    scene = _sphere_on_wall(gravity=-g, fix_rotation=True)
+    sim = engine.Simulation(scene)
+    relax(sim, tol=1e-12, probe=lambda s: s.particles.position[:, 2].copy())
+    x0 = sim.particles.position[0, 0]
+    sim.constraints.applied_force[0, 0] = ratio * 0.3 * MASS * g
+    sim.run(20000)
+    moved = sim.particles.position[0, 0] - x0
+    if slides:
+        assert moved > R
+    else:
+        assert abs(moved) < 1e-3 * R
+
+
+def test_contact_history_survives_pair_list_rebuilds():
+    """A sticking contact keeps its tangential spring when the pair list is rebuilt: the settled
+    tangential force (here 2e-7 N, held by friction 0.5 x 1e-5 N) is the same after a forced rebuild
+    to 1e-9 relative. Without the history it would drop to the dashpot's share, about zero."""
+    scene = engine.Scene.from_fibres([np.array([[0.0, 0.0, 0.0]]), np.array([[0.0, 0.0, 0.999 * D]])],
+                                     gravity=(0, 0, 0), damping=1e-5,
+                                     material=engine.FibreMaterial(friction=0.5, restitution=0.3))
+    scene.clamp([0])
+    scene.apply_force([1], (2e-7, 0.0, -1e-5))
+    scene.prescribe_angular_velocity([1], (0.0, 0.0, 0.0))
+    sim = engine.Simulation(scene)
+    relax(sim, tol=1e-12, probe=lambda s: s.particles.position.copy())
+    before = sim.pairs.force_j[0].copy()
+    assert before[0] == pytest.approx(-2e-7, rel=1e-6)
+    sim._rebuild()
+    sim.run(1)
+    assert sim.pairs.force_j[0, 0] == pytest.approx(before[0], rel=1e-9)

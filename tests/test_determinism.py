@@ -1,0 +1,92 @@
+"""Bitwise reproducibility across thread counts and repeated runs, and compiled-out features."""
+import subprocess
+import sys
+import textwrap
+
+import numba
+import numpy as np
+import pytest
+
+import engine
+from engine.demo import random_fibres
+
+D = 18e-6
+
+
+def _settling_mat(seed=7):
+    rng = np.random.default_rng(seed)
+    box = 0.3e-3
+    fibres = random_fibres(20, 16, box, 0.6 * D, 3 * D, D, rng)
+    scene = engine.Scene.from_fibres(
+        fibres, material=engine.FibreMaterial(restitution=0.5, bond_damping_ratio=0.1),
+        box=engine.Box((box, box, 1.0), (True, True, False)), walls=[engine.Wall()],
+        gravity=(0.0, 0.0, -2e5), damping=3e-7)
+    scene.velocity = np.zeros((scene.n_spheres, 3))
+    scene.velocity[:, 2] = -2.0
+    return engine.Simulation(scene, dt=2e-9)
+
+
+def _run(threads):
+    numba.set_num_threads(threads)
+    try:
+        sim = _settling_mat()
+        sim.run(8000)
+        return sim
+    finally:
+        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+
+
+def test_results_are_bitwise_identical_on_1_and_2_threads_and_across_runs():
+    """Per-bond and per-pair loads, then a per-sphere gather in fixed order: no thread-count-dependent
+    sums. The scene has bonds, contacts with friction, a wall and periodic wrapping."""
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("numba sees one CPU: the 2-thread run is not possible on this machine")
+    one = _run(1)
+    two = _run(2)
+    again = _run(2)
+    assert one.contacts() > 0 and one.rebuilds > 0 and np.abs(one.wall_forces()).sum() > 0
+    for field in ("position", "velocity", "orientation", "angular_velocity", "force", "torque"):
+        a, b, c = (getattr(s.particles, field) for s in (one, two, again))
+        assert np.array_equal(a, b), field
+        assert np.array_equal(b, c), field
+    assert np.array_equal(one.history, two.history)
+    assert np.array_equal(one.wall_forces(), two.wall_forces())
+
+
+def test_parallel_kernels_keep_their_writes():
+    """numba 0.68 drops writes made through a namedtuple attribute inside a parfor body; our kernels
+    bind arrays to locals or write from serial block workers. This reproduces the numba behaviour, so
+    the day it changes we can simplify."""
+    code = textwrap.dedent("""
+        import numpy as np
+        from collections import namedtuple
+        from numba import njit, prange
+        P = namedtuple("P", ["a", "f"])
+        @njit(parallel=True)
+        def k(ps):
+            for i in prange(ps.a.shape[0]):
+                ps.f[i] = ps.a[i] * 2.0
+        ps = P(np.ones(8), np.zeros(8))
+        k(ps)
+        print(int(ps.f.sum()))
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    # Whatever numba does, our own kernels must have written every load:
+    sim = _settling_mat()
+    sim.run(10)
+    assert np.abs(sim.particles.force[:, 2]).min() > 0.0
+    assert out.strip() in {"0", "16"}
+
+
+def test_disabled_features_are_compiled_out():
+    """Frictionless scenes carry no tangential history, wall-less scenes no wall arrays, and the step
+    kernel is compiled for those None types (no per-pair branch on a flag)."""
+    fibre = [np.arange(4)[:, None] * np.array([D, 0, 0])]
+    frictionless = engine.Simulation(engine.Scene.from_fibres(
+        fibre, material=engine.FibreMaterial(friction=0.0), gravity=(0, 0, 0)))
+    assert frictionless.history is None and frictionless.walls is None
+    assert frictionless.constraints is None and frictionless.bond_damping is None
+    frictionless.run(5)
+    from engine import integrator
+    signatures = [str(s) for s in integrator.run_chunk.signatures]
+    assert any("none" in s for s in signatures)

@@ -1,0 +1,158 @@
+"""Integrator, time step, guards, momentum, periodic boundaries."""
+import math
+
+import numpy as np
+import pytest
+
+import engine
+from conftest import D, R, straight_fibre
+
+
+def _two_fibres(frictionless=True, gravity=(0.0, 0.0, 0.0), restitution=1.0):
+    """Fibre A (12 spheres, along x) vibrating and moving towards fibre B (12 spheres, along y) below it."""
+    a = straight_fibre(12, start=(1e-4, 1.5e-4, 1.4e-4))
+    b = straight_fibre(12, start=(1.5e-4, 1e-4, 1.4e-4 - 1.3 * D), direction=(0, 1, 0))
+    material = engine.FibreMaterial(friction=0.0 if frictionless else 0.3, restitution=restitution)
+    scene = engine.Scene.from_fibres([a, b], gravity=gravity, material=material,
+                                     box=engine.Box(length=(4e-4, 4e-4, 4e-4)))
+    v = np.zeros((24, 3))
+    s = np.arange(12)
+    v[:12, 2] = -0.3 - 0.2 * np.sin(math.pi * s / 11)  # falls and bends: hits B mid-span
+    scene.velocity = v
+    return scene
+
+
+def _total_energy(sim):
+    return sum(sim.energies().values())
+
+
+def test_undamped_system_conserves_energy_over_1e5_steps():
+    """Undamped, frictionless: bonds + Hertz contacts are conservative; total energy within 0.1 % over
+    1e5 steps at the automatic dt (velocity Verlet is symplectic: bounded energy error)."""
+    scene = _two_fibres()
+    sim = engine.Simulation(scene)
+    e0 = _total_energy(sim)
+    worst = 0.0
+    touched = 0
+    for k in range(1000):
+        sim.run(100)
+        touched = max(touched, sim.contacts())
+        if k % 10 == 9:
+            worst = max(worst, abs(_total_energy(sim) - e0) / e0)
+    assert sim.step == 100_000
+    assert touched > 0, "the fibres must collide for this test to mean anything"
+    assert worst < 1e-3
+
+
+def test_guard_trips_above_the_critical_time_step():
+    """At 1.2 x the critical step the same system blows up and the guard names step, sphere and cause."""
+    scene = _two_fibres()
+    probe = engine.Simulation(scene)
+    sim = engine.Simulation(_two_fibres(), safety_factor=1.2)
+    assert sim.dt == pytest.approx(1.2 * probe.critical_dt)
+    with pytest.raises(engine.StabilityError) as err:
+        sim.run(20000)
+    assert err.value.step > 0 and 0 <= err.value.sphere < 24
+    assert "time step" in str(err.value)
+
+
+@pytest.mark.parametrize("zeta", [0.0, 0.2, 0.7])
+def test_critical_time_step_is_conservative_and_tight(zeta):
+    """A fibre with random velocities runs 5000 steps at 0.98 x the estimated critical dt and blows up
+    at 1.1 x (the estimate is the damped chain's exact Verlet limit)."""
+    def run(factor):
+        scene = engine.Scene.from_fibres([straight_fibre(30)], gravity=(0, 0, 0),
+                                         material=engine.FibreMaterial(bond_damping_ratio=zeta))
+        rng = np.random.default_rng(3)
+        scene.velocity = rng.normal(size=(30, 3)) * 1e-3
+        scene.angular_velocity = rng.normal(size=(30, 3)) * 1e2
+        sim = engine.Simulation(scene, safety_factor=factor)
+        try:
+            sim.run(5000)
+        except engine.StabilityError:
+            return False
+        return True
+
+    assert run(0.98)
+    assert not run(1.1)
+
+
+def test_a_dt_above_the_limit_is_refused_with_the_limit_named():
+    scene = _two_fibres()
+    critical = engine.Simulation(scene).critical_dt
+    with pytest.raises(engine.TimeStepError, match=f"{critical:.4g}"):
+        engine.Simulation(_two_fibres(), dt=1.01 * critical)
+    assert engine.Simulation(_two_fibres(), dt=2e-9).dt == 2e-9  # the thesis' dt is allowed
+
+
+def test_total_force_on_an_isolated_system_is_zero():
+    """Newton's third law: the loads on an isolated system (bonds, contacts, no walls, no gravity) sum
+    to zero to rounding, here 1e-12 of the largest sphere load."""
+    sim = engine.Simulation(_two_fibres(frictionless=False, restitution=0.5))
+    largest = 0.0
+    for _ in range(30):
+        sim.run(500)
+        largest = max(largest, np.abs(sim.particles.force).max())
+        assert np.abs(sim.total_force()).max() <= 1e-12 * largest
+    assert sim.contacts() > 0 or largest > 0
+
+
+def test_angular_momentum_of_an_isolated_system_is_conserved():
+    """Bond couples and contact torques balance: total angular momentum sum(r x m v + I w) is constant to
+    1e-9 relative over the collision."""
+    sim = engine.Simulation(_two_fibres(frictionless=False, restitution=0.5))
+
+    def momentum(s):
+        ps = s.particles
+        return (np.cross(ps.position, ps.mass[:, None] * ps.velocity).sum(axis=0)
+                + (ps.inertia[:, None] * ps.angular_velocity).sum(axis=0))
+
+    l0 = momentum(sim)
+    scale = np.abs(l0).max()
+    for _ in range(20):
+        sim.run(1000)
+        assert np.abs(momentum(sim) - l0).max() < 1e-9 * scale
+
+
+def test_fibre_across_the_periodic_boundary_behaves_like_the_same_fibre_inside():
+    """The same two touching fibres, once straddling the periodic x and y boundaries and once shifted
+    inside the box, give the same positions (modulo the box) after 5000 steps, to 1e-12 m."""
+    box = 4e-4
+
+    def run(shift):
+        a = straight_fibre(12, start=(box - 5 * D + shift, box - 0.2 * D + shift, 2e-4))
+        b = straight_fibre(12, start=(box - D + shift, box - 6 * D + shift, 2e-4 - 0.98 * D),
+                           direction=(0, 1, 0))
+        scene = engine.Scene.from_fibres([a, b], gravity=(0, 0, -1e4), damping=1e-6,
+                                         material=engine.FibreMaterial(restitution=0.5, friction=0.3),
+                                         box=engine.Box(length=(box, box, 1.0), periodic=(True, True, False)),
+                                         walls=[engine.Wall(origin=(0, 0, 1.7e-4))])
+        scene.velocity = np.zeros((24, 3))
+        scene.velocity[:12] = (0.05, 0.02, -0.3)
+        sim = engine.Simulation(scene, dt=2e-9)
+        touching = 0
+        for _ in range(50):
+            sim.run(100)
+            touching = max(touching, sim.contacts())
+        pos = sim.particles.position.copy()
+        pos[:, :2] = np.mod(pos[:, :2] - shift, box)
+        return pos, touching
+
+    across, contacts = run(0.0)
+    inside, _ = run(-0.3 * box)
+    assert contacts > 0
+    wrapped = np.abs(across - inside)
+    wrapped[:, :2] = np.minimum(wrapped[:, :2], box - wrapped[:, :2])
+    assert wrapped.max() < 1e-12
+
+
+def test_a_box_too_small_for_the_minimum_image_is_refused():
+    scene = engine.Scene.from_fibres([straight_fibre(2)], box=engine.Box((2 * D, 1.0, 1.0), (True, False, False)))
+    with pytest.raises(ValueError, match=r"box.length\[0\]"):
+        engine.Simulation(scene)
+
+
+def test_an_empty_scene_runs():
+    scene = engine.Scene.from_fibres([])
+    sim = engine.Simulation(scene)
+    assert sim.run(10) == 10
