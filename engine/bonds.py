@@ -188,7 +188,7 @@ def _bond_geometry(b, position, orientation, bonds, box_length):
     return (mw, mx, my, mz), (dx, dy, dz), (sx, sy, sz), (tx, ty, tz)
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, fastmath={"contract"})
 def _bond_forces_block(lo, hi, position, velocity, orientation, angular_velocity, bonds, damping, box_length):
     for b in range(lo, hi):
         m, d, s, t = _bond_geometry(b, position, orientation, bonds, box_length)

@@ -159,7 +159,7 @@ def hertz_mindlin(delta, nx, ny, nz, vx, vy, vz, r_eff, m_eff, law, history, row
     return fx, fy, fz
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, fastmath={"contract"})
 def _pair_forces_block(lo, hi, position, velocity, angular_velocity, radius, mass, pairs, law, history,
                        box_length, dt):
     pi = pairs.i

@@ -95,7 +95,7 @@ def _drift_sphere(i, ps, constraints, dt):
     return d2
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, fastmath={"contract"})
 def _kick_drift_block(blk, lo, hi, ps, constraints, kick, dt):
     worst = 0.0
     for i in range(lo, hi):
@@ -114,7 +114,7 @@ def kick_drift(ps, constraints, kick, dt):
         _kick_drift_block(blk, blk * BLOCK, min(n, (blk + 1) * BLOCK), ps, constraints, kick, dt)
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, fastmath={"contract"})
 def _gather_block(blk, lo, hi, ps, bonds, pairs, walls, wall_history, constraints, body, kick, drift, dt):
     worst = 0.0
     velocity = ps.velocity

@@ -137,6 +137,7 @@ class Simulation:
         self.step = 0
         self.time = 0.0
         self.rebuilds = 0
+        self.rebuild_seconds = 0.0
         self._loads_known = False
 
     # -- time step ---------------------------------------------------------------------------------
@@ -177,6 +178,7 @@ class Simulation:
 
     # -- running -----------------------------------------------------------------------------------
     def _rebuild(self):
+        started = time.perf_counter()
         ps = self.particles
         wrap_positions(ps.position, self.box_length, self.periodic)
         if self.bonds is not None:
@@ -188,6 +190,7 @@ class Simulation:
         ps.position_at_build[:] = ps.position
         ps.block_displacement2[:] = 0.0
         self.rebuilds += 1
+        self.rebuild_seconds += time.perf_counter() - started
 
     def _initial_loads(self):
         """Loads at the current state without advancing: a zero-length kick."""

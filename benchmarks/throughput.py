@@ -1,0 +1,171 @@
+"""Throughput of the engine on the issue's scenes. Run on demand: ``python benchmarks/throughput.py``.
+
+Cases (each in its own process, so that peak memory and the thread count are clean):
+  dilute-11200  200 fibres x 56 spheres (D = 18 um, 1.008 mm) in a 1.512 mm square periodic box, stacked
+                loosely ~22 D tall above a bottom wall; full physics (4-mode bonds, Hertz-Mindlin with
+                friction 0.3, restitution 0.5, wall, gravity 2e5 m/s^2, damping 3e-6 N s/m), dt 2e-9 s.
+  dilute-56000  the same with 1000 fibres; the box side grows by sqrt(5) so the layer stays as dilute.
+  dense-11200   the dilute-11200 network compressed by a top wall to SVF ~0.25 (prepared once and cached
+                in benchmarks/.cache/).
+Prints a table, then one JSON line per case. Medians of ``--repeats`` timed windows.
+"""
+import argparse
+import json
+import math
+import os
+import resource
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.dirname(HERE))
+
+D = 18e-6
+
+
+def build(case):
+    import numpy as np
+
+    import engine
+    from engine.demo import random_fibres
+
+    n_fibres = 1000 if case == "dilute-56000" else 200
+    box = 1.512e-3 * math.sqrt(n_fibres / 200)
+    rng = np.random.default_rng(2024)
+    fibres = random_fibres(n_fibres, 56, box, D, 22 * D, D, rng)
+    walls = [engine.Wall()]
+    if case == "dense-11200":
+        walls.append(engine.Wall(origin=(0.0, 0.0, 24 * D), normal=(0.0, 0.0, -1.0)))
+    scene = engine.Scene.from_fibres(
+        fibres, material=engine.FibreMaterial(restitution=0.5),
+        box=engine.Box(length=(box, box, 1.0), periodic=(True, True, False)),
+        walls=walls, gravity=(0.0, 0.0, -2e5), damping=3e-6)
+    sim = engine.Simulation(scene, dt=2e-9)
+    if case == "dense-11200":
+        densify(sim, box)
+    return sim
+
+
+def densify(sim, box, target_svf=0.25):
+    """Move the top wall down at 2 m/s until the SVF between the walls reaches the target, then hold and
+    relax; the state is cached so later runs start from it."""
+    import numpy as np
+
+    cache = os.path.join(HERE, ".cache", "dense-11200.npz")
+    ps = sim.particles
+    if os.path.exists(cache):
+        data = np.load(cache)
+        for name in ("position", "velocity", "orientation", "angular_velocity"):
+            getattr(ps, name)[:] = data[name]
+        sim.walls.origin[1, 2] = float(data["top"])
+        sim._rebuild()
+        sim._loads_known = False
+        return
+    volume = sim.scene.fibre_volume()
+    height = volume / (target_svf * box * box)
+    sim.walls.velocity[1, 2] = -2.0
+    while sim.walls.origin[1, 2] > height:
+        sim.run(2000)
+    sim.walls.velocity[1, 2] = 0.0
+    sim.run(20000)
+    os.makedirs(os.path.dirname(cache), exist_ok=True)
+    tmp = cache + ".tmp.npz"
+    np.savez(tmp, position=ps.position, velocity=ps.velocity, orientation=ps.orientation,
+             angular_velocity=ps.angular_velocity, top=sim.walls.origin[1, 2])
+    os.replace(tmp, cache)
+
+
+def measure(case, threads, steps, repeats):
+    """Runs in a child process with NUMBA_NUM_THREADS set."""
+    import numpy as np
+
+    from engine import integrator as itg
+
+    rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    sim = build(case)
+    sim.run(200)  # compile and settle
+    n = sim.particles.position.shape[0]
+    windows = []
+    rebuild_seconds = []
+    for _ in range(repeats):
+        r0, t_rebuild0 = sim.rebuilds, sim.rebuild_seconds
+        t0 = time.perf_counter()
+        sim.run(steps, chunk=steps)
+        windows.append(time.perf_counter() - t0)
+        rebuild_seconds.append(sim.rebuild_seconds - t_rebuild0)
+    seconds = float(np.median(windows))
+    per_step = seconds / steps
+    # Shares: each kernel timed alone on the final state, scaled to the measured step.
+    ps = sim.particles
+
+    def timed(fn, calls=50):
+        fn()
+        t = time.perf_counter()
+        for _ in range(calls):
+            fn()
+        return (time.perf_counter() - t) / calls
+
+    t_bonds = timed(lambda: itg.compute_bond_forces(ps.position, ps.velocity, ps.orientation,
+                                                    ps.angular_velocity, sim.bonds, sim.bond_damping,
+                                                    sim.box_length))
+    t_pairs = timed(lambda: itg.compute_pair_forces(ps.position, ps.velocity, ps.angular_velocity, ps.radius,
+                                                    ps.mass, sim.pairs, sim.law, sim.history.copy(),
+                                                    sim.box_length, 0.0))
+    t_neigh = float(np.median(rebuild_seconds)) / steps
+    rest = max(per_step - t_bonds - t_pairs - t_neigh, 0.0)
+    total = t_bonds + t_pairs + t_neigh + rest
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    return {
+        "scene": case, "spheres": n, "threads": threads, "steps": steps, "seconds": seconds,
+        "sphere_steps_per_s": n * steps / seconds, "peak_rss_bytes": peak,
+        "bytes_per_sphere": (peak - rss_before) / n,
+        "share_neighbour_search": t_neigh / total, "share_contacts": t_pairs / total,
+        "share_bonds": t_bonds / total, "share_integration": rest / total,
+        "contacts": sim.contacts(), "pairs_listed": int(sim.pairs.i.shape[0]), "rebuilds": sim.rebuilds,
+        "windows_s": windows,
+    }
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--cases", default="dilute-11200,dilute-56000,dense-11200")
+    parser.add_argument("--threads", default="1,2")
+    parser.add_argument("--steps", type=int, default=2000)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        print(json.dumps(measure(args.child[0], int(args.child[1]), args.steps, args.repeats)))
+        return
+    results = []
+    for case in args.cases.split(","):
+        steps = args.steps if case != "dilute-56000" else max(args.steps // 4, 100)
+        for threads in (int(t) for t in args.threads.split(",")):
+            env = dict(os.environ, NUMBA_NUM_THREADS=str(threads))
+            out = subprocess.run([sys.executable, __file__, "--child", case, str(threads), "--steps", str(steps),
+                                  "--repeats", str(args.repeats)], env=env, capture_output=True, text=True)
+            if out.returncode != 0:
+                sys.stderr.write(out.stderr)
+                raise SystemExit(f"case {case} on {threads} threads failed")
+            results.append(json.loads(out.stdout.strip().splitlines()[-1]))
+    header = (f"{'scene':<14}{'spheres':>9}{'thr':>5}{'steps':>7}{'seconds':>9}{'Msph-st/s':>11}"
+              f"{'B/sphere':>10}{'neigh':>7}{'cont':>7}{'bonds':>7}{'integ':>7}{'contacts':>9}")
+    print(header)
+    print("-" * len(header))
+    for r in results:
+        print(f"{r['scene']:<14}{r['spheres']:>9}{r['threads']:>5}{r['steps']:>7}{r['seconds']:>9.3f}"
+              f"{r['sphere_steps_per_s'] / 1e6:>11.2f}{r['bytes_per_sphere']:>10.0f}"
+              f"{r['share_neighbour_search']:>7.1%}{r['share_contacts']:>7.1%}{r['share_bonds']:>7.1%}"
+              f"{r['share_integration']:>7.1%}{r['contacts']:>9}")
+    by = {(r["scene"], r["threads"]): r for r in results}
+    for case in {r["scene"] for r in results}:
+        if (case, 1) in by and (case, 2) in by:
+            print(f"{case}: 2 threads / 1 thread = "
+                  f"{by[(case, 2)]['sphere_steps_per_s'] / by[(case, 1)]['sphere_steps_per_s']:.2f}x")
+    for r in results:
+        print(json.dumps(r))
+
+
+if __name__ == "__main__":
+    main()
