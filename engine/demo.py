@@ -13,26 +13,44 @@ from .simulation import Simulation
 
 
 def random_fibres(n_fibres, spheres_per_fibre, box_xy, z_min, layer_height, diameter, rng, max_tries=10000):
-    """Straight fibres, random in-plane orientation, random centres, no sphere overlapping another
-    fibre's (checked with the minimum image in x and y)."""
+    """Straight fibres, random in-plane orientation, random centres in a layer, no sphere closer than
+    1.05 D to another fibre's (minimum image in x and y). A hash grid of cell D keeps each try local."""
     fibres = []
-    placed = np.zeros((0, 3))
+    grid = {}
+    ncell = max(int(box_xy // diameter), 1)
+    cell = box_xy / ncell
+    clearance2 = (1.05 * diameter) ** 2
     half = 0.5 * (spheres_per_fibre - 1) * diameter
+    offsets = np.linspace(-half, half, spheres_per_fibre)
+
+    def key(p):
+        return (int(p[0] // cell) % ncell, int(p[1] // cell) % ncell, int(p[2] // cell))
+
+    def clear(spheres):
+        for p in spheres:
+            kx, ky, kz = key(p)
+            for dx in (-1, 0, 1):
+                for dy in (-1, 0, 1):
+                    for dz in (-1, 0, 1):
+                        for q in grid.get(((kx + dx) % ncell, (ky + dy) % ncell, kz + dz), ()):
+                            d = p - q
+                            d[:2] -= box_xy * np.round(d[:2] / box_xy)
+                            if d @ d < clearance2:
+                                return False
+        return True
+
     for f in range(n_fibres):
         for _ in range(max_tries):
             angle = rng.uniform(0.0, math.pi)
             direction = np.array([math.cos(angle), math.sin(angle), 0.0])
             centre = np.array([rng.uniform(0, box_xy), rng.uniform(0, box_xy),
                                rng.uniform(z_min, z_min + layer_height)])
-            offsets = np.linspace(-half, half, spheres_per_fibre)
             spheres = centre + offsets[:, None] * direction
-            if placed.shape[0]:
-                d = spheres[:, None, :] - placed[None, :, :]
-                d[..., :2] -= box_xy * np.round(d[..., :2] / box_xy)
-                if (np.einsum("ijk,ijk->ij", d, d) < (1.05 * diameter) ** 2).any():
-                    continue
+            if not clear(spheres):
+                continue
             fibres.append(spheres)
-            placed = np.vstack([placed, spheres])
+            for p in spheres:
+                grid.setdefault(key(p), []).append(p)
             break
         else:
             raise RuntimeError(f"could not place fibre {f} without overlap in {max_tries} tries")
