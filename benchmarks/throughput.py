@@ -6,7 +6,9 @@ Cases (each in its own process, so that peak memory and the thread count are cle
                 friction 0.3, restitution 0.5, wall, gravity 2e5 m/s^2, damping 3e-6 N s/m), dt 2e-9 s.
   dilute-56000  the same with 1000 fibres; the box side grows by sqrt(5) so the layer stays as dilute.
   dense-11200   the dilute-11200 network compressed by a top wall to SVF ~0.25 (prepared once and cached
-                in benchmarks/.cache/).
+                in benchmarks/.cache/). Not in the default list yet: driving the wall at a constant
+                0.5 m/s jams the mat and the overlap guard stops it at SVF ~0.14 (step 267,950); the
+                preparation needs the stepwise quasi-static compression protocol (networks issue).
 Prints a table, then one JSON line per case. Medians of ``--repeats`` timed windows.
 """
 import argparse
@@ -48,7 +50,7 @@ def build(case):
 
 
 def densify(sim, box, target_svf=0.25):
-    """Move the top wall down at 2 m/s until the SVF between the walls reaches the target, then hold and
+    """Move the top wall down at 0.5 m/s until the SVF between the walls reaches the target, then hold and
     relax; the state is cached so later runs start from it."""
     import numpy as np
 
@@ -64,7 +66,7 @@ def densify(sim, box, target_svf=0.25):
         return
     volume = sim.scene.fibre_volume()
     height = volume / (target_svf * box * box)
-    sim.walls.velocity[1, 2] = -2.0
+    sim.walls.velocity[1, 2] = -0.5
     while sim.walls.origin[1, 2] > height:
         sim.run(2000)
     sim.walls.velocity[1, 2] = 0.0
@@ -120,6 +122,7 @@ def measure(case, threads, steps, repeats):
         "scene": case, "spheres": n, "threads": threads, "steps": steps, "seconds": seconds,
         "sphere_steps_per_s": n * steps / seconds, "peak_rss_bytes": peak,
         "bytes_per_sphere": (peak - rss_before) / n,
+        "state_bytes_per_sphere": sim.memory_bytes() / n,
         "share_neighbour_search": t_neigh / total, "share_contacts": t_pairs / total,
         "share_bonds": t_bonds / total, "share_integration": rest / total,
         "contacts": sim.contacts(), "pairs_listed": int(sim.pairs.i.shape[0]), "rebuilds": sim.rebuilds,
@@ -129,7 +132,7 @@ def measure(case, threads, steps, repeats):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--cases", default="dilute-11200,dilute-56000,dense-11200")
+    parser.add_argument("--cases", default="dilute-11200,dilute-56000")
     parser.add_argument("--threads", default="1,2")
     parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--repeats", type=int, default=5)

@@ -291,6 +291,17 @@ class Simulation:
         area = self.box_length[0] * self.box_length[1]
         return -np.einsum("wk,wk->w", f, self.walls.normal) / area
 
+    def memory_bytes(self):
+        """Bytes held in the engine's arrays (state, bonds, pair list, walls, histories, constraints)."""
+        total = 0
+        for part in (self.particles, self.bonds, self.pairs, self.walls, self.constraints):
+            if part is not None:
+                total += sum(a.nbytes for a in part if isinstance(a, np.ndarray))
+        for a in (self.history, self.wall_history, self.bond_damping):
+            if a is not None:
+                total += a.nbytes
+        return total
+
     def total_force(self):
         """Sum of all loads on the spheres (N), for momentum checks."""
         return self.particles.force.sum(axis=0)

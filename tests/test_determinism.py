@@ -90,3 +90,22 @@ def test_disabled_features_are_compiled_out():
     from engine import integrator
     signatures = [str(s) for s in integrator.run_chunk.signatures]
     assert any("none" in s for s in signatures)
+
+
+def test_pair_list_holds_every_touching_pair():
+    """After a settling run with rebuilds and periodic wrapping, every pair of non-bonded spheres that
+    touch (brute force, minimum image) is in the Verlet list."""
+    sim = _settling_mat()
+    sim.run(8000)
+    ps = sim.particles
+    box = sim.box_length
+    x = ps.position
+    d = x[None, :, :] - x[:, None, :]
+    d[..., :2] -= box[:2] * np.round(d[..., :2] / box[:2])
+    dist = np.sqrt((d**2).sum(axis=-1))
+    bonded = set(map(tuple, np.sort(np.stack([sim.bonds.i, sim.bonds.j], axis=1), axis=1)))
+    listed = set(zip(sim.pairs.i.tolist(), sim.pairs.j.tolist()))
+    i, j = np.nonzero(np.triu(dist < 2 * ps.radius[0] + 0.5 * sim.skin, k=1))
+    missing = [(a, b) for a, b in zip(i.tolist(), j.tolist()) if (a, b) not in bonded and (a, b) not in listed]
+    assert sim.contacts() > 0
+    assert missing == []

@@ -156,3 +156,12 @@ def test_an_empty_scene_runs():
     scene = engine.Scene.from_fibres([])
     sim = engine.Simulation(scene)
     assert sim.run(10) == 10
+
+
+def test_engine_arrays_stay_under_one_kilobyte_per_sphere():
+    """All arrays of a walled, frictional, periodic fibre scene: under 1 KB per sphere."""
+    fibres = [straight_fibre(56, start=(1e-5, 2e-5 + k * 1.2 * D, 2e-5)) for k in range(10)]
+    scene = engine.Scene.from_fibres(fibres, box=engine.Box((1.2e-3, 1.2e-3, 1.0), (True, True, False)),
+                                     walls=[engine.Wall(), engine.Wall(origin=(0, 0, 1e-4), normal=(0, 0, -1))])
+    sim = engine.Simulation(scene)
+    assert sim.memory_bytes() / scene.n_spheres < 1024
