@@ -61,14 +61,16 @@ def run_demo(n_fibres=40, spheres_per_fibre=20, steps=40000, seed=1, progress=pr
     diameter = 18e-6
     box_xy = 0.6e-3
     rng = np.random.default_rng(seed)
-    fibres = random_fibres(n_fibres, spheres_per_fibre, box_xy, 2 * diameter, 12 * diameter, diameter, rng)
+    fibres = random_fibres(n_fibres, spheres_per_fibre, box_xy, 0.6 * diameter, 6 * diameter, diameter, rng)
     scene = Scene.from_fibres(
         fibres, diameter=diameter,
         material=FibreMaterial(restitution=0.5, bond_damping_ratio=0.1),
         box=Box(length=(box_xy, box_xy, 1.0), periodic=(True, True, False)),
         walls=[Wall(origin=(0.0, 0.0, 0.0), normal=(0.0, 0.0, 1.0))],
-        gravity=(0.0, 0.0, -2.0e5), damping=3e-6,
+        gravity=(0.0, 0.0, -2.0e5), damping=3e-7,
     )
+    scene.velocity = np.zeros((scene.n_spheres, 3))
+    scene.velocity[:, 2] = -1.0
     sim = Simulation(scene)
     t0 = time.perf_counter()
 
