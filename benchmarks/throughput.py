@@ -6,9 +6,10 @@ Cases (each in its own process, so that peak memory and the thread count are cle
                 friction 0.3, restitution 0.5, wall, gravity 2e5 m/s^2, damping 3e-6 N s/m), dt 2e-9 s.
   dilute-56000  the same with 1000 fibres; the box side grows by sqrt(5) so the layer stays as dilute.
   dense-11200   the dilute-11200 network compressed by a top wall to SVF ~0.25 (prepared once and cached
-                in benchmarks/.cache/). Not in the default list yet: driving the wall at a constant
-                0.5 m/s jams the mat and the overlap guard stops it at SVF ~0.14 (step 267,950); the
-                preparation needs the stepwise quasi-static compression protocol (networks issue).
+                in benchmarks/.cache/). Not in the default list yet: the preparation jams. A top wall at a
+                constant 0.5 m/s with friction stopped on the overlap guard at SVF ~0.14 (step
+                267,950); at 0.3 m/s frictionless, at SVF ~0.146 (step 462,500). It needs the
+                stepwise quasi-static compression protocol (networks issue).
 Prints a table, then one JSON line per case. Medians of ``--repeats`` timed windows.
 """
 import argparse
@@ -26,7 +27,7 @@ sys.path.insert(0, os.path.dirname(HERE))
 D = 18e-6
 
 
-def build(case):
+def build(case, friction=0.3, top_wall=None):
     import numpy as np
 
     import engine
@@ -38,44 +39,47 @@ def build(case):
     fibres = random_fibres(n_fibres, 56, box, D, 22 * D, D, rng)
     walls = [engine.Wall()]
     if case == "dense-11200":
-        walls.append(engine.Wall(origin=(0.0, 0.0, 24 * D), normal=(0.0, 0.0, -1.0)))
+        walls.append(engine.Wall(origin=(0.0, 0.0, top_wall or 24 * D), normal=(0.0, 0.0, -1.0)))
     scene = engine.Scene.from_fibres(
-        fibres, material=engine.FibreMaterial(restitution=0.5),
+        fibres, material=engine.FibreMaterial(restitution=0.5, friction=friction),
         box=engine.Box(length=(box, box, 1.0), periodic=(True, True, False)),
         walls=walls, gravity=(0.0, 0.0, -2e5), damping=3e-6)
     sim = engine.Simulation(scene, dt=2e-9)
-    if case == "dense-11200":
-        densify(sim, box)
+    if case == "dense-11200" and top_wall is None:
+        sim = densified(box)
     return sim
 
 
-def densify(sim, box, target_svf=0.25):
-    """Move the top wall down at 0.5 m/s until the SVF between the walls reaches the target, then hold and
-    relax; the state is cached so later runs start from it."""
+def densified(box, target_svf=0.25, speed=0.3):
+    """The dilute-11200 mat compressed to the target SVF by a top wall at ``speed`` m/s, frictionless
+    while it is compressed (so the fibres can slide past each other instead of jamming under the
+    constant-speed wall), then held and relaxed; friction is on again in the returned simulation. The
+    state is cached in benchmarks/.cache/."""
     import numpy as np
 
     cache = os.path.join(HERE, ".cache", "dense-11200.npz")
+    if not os.path.exists(cache):
+        sim = build("dense-11200", friction=0.0, top_wall=24 * D)
+        height = sim.scene.fibre_volume() / (target_svf * box * box)
+        sim.walls.velocity[1, 2] = -speed
+        while sim.walls.origin[1, 2] > height:
+            sim.run(min(2000, max(int((sim.walls.origin[1, 2] - height) / (speed * sim.dt)), 1)))
+        sim.walls.velocity[1, 2] = 0.0
+        sim.run(20000)
+        ps = sim.particles
+        os.makedirs(os.path.dirname(cache), exist_ok=True)
+        tmp = cache + ".tmp.npz"
+        np.savez(tmp, position=ps.position, velocity=ps.velocity, orientation=ps.orientation,
+                 angular_velocity=ps.angular_velocity, top=sim.walls.origin[1, 2])
+        os.replace(tmp, cache)
+    data = np.load(cache)
+    sim = build("dense-11200", friction=0.3, top_wall=float(data["top"]))
     ps = sim.particles
-    if os.path.exists(cache):
-        data = np.load(cache)
-        for name in ("position", "velocity", "orientation", "angular_velocity"):
-            getattr(ps, name)[:] = data[name]
-        sim.walls.origin[1, 2] = float(data["top"])
-        sim._rebuild()
-        sim._loads_known = False
-        return
-    volume = sim.scene.fibre_volume()
-    height = volume / (target_svf * box * box)
-    sim.walls.velocity[1, 2] = -0.5
-    while sim.walls.origin[1, 2] > height:
-        sim.run(2000)
-    sim.walls.velocity[1, 2] = 0.0
-    sim.run(20000)
-    os.makedirs(os.path.dirname(cache), exist_ok=True)
-    tmp = cache + ".tmp.npz"
-    np.savez(tmp, position=ps.position, velocity=ps.velocity, orientation=ps.orientation,
-             angular_velocity=ps.angular_velocity, top=sim.walls.origin[1, 2])
-    os.replace(tmp, cache)
+    for name in ("position", "velocity", "orientation", "angular_velocity"):
+        getattr(ps, name)[:] = data[name]
+    sim._rebuild()
+    sim._loads_known = False
+    return sim
 
 
 def measure(case, threads, steps, repeats):
