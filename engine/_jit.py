@@ -9,6 +9,7 @@
   and with it numba emits atomic incref/decref pairs for every array handed to an inlined helper
   (measured: 60x slower wall loop).
 * Arrays written in a parfor body must be bound to locals first: numba 0.68 drops writes made through
-  a namedtuple attribute inside a parfor body (reproduced in ``tests/test_determinism.py``).
+  a namedtuple attribute inside a parfor body (``tests/test_determinism.py`` checks our kernels keep
+  their writes).
 """
 BLOCK = 256

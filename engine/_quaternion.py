@@ -65,14 +65,6 @@ def qlog(w, x, y, z):
 
 
 @njit(cache=True, inline="always")
-def qsqrt(w, x, y, z):
-    """Half rotation of the unit quaternion (w >= 0 assumed by the caller): normalize(1 + q)."""
-    w1 = 1.0 + w
-    n = 1.0 / math.sqrt(w1 * w1 + x * x + y * y + z * z)
-    return w1 * n, x * n, y * n, z * n
-
-
-@njit(cache=True, inline="always")
 def qexp_rotvec(rx, ry, rz):
     """Unit quaternion of the rotation vector r (angle |r| about r/|r|).
 

@@ -1,8 +1,4 @@
 """Bitwise reproducibility across thread counts and repeated runs, and compiled-out features."""
-import subprocess
-import sys
-import textwrap
-
 import numba
 import numpy as np
 import pytest
@@ -54,28 +50,17 @@ def test_results_are_bitwise_identical_on_1_and_2_threads_and_across_runs():
 
 
 def test_parallel_kernels_keep_their_writes():
-    """numba 0.68 drops writes made through a namedtuple attribute inside a parfor body; our kernels
-    bind arrays to locals or write from serial block workers. This reproduces the numba behaviour, so
-    the day it changes we can simplify."""
-    code = textwrap.dedent("""
-        import numpy as np
-        from collections import namedtuple
-        from numba import njit, prange
-        P = namedtuple("P", ["a", "f"])
-        @njit(parallel=True)
-        def k(ps):
-            for i in prange(ps.a.shape[0]):
-                ps.f[i] = ps.a[i] * 2.0
-        ps = P(np.ones(8), np.zeros(8))
-        k(ps)
-        print(int(ps.f.sum()))
-    """)
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-    # Whatever numba does, our own kernels must have written every load:
-    sim = _settling_mat()
-    sim.run(10)
+    """numba 0.68 drops writes made through a namedtuple attribute inside a parfor body (see
+    engine/_jit.py); our kernels write from serial block workers. Every sphere of a falling mat must
+    carry its load (gravity at least) after a step, on 2 threads."""
+    numba.set_num_threads(min(2, numba.config.NUMBA_NUM_THREADS))
+    try:
+        sim = _settling_mat()
+        sim.run(10)
+    finally:
+        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
     assert np.abs(sim.particles.force[:, 2]).min() > 0.0
-    assert out.strip() in {"0", "16"}
+    assert np.abs(sim.bonds.force_j).max() > 0.0
 
 
 def test_disabled_features_are_compiled_out():
