@@ -8,8 +8,10 @@ Cases (each in its own process, so that peak memory and the thread count are cle
   dense-11200   the dilute-11200 network compressed by a top wall to SVF ~0.25 (prepared once and cached
                 in benchmarks/.cache/). Not in the default list yet: the preparation jams. A top wall at a
                 constant 0.5 m/s with friction stopped on the overlap guard at SVF ~0.14 (step
-                267,950); at 0.3 m/s frictionless, at SVF ~0.146 (step 462,500). It needs the
-                stepwise quasi-static compression protocol (networks issue).
+                267,950); at 0.3 m/s frictionless, at SVF ~0.146 (step 462,500); in D/4 increments
+                at 1 m/s with 10,000-step holds, frictionless, at SVF ~0.11 (step 737,250). It needs
+                the quasi-static compression protocol of the networks issue (increments relaxed to
+                KE / strain energy < 0.1) and a look at why the overlaps grow.
 Prints a table, then one JSON line per case. Medians of ``--repeats`` timed windows.
 """
 import argparse
@@ -50,21 +52,23 @@ def build(case, friction=0.3, top_wall=None):
     return sim
 
 
-def densified(box, target_svf=0.25, speed=0.3):
-    """The dilute-11200 mat compressed to the target SVF by a top wall at ``speed`` m/s, frictionless
-    while it is compressed (so the fibres can slide past each other instead of jamming under the
-    constant-speed wall), then held and relaxed; friction is on again in the returned simulation. The
-    state is cached in benchmarks/.cache/."""
+def densified(box, target_svf=0.25, speed=1.0):
+    """The dilute-11200 mat compressed to the target SVF by a top wall moving in increments, frictionless
+    while it is compressed (so the fibres can slide past each other), then held and relaxed; friction is
+    on again in the returned simulation. The state is cached in benchmarks/.cache/."""
     import numpy as np
 
     cache = os.path.join(HERE, ".cache", "dense-11200.npz")
     if not os.path.exists(cache):
         sim = build("dense-11200", friction=0.0, top_wall=24 * D)
         height = sim.scene.fibre_volume() / (target_svf * box * box)
-        sim.walls.velocity[1, 2] = -speed
+        # Increments of D/4 at ``speed``, each followed by a hold of 10,000 steps to relax.
         while sim.walls.origin[1, 2] > height:
-            sim.run(min(2000, max(int((sim.walls.origin[1, 2] - height) / (speed * sim.dt)), 1)))
-        sim.walls.velocity[1, 2] = 0.0
+            step = min(0.25 * D, sim.walls.origin[1, 2] - height)
+            sim.walls.velocity[1, 2] = -speed
+            sim.run(max(int(round(step / (speed * sim.dt))), 1))
+            sim.walls.velocity[1, 2] = 0.0
+            sim.run(10000)
         sim.run(20000)
         ps = sim.particles
         os.makedirs(os.path.dirname(cache), exist_ok=True)
