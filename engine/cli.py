@@ -5,6 +5,7 @@ import sys
 
 
 def _load_spec(path):
+    """The validated spec, or None after printing every bad field to stderr."""
     from pydantic import ValidationError
 
     from .spec import Spec
@@ -12,13 +13,14 @@ def _load_spec(path):
     with open(path) as f:
         text = f.read()
     try:
-        return Spec.model_validate_json(text), None
+        return Spec.model_validate_json(text)
     except ValidationError as err:
-        lines = []
+        lines = [f"{path}: invalid"]
         for e in err.errors():
             where = ".".join(str(p) for p in e["loc"])
             lines.append(f"{where}: {e['msg']} (got {e.get('input')!r})")
-        return None, "\n".join(lines)
+        print("\n".join(lines), file=sys.stderr)
+        return None
 
 
 def _demo(args):
@@ -38,9 +40,8 @@ def _schema(args):
 
 
 def _validate(args):
-    spec, problems = _load_spec(args.spec)
-    if problems:
-        print(f"{args.spec}: invalid\n{problems}", file=sys.stderr)
+    spec = _load_spec(args.spec)
+    if spec is None:
         return 2
     print(f"{args.spec}: valid ({sum(len(f.centres) for f in spec.network.fibres)} spheres, "
           f"{len(spec.protocol)} stages)")
@@ -51,9 +52,8 @@ def _run(args):
     from .errors import StabilityError, TimeStepError
     from .runner import run_spec, write_json_atomically
 
-    spec, problems = _load_spec(args.spec)
-    if problems:
-        print(f"{args.spec}: invalid\n{problems}", file=sys.stderr)
+    spec = _load_spec(args.spec)
+    if spec is None:
         return 2
     interrupted = {"flag": False}
 

@@ -24,14 +24,13 @@ def run_spec(spec: Spec, progress=None, chunk=2000):
     stages = []
     for index, stage in enumerate(spec.protocol):
         steps = stage.steps if stage.steps is not None else max(int(round(stage.time / sim.dt)), 1)
-        done = 0
+        first = sim.step
 
-        def callback(s, index=index, steps=steps):
+        def callback(s, index=index, steps=steps, first=first):
             if progress is None:
                 return False
             return bool(progress(index, (s.step - first) / steps))
 
-        first = sim.step
         done = sim.run(steps, chunk=chunk, callback=callback)
         stages.append({"kind": stage.kind, "steps_requested": steps, "steps_done": done})
         if done < steps:
