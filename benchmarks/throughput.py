@@ -33,7 +33,7 @@ def build(case, friction=0.3, top_wall=None):
     import numpy as np
 
     import engine
-    from engine.demo import random_fibres
+    from engine.network import random_fibres
 
     n_fibres = 1000 if case == "dilute-56000" else 200
     box = 1.512e-3 * math.sqrt(n_fibres / 200)

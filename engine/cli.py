@@ -1,6 +1,9 @@
-"""``fibredem`` command line: demo, schema, validate, run."""
+"""``fibredem`` command line: run, validate, show, plot, schema, demo (service commands join in service/)."""
 import argparse
 import json
+import math
+import os
+import signal
 import sys
 
 
@@ -23,15 +26,6 @@ def _load_spec(path):
         return None
 
 
-def _demo(args):
-    from .demo import run_demo
-
-    print("fibredem demo: 40 fibres x 20 spheres settle onto a wall (periodic in x, y)")
-    result = run_demo(steps=args.steps)
-    print(json.dumps(result, indent=2))
-    return 0
-
-
 def _schema(args):
     from .spec import Spec
 
@@ -43,64 +37,142 @@ def _validate(args):
     spec = _load_spec(args.spec)
     if spec is None:
         return 2
-    print(f"{args.spec}: valid ({sum(len(f.centres) for f in spec.network.fibres)} spheres, "
-          f"{len(spec.protocol)} stages)")
+    n = spec.sphere_count()
+    print(f"{args.spec}: valid ({'?' if n is None else n} spheres, {len(spec.protocol)} stages)")
     return 0
 
 
+class _ProgressBar:
+    """tqdm bar over the whole protocol: stage i of n at fraction f is (i + f) / n of the run."""
+
+    def __init__(self, spec, enabled=True):
+        from tqdm import tqdm
+
+        self.kinds = [s.kind for s in spec.protocol]
+        self.bar = tqdm(total=1000, disable=not enabled, unit="‰", file=sys.stderr,
+                        bar_format="{l_bar}{bar}| {elapsed}<{remaining}")
+        self.stop = False
+
+    def __call__(self, stage, fraction, message):
+        n = len(self.kinds)
+        target = int(1000 * (stage + fraction) / n)
+        if target > self.bar.n:
+            self.bar.update(target - self.bar.n)
+        self.bar.set_description_str(f"stage {stage + 1}/{n} {self.kinds[stage]}: {message}"[:60])
+        return self.stop
+
+    def close(self):
+        self.bar.close()
+
+
 def _run(args):
-    from .errors import StabilityError, TimeStepError
-    from .runner import run_spec, write_json_atomically
+    from .errors import TimeStepError
+    from .runner import run_spec
 
     spec = _load_spec(args.spec)
     if spec is None:
         return 2
-    interrupted = {"flag": False}
-
-    def progress(stage, fraction):
-        print(f"\rstage {stage + 1}/{len(spec.protocol)}: {100 * fraction:5.1f} %", end="", file=sys.stderr)
-        return interrupted["flag"]
-
-    import signal
+    if args.output and not args.output.endswith((".h5", ".hdf5")):
+        print("-o: the result file must end in .h5 or .hdf5", file=sys.stderr)
+        return 2
+    bar = _ProgressBar(spec, enabled=not args.quiet)
 
     def on_sigint(signum, frame):
-        interrupted["flag"] = True
+        bar.stop = True    # the run stops after the current chunk and writes what it has
 
     previous = signal.signal(signal.SIGINT, on_sigint)
     try:
-        sim, summary = run_spec(spec, progress=progress)
+        outcome = run_spec(spec, output=args.output, progress=bar)
     except TimeStepError as err:
         print(f"\nnumerics.dt: {err}", file=sys.stderr)
         return 2
-    except StabilityError as err:
-        print(f"\n{err}", file=sys.stderr)
-        return 3
+    except ValueError as err:
+        print(f"\n{args.spec}: {err}", file=sys.stderr)
+        return 2
     finally:
         signal.signal(signal.SIGINT, previous)
-    print(file=sys.stderr)
-    summary["spec"] = spec.model_dump(mode="json")
-    if args.output:
-        write_json_atomically(args.output, summary)
-    short = {k: v for k, v in summary.items() if k not in ("positions_m", "spec")}
-    print(json.dumps(short, indent=2))
-    return 0 if summary["completed"] else 130
+        bar.close()
+    _print_summary(outcome.summary, outcome.paths, as_json=args.json)
+    return {"completed": 0, "cancelled": 130, "failed": 3}[outcome.summary["status"]]
+
+
+def _print_summary(summary, paths=None, as_json=False):
+    if as_json:
+        print(json.dumps({"summary": summary, "files": paths or {}}, indent=2))
+        return
+    keys = ("status", "reason", "spheres", "fibres", "steps", "simulated_time_s", "dt_s", "wall_clock_s",
+            "sphere_steps_per_s", "settled_svf", "deposited_contacts_per_fibre",
+            "deposited_toll_contacts_per_fibre", "unloaded_svf", "unloaded_svf_per_loading", "threshold_svf",
+            "van_wyk_n", "van_wyk_k_pa", "van_wyk_r2", "max_pressure_pa", "final_svf", "final_contacts_per_fibre")
+    for k in keys:
+        v = summary.get(k)
+        if v is None:
+            continue
+        if isinstance(v, float):
+            v = f"{v:.6g}" if math.isfinite(v) else str(v)
+        print(f"{k:>36}: {v}")
+    for stage in summary.get("stages", []):
+        final = stage.get("final") or {}
+        svf = final.get("svf")
+        p = final.get("pressure_pa")
+        print(f"{'stage ' + str(stage['index']):>36}: {stage['kind']}, {stage['rows']} rows, {stage['steps']} "
+              f"steps" + (f", final SVF {svf:.4g}" if svf else "") + (f", P {p:.4g} Pa" if p else ""))
+    for k, v in (paths or {}).items():
+        print(f"{k:>36}: {', '.join(v) if isinstance(v, list) else v}")
+
+
+def _show(args):
+    from .results import read_summary
+
+    summary, parameters, _ = read_summary(args.result)
+    if args.json:
+        print(json.dumps({"summary": summary, "parameters": parameters}, indent=2))
+    else:
+        print(f"{args.result}: engine {parameters.get('engine_version')}, commit {parameters.get('git_commit')}")
+        _print_summary(summary)
+    return 0
+
+
+def _plot(args):
+    from .plots import write_plots
+    from .results import read_stages, read_summary
+
+    summary, _, curves = read_summary(args.result)
+    for p in write_plots(args.result, curves, summary, read_stages(args.result)):
+        print(p)
+    return 0
+
+
+def _demo(args):
+    from .demo import run_demo
+
+    return run_demo(args.directory)
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="fibredem", description="DEM of fibre networks")
     sub = parser.add_subparsers(dest="command", required=True)
-    demo = sub.add_parser("demo", help="run a small deposition and print its metrics")
-    demo.add_argument("--steps", type=int, default=40000)
+    demo = sub.add_parser("demo", help="deposit, compress and unload a small network; print its metrics")
+    demo.add_argument("directory", nargs="?", default="fibredem-demo", help="where results go")
     demo.set_defaults(func=_demo)
     schema = sub.add_parser("schema", help="print the JSON Schema of a run spec")
     schema.set_defaults(func=_schema)
     validate = sub.add_parser("validate", help="check a spec and name every bad field")
     validate.add_argument("spec")
     validate.set_defaults(func=_validate)
-    run = sub.add_parser("run", help="run a spec; -o writes the result (JSON) atomically")
+    run = sub.add_parser("run", help="run a spec; -o writes the HDF5 result (+ .xdmf, plots) atomically")
     run.add_argument("spec")
-    run.add_argument("-o", "--output")
+    run.add_argument("-o", "--output", help="result file, .h5")
+    run.add_argument("--json", action="store_true", help="print the summary as JSON")
+    run.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     run.set_defaults(func=_run)
+    show = sub.add_parser("show", help="summary of a result file")
+    show.add_argument("result")
+    show.add_argument("--json", action="store_true")
+    show.set_defaults(func=_show)
+    plot = sub.add_parser("plot", help="(re)write the PNG plots of a result file")
+    plot.add_argument("result")
+    plot.set_defaults(func=_plot)
     args = parser.parse_args(argv)
     return args.func(args)
 

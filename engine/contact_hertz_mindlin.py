@@ -250,6 +250,26 @@ def gather_pair_load(sphere, pairs):
     return fx, fy, fz, tx, ty, tz
 
 
+@njit(cache=True, inline="always")
+def _pair_overlap(p, position, radius, pairs, box_length):
+    """Overlap (m; negative: gap) of listed pair p, by the image stored in the list."""
+    i = pairs.i[p]
+    j = pairs.j[p]
+    dx = position[j, 0] - position[i, 0] + pairs.image[p, 0] * box_length[0]
+    dy = position[j, 1] - position[i, 1] + pairs.image[p, 1] * box_length[1]
+    dz = position[j, 2] - position[i, 2] + pairs.image[p, 2] * box_length[2]
+    return radius[i] + radius[j] - math.sqrt(dx * dx + dy * dy + dz * dz)
+
+
+@njit(cache=True)
+def pair_overlaps(position, radius, pairs, box_length):
+    """Overlap of every listed pair (m; negative: not touching)."""
+    out = np.empty(pairs.i.shape[0])
+    for p in range(pairs.i.shape[0]):
+        out[p] = _pair_overlap(p, position, radius, pairs, box_length)
+    return out
+
+
 @njit(cache=True)
 def contact_energy(position, radius, pairs, law, history, box_length):
     """Elastic energy stored in sphere-sphere contacts (J): Hertz 8/15 E* sqrt(R*) delta^2.5 plus the
@@ -257,18 +277,13 @@ def contact_energy(position, radius, pairs, law, history, box_length):
     energy = 0.0
     touching = 0
     for p in range(pairs.i.shape[0]):
-        i = pairs.i[p]
-        j = pairs.j[p]
-        dx = position[j, 0] - position[i, 0] + pairs.image[p, 0] * box_length[0]
-        dy = position[j, 1] - position[i, 1] + pairs.image[p, 1] * box_length[1]
-        dz = position[j, 2] - position[i, 2] + pairs.image[p, 2] * box_length[2]
-        rsum = radius[i] + radius[j]
-        dist = math.sqrt(dx * dx + dy * dy + dz * dz)
-        delta = rsum - dist
+        delta = _pair_overlap(p, position, radius, pairs, box_length)
         if delta <= 0.0:
             continue
+        i = pairs.i[p]
+        j = pairs.j[p]
         touching += 1
-        r_eff = radius[i] * radius[j] / rsum
+        r_eff = radius[i] * radius[j] / (radius[i] + radius[j])
         energy += (8.0 / 15.0) * law.e_eff * math.sqrt(r_eff) * delta**2.5
         if history is not None:
             k_t = 8.0 * law.g_eff * math.sqrt(r_eff * delta)
@@ -283,12 +298,7 @@ def max_overlap_ratio(position, radius, pairs, box_length):
     where = -1
     for p in range(pairs.i.shape[0]):
         i = pairs.i[p]
-        j = pairs.j[p]
-        dx = position[j, 0] - position[i, 0] + pairs.image[p, 0] * box_length[0]
-        dy = position[j, 1] - position[i, 1] + pairs.image[p, 1] * box_length[1]
-        dz = position[j, 2] - position[i, 2] + pairs.image[p, 2] * box_length[2]
-        delta = radius[i] + radius[j] - math.sqrt(dx * dx + dy * dy + dz * dz)
-        ratio = delta / min(radius[i], radius[j])
+        ratio = _pair_overlap(p, position, radius, pairs, box_length) / min(radius[i], radius[pairs.j[p]])
         if not ratio <= worst:
             worst = ratio
             where = i

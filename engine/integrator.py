@@ -11,8 +11,8 @@ Order of one step (Verlet, in kick-drift-kick form; Allen & Tildesley 2017, sec.
 Spheres have isotropic inertia I = 2/5 m R^2, so Euler's equations reduce to I dw/dt = T (no gyroscopic
 term) and the rotation over a step at constant half-step w is exactly exp(w dt): the scheme is second
 order and time-reversible for conservative torques (Omelyan 1998, Comput. Phys. 12:97, for the
-rotational leapfrog of this form). Inside a chunk the closing half kick of one step and the opening half
-kick of the next are fused into one pass.
+rotational leapfrog of this form). The closing half kick of one step and the opening half kick of the
+next are two passes, not one fused kick, so that chunked runs and checkpoints are bitwise exact.
 
 Body forces (thesis Appendix I): ``F = m g - gamma v`` and ``T = -gamma_rot w``.
 Constraints per sphere: translation fixed (it moves with its prescribed velocity, zero for a clamp),
@@ -285,10 +285,13 @@ def run_chunk(ps, bonds, bond_damping, pairs, law, history, walls, wall_history,
                 return REBUILD, s, 0, -1, 0.0
         compute_interactions(ps, bonds, bond_damping, pairs, law, history, box_length, dt)
         last = s == nsteps - 1
-        if last:
-            gather_kick_drift(ps, bonds, pairs, walls, wall_history, constraints, body, 0.5 * dt, False, dt)
-        else:
-            gather_kick_drift(ps, bonds, pairs, walls, wall_history, constraints, body, dt, True, dt)
+        # Closing half kick, then (unless last) the next step's opening half kick and drift, by the
+        # same kernel that opens a chunk: a run split into chunks is bitwise the same as one chunk,
+        # so a checkpoint at any chunk boundary resumes exactly. (Fusing the two half kicks into one
+        # saves a pass but rounds differently.)
+        gather_kick_drift(ps, bonds, pairs, walls, wall_history, constraints, body, 0.5 * dt, False, dt)
+        if not last:
+            kick_drift(ps, constraints, 0.5 * dt, dt)
             _move_walls(walls, dt)
         if last or (s + 1) % guard_every == 0:
             code, sphere, value = check_guards(ps, bonds, pairs, box_length, dt, guard_limits[0],

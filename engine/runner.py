@@ -1,7 +1,9 @@
-"""Run a Spec: build the scene, run its stages in order, and report the final state.
+"""Run a Spec: build the scene, run its protocol, and write one result file.
 
-One entry point for every door (CLI now; the service's workers later). ``progress(stage, fraction)``
-is called between chunks and may return True to stop; what was computed is kept and reported.
+One entry point for every door (CLI, the service's workers). ``progress(stage_index, fraction, message)``
+is called between chunks and may return True to stop. A stop, a stability failure or a cancellation
+keeps everything recorded so far: the result file is still written (``completed = false`` and the
+reason in its summary), atomically.
 """
 import json
 import os
@@ -11,47 +13,82 @@ import time
 import numpy as np
 
 from . import __version__
+from .analysis import summarize
+from .errors import StabilityError
+from .protocol import Cancelled, ProtocolRunner
 from .simulation import Simulation
 from .spec import Spec, build_scene
 
 
-def run_spec(spec: Spec, progress=None, chunk=2000):
+def make_simulation(spec: Spec):
+    """(scene, simulation) of a spec, with an earlier result's state loaded for ``result`` networks."""
     scene = build_scene(spec)
     n = spec.numerics
-    sim = Simulation(scene, dt=None if n.dt == "auto" else n.dt, safety_factor=n.safety_factor, skin=n.skin)
+    sim = Simulation(scene, dt=None if n.dt == "auto" else n.dt, safety_factor=n.safety_factor, skin=n.skin,
+                     max_overlap_ratio=n.max_overlap_ratio)
+    if scene.initial_state is not None:
+        sim.load_state(scene.initial_state, same_dt=False)
+    return scene, sim
+
+
+class RunOutcome:
+    """What a run produced: the simulation, the protocol runner (rows, snapshots) and the summary."""
+
+    def __init__(self, scene, sim, runner, summary, paths):
+        self.scene = scene
+        self.sim = sim
+        self.runner = runner
+        self.summary = summary
+        self.paths = paths
+
+
+def run_spec(spec: Spec, output=None, progress=None, plots=None):
+    """Run ``spec``; with ``output`` write the HDF5 result (+ XDMF, + PNG plots unless disabled)."""
+    scene, sim = make_simulation(spec)
+    runner = ProtocolRunner(spec, scene, sim, progress=progress)
     started = time.perf_counter()
-    stopped = False
-    stages = []
-    for index, stage in enumerate(spec.protocol):
-        steps = stage.steps if stage.steps is not None else max(int(round(stage.time / sim.dt)), 1)
-        first = sim.step
+    status, reason = "completed", None
+    try:
+        runner.run()
+    except Cancelled:
+        status, reason = "cancelled", "stopped on request"
+    except StabilityError as err:
+        status, reason = "failed", str(err)
+    wall = time.perf_counter() - started
+    summary = summary_of(spec, scene, sim, runner, status, reason, wall)
+    paths = {}
+    if output is not None:
+        from .results import write_result
+        paths["hdf5"] = os.path.abspath(output)
+        paths["xdmf"] = write_result(output, spec=spec, scene=scene, sim=sim, recorder=runner.recorder,
+                                     stages=runner.stage_results, summary=summary)
+        if (spec.outputs.plots if plots is None else plots) and len(runner.recorder):
+            from .plots import write_plots
+            paths["plots"] = write_plots(output, runner.recorder.columns(), summary, runner.stage_results)
+    return RunOutcome(scene, sim, runner, summary, paths)
 
-        def callback(s, index=index, steps=steps, first=first):
-            if progress is None:
-                return False
-            return bool(progress(index, (s.step - first) / steps))
 
-        done = sim.run(steps, chunk=chunk, callback=callback)
-        stages.append({"kind": stage.kind, "steps_requested": steps, "steps_done": done})
-        if done < steps:
-            stopped = True
-            break
-    return sim, {
+def summary_of(spec, scene, sim, runner, status, reason, wall_clock_s):
+    columns = runner.recorder.columns()
+    summary = summarize(columns, runner.stage_results, runner.geometry.aspect_ratio)
+    summary.update({
+        "status": status,
+        "completed": status == "completed",
+        "reason": reason,
         "engine_version": __version__,
-        "completed": not stopped,
-        "stages": stages,
         "spheres": scene.n_spheres,
+        "fibres": runner.geometry.n_fibres,
         "steps": sim.step,
-        "time_s": sim.time,
+        "simulated_time_s": sim.time,
         "dt_s": sim.dt,
         "critical_dt_s": sim.critical_dt,
         "critical_dt_limited_by": sim.critical_dt_limit,
-        "wall_clock_s": time.perf_counter() - started,
-        "energies_j": sim.energies(),
-        "contacts": sim.contacts(),
-        "wall_forces_n": sim.wall_forces().tolist(),
-        "positions_m": sim.particles.position.tolist(),
-    }
+        "wall_clock_s": wall_clock_s,
+        "sphere_steps_per_s": scene.n_spheres * sim.step / wall_clock_s if wall_clock_s > 0 else None,
+        "stages_completed": sum(1 for _ in runner.stage_results),
+        "stages_total": len(spec.protocol),
+    })
+    return summary
 
 
 def write_json_atomically(path, payload):
@@ -60,7 +97,7 @@ def write_json_atomically(path, payload):
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=directory)
     try:
         with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=1)
+            json.dump(payload, f, indent=1, default=lambda x: x.item() if isinstance(x, np.generic) else str(x))
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -65,6 +65,7 @@ class Scene:
     prescribed_angular_velocity: np.ndarray = None  # [n, 3] rad/s, used where rotation is fixed
     applied_force: np.ndarray = None          # [n, 3] N
     applied_torque: np.ndarray = None         # [n, 3] N m
+    initial_state: dict = None                # a Simulation.state() to start from (an earlier result)
 
     @classmethod
     def from_fibres(cls, fibres, diameter=18e-6, **kwargs):

@@ -305,3 +305,64 @@ class Simulation:
     def total_force(self):
         """Sum of all loads on the spheres (N), for momentum checks."""
         return self.particles.force.sum(axis=0)
+
+    # -- body forces and state ---------------------------------------------------------------------
+    def set_body(self, gravity=None, damping=None, angular_damping=None):
+        """Change body forces between chunks (floats only: the kernels are not recompiled)."""
+        b = self.body
+        g = (b.gx, b.gy, b.gz) if gravity is None else tuple(float(x) for x in gravity)
+        self.body = itg.Body(g[0], g[1], g[2], b.damping if damping is None else float(damping),
+                             b.angular_damping if angular_damping is None else float(angular_damping))
+
+    def state(self):
+        """Every array that the next step reads, by name: a checkpoint from which ``load_state`` resumes
+        bitwise (positions, velocities, orientations, bond rest frames, pair list with tangential
+        history, walls with their history, counters)."""
+        out = {f"particles/{k}": v for k, v in self.particles._asdict().items()}
+        for name, part in (("bonds", self.bonds), ("pairs", self.pairs), ("walls", self.walls)):
+            if part is not None:
+                out.update({f"{name}/{k}": v for k, v in part._asdict().items()})
+        for name in ("history", "wall_history", "bond_damping"):
+            value = getattr(self, name)
+            if value is not None:
+                out[name] = value
+        out["body"] = np.array(self.body, dtype=np.float64)
+        out["counters"] = np.array([self.step, self.rebuilds, int(self._loads_known)], dtype=np.int64)
+        out["clock"] = np.array([self.time, self.dt])
+        return out
+
+    def load_state(self, state, same_dt=True):
+        """Restore a ``state()`` of a simulation of the same scene (same spheres and bonds). With
+        ``same_dt`` (a checkpoint) the time step must match; without (a new run that starts from an
+        earlier result) the state is taken as the initial condition under this simulation's dt."""
+        n = self.particles.position.shape[0]
+        if state["particles/position"].shape[0] != n:
+            raise ValueError(f"state has {state['particles/position'].shape[0]} spheres, the scene {n}")
+
+        def rebuild(cls, name):
+            return cls(*[np.array(state[f"{name}/{k}"]) for k in cls._fields])
+
+        from .bonds import Bonds
+        from .neighbors import Pairs
+        from .walls import Walls
+        self.particles = rebuild(itg.Particles, "particles")
+        if self.bonds is not None:
+            stiffness = self.bonds.stiffness
+            self.bonds = rebuild(Bonds, "bonds")
+            if not same_dt:
+                self.bonds.stiffness[:] = stiffness   # rest frames from the state, material from the scene
+        if "pairs/i" in state:
+            self.pairs = rebuild(Pairs, "pairs")
+        if self.walls is not None:
+            self.walls = rebuild(Walls, "walls")
+        for name in ("history", "wall_history"):
+            if getattr(self, name) is not None:
+                setattr(self, name, np.array(state[name]))
+        self.step, self.rebuilds, loads = (int(x) for x in state["counters"])
+        self._loads_known = bool(loads) and same_dt
+        if same_dt:
+            self.body = itg.Body(*[float(x) for x in state["body"]])
+        self.time = float(state["clock"][0])
+        if same_dt and float(state["clock"][1]) != self.dt:
+            raise ValueError(f"state was computed with dt = {float(state['clock'][1]):.6g} s, this "
+                             f"simulation has {self.dt:.6g} s")

@@ -7,6 +7,7 @@ allowed range (pydantic's ValidationError names the field path).
 This first version covers explicit scenes (fibres given as sphere centres, with per-sphere constraints
 and loads) and ``run`` stages; the network generators and the compression protocols extend it.
 """
+import math
 from typing import Annotated, Literal, Union
 
 import numpy as np
@@ -94,8 +95,89 @@ class ExplicitNetwork(_Strict):
     fibres: list[ExplicitFibre] = Field(min_length=1)
 
 
-class RunStage(_Strict):
-    kind: Literal["run"] = "run"
+class _Length(_Strict):
+    min: float = Field(36e-6, gt=0, description="shortest fibre kept, m (draws below are clipped)")
+    max: float = Field(10e-3, gt=0, description="longest fibre kept, m (draws above are clipped)")
+
+
+class FixedLength(_Strict):
+    kind: Literal["fixed"] = "fixed"
+    value: float = Field(0.36e-3, gt=0, le=0.1, description="fibre length, m")
+    min: float = 0.0
+    max: float = math.inf
+
+
+class NormalLength(_Length):
+    kind: Literal["normal"] = "normal"
+    mean: float = Field(gt=0, le=0.1, description="mean fibre length, m")
+    std: float = Field(ge=0, description="standard deviation, m")
+
+
+class LognormalLength(_Length):
+    kind: Literal["lognormal"] = "lognormal"
+    mean: float = Field(gt=0, le=0.1, description="mean of the length (not of its log), m")
+    std: float = Field(ge=0, description="standard deviation of the length, m")
+
+
+class TableLength(_Length):
+    kind: Literal["table"] = "table"
+    lengths: list[Annotated[float, Field(gt=0, le=0.1)]] = Field(min_length=1, description="m")
+    weights: list[Annotated[float, Field(ge=0)]] = Field(min_length=1, description="relative frequency")
+
+    @model_validator(mode="after")
+    def _match(self):
+        if len(self.lengths) != len(self.weights):
+            raise ValueError(f"lengths has {len(self.lengths)} entries, weights {len(self.weights)}")
+        if sum(self.weights) <= 0:
+            raise ValueError("weights must not all be zero")
+        return self
+
+
+class ShapeSpec(_Strict):
+    curl: float = Field(0.0, ge=0, le=0.5, description="spread of the turn per segment, rad (0: straight)")
+    kink_probability: float = Field(0.0, ge=0, le=1, description="chance of a kink at each inner sphere")
+    kink_angle: float = Field(0.5, ge=0, le=math.pi / 2, description="turn at a kink, rad")
+
+
+class PlanarOrientation(_Strict):
+    kind: Literal["planar"] = "planar"
+    tilt: float = Field(0.1, ge=0, le=math.pi / 2,
+                        description="spread (std) of the out-of-plane angle, rad")
+
+
+class IsotropicOrientation(_Strict):
+    kind: Literal["isotropic"] = "isotropic"
+
+
+class FibresSpec(_Strict):
+    count: int = Field(100, ge=1, le=1_000_000, description="number of fibres")
+    length: Union[FixedLength, NormalLength, LognormalLength, TableLength] = Field(
+        FixedLength(), discriminator="kind", description="fibre length (distribution), m")
+    shape: ShapeSpec = ShapeSpec()
+    orientation: Union[PlanarOrientation, IsotropicOrientation] = Field(
+        PlanarOrientation(), discriminator="kind")
+
+
+class GeneratedNetwork(_Strict):
+    """Random fibres placed without overlap in a dilute layer above the bottom wall (then a deposit
+    stage lets them fall). Bottom wall at z = 0 and a top wall above the layer are added when the spec
+    gives no walls."""
+
+    kind: Literal["generated"] = "generated"
+    fibres: FibresSpec = FibresSpec()
+    spawn_svf: float = Field(0.03, gt=0, le=0.2, description="SVF of the layer the fibres spawn in")
+    clearance: float = Field(1.05, ge=1.0, le=2.0, description="closest sphere approach at spawn, in D")
+
+
+class ResultNetwork(_Strict):
+    """The final state of an earlier result file (fibres, bonds with their rest state, velocities,
+    walls); the new spec's material, body forces and numerics apply from here on."""
+
+    kind: Literal["result"] = "result"
+    path: str = Field(min_length=1, description="path of an earlier fibredem HDF5 result")
+
+
+class _Steps(_Strict):
     steps: int | None = Field(None, ge=1, le=10**10, description="number of steps")
     time: float | None = Field(None, gt=0, description="simulated time, s (instead of steps)")
 
@@ -106,11 +188,105 @@ class RunStage(_Strict):
         return self
 
 
+class RunStage(_Steps):
+    """Plain dynamics under the spec's body forces, walls as they are."""
+
+    kind: Literal["run"] = "run"
+
+
+class HoldStage(_Steps):
+    """Walls fixed, quasi-static damping on, for a given time."""
+
+    kind: Literal["hold"] = "hold"
+
+
+class RelaxStage(_Strict):
+    """Run until quasi-static (numerics.quasi_static) or max_steps."""
+
+    kind: Literal["relax"] = "relax"
+    max_steps: int = Field(1_000_000, ge=1, le=10**10)
+
+
+class DepositStage(_Strict):
+    """Fibres fall at a terminal speed (a carrier force m fall_speed / fall_damping_time against a drag
+    m / fall_damping_time) and lose the carrier force once they touch the bottom wall or a landed
+    fibre; then the network settles under the spec's gravity (engine.protocol)."""
+
+    kind: Literal["deposit"] = "deposit"
+    fall_speed: float = Field(1.0, gt=0, le=20, description="terminal speed of falling fibres, m/s")
+    fall_damping_time: float = Field(2e-5, gt=0, le=1, description="drag time constant while falling, s")
+    max_steps: int = Field(5_000_000, ge=1, le=10**10, description="cap on each of fall and settle")
+
+
+class CompressStage(_Strict):
+    """Top wall down in increments of strain_increment x the gap at the stage start, at wall_speed,
+    relaxing to quasi-static after each; stops at exactly one target."""
+
+    kind: Literal["compress"] = "compress"
+    target_svf: float | None = Field(None, gt=0, lt=1, description="stop at this SVF")
+    target_strain: float | None = Field(None, gt=0, lt=1, description="stop at this engineering strain")
+    target_pressure: float | None = Field(None, gt=0, description="stop when the mean pressure reaches, Pa")
+    strain_increment: float = Field(0.02, gt=0, le=0.5, description="wall step / initial gap")
+    wall_speed: float = Field(0.5, gt=0, le=50, description="top wall speed during a step, m/s")
+    max_svf: float = Field(0.6, gt=0, lt=1, description="never compress beyond this SVF")
+    max_increments: int = Field(1000, ge=1, le=100_000)
+
+    @model_validator(mode="after")
+    def _one_target(self):
+        given = [t for t in (self.target_svf, self.target_strain, self.target_pressure) if t is not None]
+        if len(given) != 1:
+            raise ValueError("give exactly one of target_svf, target_strain, target_pressure")
+        return self
+
+
+class UnloadStage(_Strict):
+    """Top wall up in increments until it loses contact with the network, or to a target."""
+
+    kind: Literal["unload"] = "unload"
+    target_svf: float | None = Field(None, gt=0, lt=1, description="stop at this SVF")
+    target_pressure: float | None = Field(None, ge=0, description="stop when the top pressure falls to, Pa")
+    strain_increment: float = Field(0.02, gt=0, le=0.5, description="wall step / gap at the stage start")
+    wall_speed: float = Field(0.5, gt=0, le=50, description="top wall speed during a step, m/s")
+    max_increments: int = Field(1000, ge=1, le=100_000)
+
+
+Stage = Annotated[Union[DepositStage, RelaxStage, CompressStage, UnloadStage, HoldStage, RunStage],
+                  Field(discriminator="kind")]
+
+
+class QuasiStaticSpec(_Strict):
+    """When a relaxation counts as quasi-static (see engine.protocol)."""
+
+    ke_ratio: float = Field(0.1, gt=0, le=10, description="kinetic / elastic energy below this")
+    rest_speed: float = Field(1e-3, ge=0, description="or KE below that of every sphere moving at this "
+                              "speed, m/s (well below wall speeds: inertia is negligible)")
+    pressure_tolerance: float = Field(0.1, gt=0, le=10, description="relative top/bottom pressure mismatch")
+    pressure_floor: float = Field(5.0, ge=0, description="absolute pressure mismatch allowed, Pa")
+    check_every: int = Field(500, ge=1, le=10**7, description="steps between checks")
+    checks_in_a_row: int = Field(2, ge=1, le=100, description="consecutive passing checks needed")
+    max_relax_steps: int = Field(200_000, ge=1, le=10**9, description="cap per increment")
+    damping_time: float | None = Field(2e-5, gt=0, description="background damping time in quasi-static "
+                                       "stages, s (F = -(m/tau) v); null: none")
+
+
 class NumericsSpec(_Strict):
     dt: float | Literal["auto"] = Field("auto", description="time step, s, or 'auto' (safety x critical)")
     safety_factor: float = Field(0.5, gt=0, le=1, description="auto dt as a fraction of the critical step")
+    mass_scaling: float = Field(1.0, ge=1, le=1e6, description="density x this (dt grows as its square "
+                                "root); gravity / this and damping x this keep weights and damping rates")
     skin: float | None = Field(None, ge=0, description="Verlet skin, m; default half a radius")
     max_spheres: int = Field(2_000_000, ge=1, description="refuse scenes with more spheres than this")
+    max_overlap_ratio: float = Field(0.1, gt=0, le=1, description="guard: stop when a contact overlap "
+                                     "exceeds this x radius")
+    chunk_steps: int = Field(2000, ge=1, le=10**7, description="steps between progress checks")
+    quasi_static: QuasiStaticSpec = QuasiStaticSpec()
+
+
+class OutputsSpec(_Strict):
+    snapshot_every: int = Field(5, ge=0, description="position snapshot every this many recorded rows "
+                                "(and at each stage end); 0: stage ends only")
+    bulk_margin: float = Field(2.0, ge=0, description="bulk SVF leaves out this many D at each wall")
+    plots: bool = Field(True, description="write PNG plots beside the HDF5 file")
 
 
 class BodySpec(_Strict):
@@ -126,32 +302,132 @@ class Spec(_Strict):
     box: BoxSpec = BoxSpec()
     walls: list[WallSpec] = []
     body: BodySpec = BodySpec()
-    network: Union[ExplicitNetwork] = Field(discriminator="kind")
-    protocol: list[Annotated[Union[RunStage], Field(discriminator="kind")]] = Field(min_length=1)
+    network: Union[ExplicitNetwork, GeneratedNetwork, ResultNetwork] = Field(discriminator="kind")
+    protocol: list[Stage] = Field(min_length=1)
     numerics: NumericsSpec = NumericsSpec()
-    seed: int = Field(0, ge=0, description="random seed")
+    outputs: OutputsSpec = OutputsSpec()
+    seed: int = Field(0, ge=0, le=2**63 - 1, description="random seed")
 
     @model_validator(mode="after")
     def _size(self):
-        n = sum(len(f.centres) for f in self.network.fibres)
-        if n > self.numerics.max_spheres:
+        n = self.sphere_count()
+        if n is not None and n > self.numerics.max_spheres:
             raise ValueError(f"network has {n} spheres, above numerics.max_spheres = {self.numerics.max_spheres}")
+        net = self.network
+        if net.kind == "generated":
+            d = self.material.diameter
+            longest = net.fibres.length.value if net.fibres.length.kind == "fixed" else net.fibres.length.max
+            if longest / d < 1.5:
+                raise ValueError(f"network.fibres.length: {longest:.4g} m is shorter than 2 spheres of "
+                                 f"D = {d:.4g} m")
+            span = min(self.box.length[0], self.box.length[1])
+            if longest > 0.9 * span:
+                raise ValueError(f"network.fibres.length: the longest fibre ({longest:.4g} m) must be "
+                                 f"shorter than 0.9 x the box's smaller side ({span:.4g} m)")
+            if not (self.box.periodic[0] and self.box.periodic[1]):
+                raise ValueError("box.periodic: a generated network needs a box periodic in x and y")
         return self
+
+    def sphere_count(self):
+        """Spheres of the network, or an upper estimate for distributions; None for a result file."""
+        net = self.network
+        if net.kind == "explicit":
+            return sum(len(f.centres) for f in net.fibres)
+        if net.kind == "generated":
+            length = net.fibres.length
+            longest = length.value if length.kind == "fixed" else min(
+                length.max, max(length.lengths) if length.kind == "table" else length.max)
+            if length.kind == "fixed":
+                return net.fibres.count * max(int(round(longest / self.material.diameter)), 2)
+            mean = length.mean if length.kind != "table" else max(length.lengths)
+            return net.fibres.count * max(int(round(min(mean, longest) / self.material.diameter)), 2)
+        return None
+
+
+def _material(spec):
+    m = spec.material
+    return FibreMaterial(m.density * spec.numerics.mass_scaling, m.contact_modulus, m.bond_modulus,
+                         m.poisson_ratio, m.friction, m.restitution, m.bond_damping_ratio)
+
+
+def _walls(spec):
+    return [Wall(tuple(w.origin), tuple(w.normal), tuple(w.velocity), w.modulus, w.poisson_ratio,
+                 w.friction, w.restitution) for w in spec.walls]
+
+
+def _body(spec):
+    scale = spec.numerics.mass_scaling
+    return dict(gravity=tuple(g / scale for g in spec.body.gravity), damping=spec.body.damping * scale,
+                angular_damping=spec.body.angular_damping * scale)
 
 
 def build_scene(spec: Spec) -> Scene:
-    """The engine scene described by an explicit-network spec."""
+    """The engine scene a spec describes (for a ``result`` network: the earlier run's spheres and
+    bonds; ``engine.runner`` then loads that run's final state into the simulation)."""
+    kind = spec.network.kind
+    if kind == "explicit":
+        return _explicit_scene(spec)
+    if kind == "generated":
+        return _generated_scene(spec)
+    return _result_scene(spec)
+
+
+def _generated_scene(spec):
+    from .network import draw_lengths, place_fibres, spheres_per_fibre
+
+    net = spec.network
+    d = spec.material.diameter
+    rng = np.random.default_rng(spec.seed)
+    counts = spheres_per_fibre(draw_lengths(net.fibres.length, net.fibres.count, rng), d)
+    if counts.sum() > spec.numerics.max_spheres:
+        raise ValueError(f"network: the drawn fibres have {counts.sum()} spheres, above "
+                         f"numerics.max_spheres = {spec.numerics.max_spheres}")
+    lx, ly = spec.box.length[0], spec.box.length[1]
+    volume = float(counts.sum()) * math.pi * (0.5 * d) ** 2 * d
+    height = volume / (lx * ly * net.spawn_svf)
+    if net.fibres.orientation.kind == "isotropic":
+        height = max(height, 1.1 * d * float(counts.max()))
+    z_min = 0.5 * d * net.clearance + 0.5 * d
+    z_max = z_min + max(height, 2.0 * d)
+    fibres = place_fibres(counts, d, (lx, ly), z_min, z_max, net.fibres.orientation, net.fibres.shape, rng,
+                          clearance=net.clearance)
+    walls = _walls(spec)
+    if not walls:
+        walls = [Wall(origin=(0.0, 0.0, 0.0), normal=(0.0, 0.0, 1.0)),
+                 Wall(origin=(0.0, 0.0, z_max + d), normal=(0.0, 0.0, -1.0))]
+    box_z = max(spec.box.length[2], z_max + 2.0 * d)
+    return Scene.from_fibres(fibres, diameter=d, material=_material(spec),
+                             box=Box((lx, ly, box_z), tuple(spec.box.periodic)), walls=walls, **_body(spec))
+
+
+def _result_scene(spec):
+    from .results import read_final_state
+
+    state, arrays = read_final_state(spec.network.path)
+    position = state["particles/position"]
+    n = position.shape[0]
+    walls = []
+    if "walls/origin" in state:
+        defaults = spec.walls or [WallSpec()]
+        for w in range(state["walls/origin"].shape[0]):
+            ws = defaults[min(w, len(defaults) - 1)]
+            walls.append(Wall(tuple(state["walls/origin"][w]), tuple(state["walls/normal"][w]), (0.0, 0.0, 0.0),
+                              ws.modulus, ws.poisson_ratio, ws.friction, ws.restitution))
+    scene = Scene(position=position.copy(), radius=arrays["radius"], fibre_id=arrays["fibre_id"],
+                  index_in_fibre=arrays["index_in_fibre"], bond_pairs=arrays["bond_pairs"],
+                  material=_material(spec), box=Box(tuple(arrays["box_length"]), tuple(arrays["periodic"])),
+                  walls=walls, **_body(spec))
+    scene.velocity = np.zeros((n, 3))
+    scene.initial_state = state
+    return scene
+
+
+def _explicit_scene(spec):
     m = spec.material
     fibres = [np.array(f.centres, dtype=float) for f in spec.network.fibres]
     scene = Scene.from_fibres(
-        fibres, diameter=m.diameter,
-        material=FibreMaterial(m.density, m.contact_modulus, m.bond_modulus, m.poisson_ratio, m.friction,
-                               m.restitution, m.bond_damping_ratio),
-        box=Box(tuple(spec.box.length), tuple(spec.box.periodic)),
-        walls=[Wall(tuple(w.origin), tuple(w.normal), tuple(w.velocity), w.modulus, w.poisson_ratio,
-                    w.friction, w.restitution) for w in spec.walls],
-        gravity=tuple(spec.body.gravity), damping=spec.body.damping,
-        angular_damping=spec.body.angular_damping)
+        fibres, diameter=m.diameter, material=_material(spec),
+        box=Box(tuple(spec.box.length), tuple(spec.box.periodic)), walls=_walls(spec), **_body(spec))
     scene.velocity = np.concatenate([np.tile(f.velocity, (len(f.centres), 1)) for f in spec.network.fibres])
     offset = 0
     for f in spec.network.fibres:

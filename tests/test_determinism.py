@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import engine
-from engine.demo import random_fibres
+from engine.network import random_fibres
 
 D = 18e-6
 

@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import h5py
 import pytest
 from pydantic import ValidationError
 
@@ -21,12 +22,12 @@ def _cli(*args):
 def test_cantilever_example_runs_from_the_cli_and_matches_timoshenko(tmp_path):
     """examples/cantilever.json: 10 bonds, clamped root, 1 nN tip load. Tip deflection within 1 % of
     F L^3/(3EI) + F L/(GA) (the chain's own error at N = 10 is -0.25 %)."""
-    out = tmp_path / "cantilever.json"
-    result = _cli("run", "examples/cantilever.json", "-o", str(out))
+    out = tmp_path / "cantilever.h5"
+    result = _cli("run", "examples/cantilever.json", "-o", str(out), "-q")
     assert result.returncode == 0, result.stderr
-    summary = json.loads(out.read_text())
-    assert summary["completed"]
-    tip = summary["positions_m"][-1][2]
+    with h5py.File(out) as f:
+        assert json.loads(f["summary"].attrs["json"])["completed"]
+        tip = f["state/particles/position"][-1, 2]
     e = 4e9
     g = e / 2.6
     r = D / 2
@@ -39,8 +40,14 @@ def test_cantilever_example_runs_from_the_cli_and_matches_timoshenko(tmp_path):
 def test_schema_and_validate():
     schema = json.loads(_cli("schema").stdout)
     assert "network" in schema["properties"]
-    ok = _cli("validate", "examples/cantilever.json")
-    assert ok.returncode == 0 and "valid" in ok.stdout
+    for example in sorted((ROOT / "examples").glob("*.json")):
+        ok = _cli("validate", str(example))
+        assert ok.returncode == 0 and "valid" in ok.stdout, ok.stderr
+
+
+def test_the_demo_example_is_the_demo_spec():
+    from engine.demo import DEMO_SPEC
+    assert Spec.model_validate_json((ROOT / "examples" / "demo.json").read_text()) == Spec.model_validate(DEMO_SPEC)
 
 
 def test_bad_specs_name_the_field_and_the_limit(tmp_path):

@@ -1,0 +1,219 @@
+"""What designers read off a compression: van Wyk fit, Toll's contact equation, SVF at a pressure.
+
+* van Wyk (1946, J. Text. Inst. 37:T285), as the thesis writes it (Eq. 1)::
+
+      P = k (phi^n - phi0^n)
+
+  fitted by least squares on log P (pressure spans decades; a linear fit would only see the top points),
+  over the points with P above ``p_min``. n = 3 for isotropic networks (van Wyk), n = 5 for planar ones
+  (Toll & Manson 1995, J. Appl. Mech. 62:223). phi0 is the threshold SVF.
+* Toll's contact equation (Toll 1993, Polym. Eng. Sci. 33:1214; thesis Eq. 2)::
+
+      N_c = (8/pi) phi r f + 4 phi (g + 1)
+
+  with r = L/D and the orientation scalars f = <|p x p'|>, g = <|p . p'|> over pairs of fibre directions:
+  f = pi/4, g = 1/2 for 3D random; f = g = 2/pi for planar random; f = 0, g = 1 for aligned fibres.
+* Maximum unforced packing (thesis Eq. 4): phi_max = (pi/8) gamma / r with the caging number gamma.
+* Unloaded SVF: the SVF where a loading curve first reaches 0.1 kPa (thesis, Paper III), interpolated
+  in log P.
+"""
+import math
+
+import numpy as np
+from numba import njit
+
+from .contact_hertz_mindlin import pair_overlaps
+
+
+def van_wyk_fit(svf, pressure, p_min=1.0):
+    """Fit ``P = k (phi^n - phi0^n)``; returns dict(k, n, phi0, r2, points) or None with < 4 points.
+
+    R^2 is that of log P (the quantity fitted). Uses scipy's bounded least squares (trust region), which
+    handles the phi0 < min(phi) bound that a hand-rolled Gauss-Newton would need to enforce itself.
+    """
+    from scipy.optimize import least_squares
+
+    phi = np.asarray(svf, dtype=float)
+    p = np.asarray(pressure, dtype=float)
+    keep = np.isfinite(phi) & np.isfinite(p) & (p > p_min)
+    phi, p = phi[keep], p[keep]
+    if phi.size < 4:
+        return None
+    log_p = np.log(p)
+    top = float(phi.min())
+
+    def residual(x):
+        n, ratio = x
+        phi0 = ratio * top
+        inner = phi**n - phi0**n
+        log_k = np.mean(log_p - np.log(inner))
+        return log_k + np.log(inner) - log_p
+
+    best = None
+    for n0 in (2.0, 3.0, 5.0, 8.0):
+        for r0 in (0.3, 0.7, 0.95):
+            sol = least_squares(residual, [n0, r0], bounds=([0.5, 0.0], [20.0, 0.9999]))
+            if best is None or sol.cost < best.cost:
+                best = sol
+    n, ratio = best.x
+    phi0 = ratio * top
+    inner = phi**n - phi0**n
+    k = float(np.exp(np.mean(log_p - np.log(inner))))
+    ss_res = float(np.sum(best.fun**2))
+    ss_tot = float(np.sum((log_p - log_p.mean()) ** 2))
+    return {"k_pa": k, "n": float(n), "phi0": float(phi0),
+            "r2": 1.0 - ss_res / ss_tot if ss_tot > 0 else 1.0, "points": int(phi.size)}
+
+
+def van_wyk_pressure(fit, svf):
+    phi = np.asarray(svf, dtype=float)
+    return fit["k_pa"] * np.clip(phi**fit["n"] - fit["phi0"] ** fit["n"], 0.0, None)
+
+
+@njit(cache=True)
+def _orientation_scalars(p):
+    nf = p.shape[0]
+    f = 0.0
+    g = 0.0
+    for a in range(nf):
+        for b in range(nf):
+            if a == b:
+                continue
+            dot = p[a, 0] * p[b, 0] + p[a, 1] * p[b, 1] + p[a, 2] * p[b, 2]
+            cx = p[a, 1] * p[b, 2] - p[a, 2] * p[b, 1]
+            cy = p[a, 2] * p[b, 0] - p[a, 0] * p[b, 2]
+            cz = p[a, 0] * p[b, 1] - p[a, 1] * p[b, 0]
+            g += abs(dot)
+            f += math.sqrt(cx * cx + cy * cy + cz * cz)
+    pairs = nf * (nf - 1)
+    return f / pairs, g / pairs
+
+
+def orientation_scalars(directions):
+    """Toll's f = <|p x p'|> and g = <|p . p'|> over all ordered pairs of distinct fibres."""
+    p = np.ascontiguousarray(directions, dtype=np.float64)
+    if p.shape[0] < 2:
+        return float("nan"), float("nan")
+    f, g = _orientation_scalars(p)
+    return float(f), float(g)
+
+
+def toll_contacts(svf, aspect_ratio, f, g):
+    """Toll's mean number of contacts per fibre, N_c = (8/pi) phi r f + 4 phi (g + 1)."""
+    return 8.0 / math.pi * svf * aspect_ratio * f + 4.0 * svf * (g + 1.0)
+
+
+def max_unforced_packing(aspect_ratio, caging_number=8.0):
+    """Thesis Eq. 4: phi_max = (pi/8) gamma / r."""
+    return math.pi / 8.0 * caging_number / aspect_ratio
+
+
+def svf_at_pressure(svf, pressure, target=100.0):
+    """SVF where the curve first reaches ``target`` (Pa), interpolated in log P; NaN if it never does."""
+    phi = np.asarray(svf, dtype=float)
+    p = np.asarray(pressure, dtype=float)
+    above = np.nonzero(p >= target)[0]
+    if above.size == 0:
+        return float("nan")
+    k = int(above[0])
+    if k == 0:
+        return float(phi[0])
+    p0 = max(float(p[k - 1]), 1e-300)
+    w = (math.log(target) - math.log(p0)) / (math.log(float(p[k])) - math.log(p0)) if p[k] > p0 else 1.0
+    return float(phi[k - 1] + w * (phi[k] - phi[k - 1]))
+
+
+@njit(cache=True)
+def _fibre_contacts(i, j, touching, fibre_id, nf):
+    """Distinct touching fibre pairs: sort keys a * nf + b (a < b) and count unique ones per fibre."""
+    keys = np.empty(i.shape[0], dtype=np.int64)
+    m = 0
+    for p in range(i.shape[0]):
+        if not touching[p]:
+            continue
+        a = fibre_id[i[p]]
+        b = fibre_id[j[p]]
+        if a == b:
+            continue
+        if a > b:
+            a, b = b, a
+        keys[m] = a * nf + b
+        m += 1
+    keys = np.sort(keys[:m])
+    per_fibre = np.zeros(nf, dtype=np.int64)
+    sphere_contacts = m
+    for q in range(m):
+        if q > 0 and keys[q] == keys[q - 1]:
+            continue
+        per_fibre[keys[q] // nf] += 1
+        per_fibre[keys[q] % nf] += 1
+    return per_fibre, sphere_contacts
+
+
+def fibre_contacts(position, radius, pairs, box_length, fibre_id):
+    """Per fibre: number of other fibres it touches (thesis' contacts per fibre); and the number of
+    touching sphere pairs between different fibres."""
+    nf = int(fibre_id.max()) + 1 if fibre_id.size else 0
+    if pairs is None or nf == 0:
+        return np.zeros(nf, dtype=np.int64), 0
+    touching = pair_overlaps(position, radius, pairs, box_length) > 0.0
+    per_fibre, sphere_contacts = _fibre_contacts(pairs.i, pairs.j, touching, fibre_id, nf)
+    return per_fibre, int(sphere_contacts)
+
+
+def _finite(x):
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def summarize(columns, stages, aspect_ratio, read_at=100.0):
+    """Summary metrics of a run from its recorded rows and stage outcomes (JSON-ready; NaN -> None)."""
+    out = {"rows": int(columns["step"].shape[0]), "stages": []}
+    loadings = []
+    for s in stages:
+        a, b = s["first_row"], s["first_row"] + s["rows"]
+        rows = {k: v[a:b] for k, v in columns.items()}
+        entry = {"index": s["index"], "kind": s["kind"], "rows": s["rows"], "steps": s["steps"]}
+        entry.update({k: v for k, v in s.items() if k in ("converged", "reached", "settled_svf", "mat_height_m",
+                                                            "fall_steps", "settle_steps", "increments", "jammed")})
+        if s["rows"]:
+            last = {k: v[-1] for k, v in rows.items()}
+            entry["final"] = {k: _finite(last[k]) for k in (
+                "svf", "bulk_svf", "pressure_pa", "pressure_top_pa", "pressure_bottom_pa", "contacts_per_fibre",
+                "toll_contacts_per_fibre", "toll_f", "toll_g", "wall_gap_m")}
+            entry["unconverged_increments"] = int(np.sum(rows["converged"] == 0.0))
+        if s["kind"] == "deposit" and s["rows"]:
+            out["settled_svf"] = _finite(rows["svf"][-1])
+            out["deposited_contacts_per_fibre"] = _finite(rows["contacts_per_fibre"][-1])
+            out["deposited_toll_contacts_per_fibre"] = _finite(rows["toll_contacts_per_fibre"][-1])
+        if s["kind"] == "compress" and s["rows"]:
+            phi, p = rows["svf"], rows["pressure_pa"]
+            fit = van_wyk_fit(phi, p, p_min=read_at)
+            entry["van_wyk"] = fit
+            entry["svf_at_read_pressure"] = _finite(svf_at_pressure(phi, p, read_at))
+            entry["max_pressure_pa"] = _finite(np.max(p))
+            entry["max_svf"] = _finite(np.max(phi))
+            crossover = np.nonzero(rows["energy_contact_j"] > rows["energy_bond_bending_j"])[0]
+            entry["svf_contact_energy_exceeds_bending"] = _finite(phi[crossover[0]]) if crossover.size else None
+            loadings.append(entry)
+        if s["kind"] == "unload" and s["rows"]:
+            phi, p = rows["svf"][::-1], rows["pressure_top_pa"][::-1]
+            entry["svf_at_read_pressure"] = _finite(svf_at_pressure(phi, p, read_at))
+            entry["final_svf"] = _finite(rows["svf"][-1])
+        out["stages"].append(entry)
+    out["read_pressure_pa"] = read_at
+    out["unloaded_svf_per_loading"] = [e["svf_at_read_pressure"] for e in loadings]
+    if loadings and loadings[0].get("van_wyk"):
+        fit = loadings[0]["van_wyk"]
+        out["van_wyk_n"] = fit["n"]
+        out["van_wyk_k_pa"] = fit["k_pa"]
+        out["threshold_svf"] = fit["phi0"]
+        out["van_wyk_r2"] = fit["r2"]
+    if loadings:
+        out["unloaded_svf"] = loadings[0]["svf_at_read_pressure"]
+        out["max_pressure_pa"] = max((e["max_pressure_pa"] or 0.0) for e in loadings)
+    out["aspect_ratio"] = aspect_ratio
+    if columns["step"].shape[0]:
+        out["final_svf"] = _finite(columns["svf"][-1])
+        out["final_contacts_per_fibre"] = _finite(columns["contacts_per_fibre"][-1])
+    return out

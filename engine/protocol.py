@@ -1,0 +1,539 @@
+"""Test protocols: the stages of a run (deposit, relax, compress, unload, hold, run) on a Simulation.
+
+A stage handler moves walls and changes body forces between chunks; the kernels never see a protocol.
+After every wall increment the network relaxes until it is quasi-static (thesis, section on numerics):
+
+* kinetic energy / elastic energy < ``ke_ratio`` (0.1, Abd El-Rahman & Tucker as cited by the thesis;
+  elastic energy = bonds + contacts + wall contacts), or the kinetic energy is below that of every
+  sphere moving at ``rest_speed``;
+* the top and bottom wall pressures agree: ``|P_top - (P_bottom - w)| <= tol max(P_top, P_bottom) +
+  p_floor``, with w the network's weight per area (the bottom wall also carries the weight);
+* both held at ``checks_in_a_row`` consecutive checks, ``check_every`` steps apart; capped at
+  ``max_relax_steps`` (a capped increment is recorded with ``converged = 0``).
+
+During quasi-static stages a viscous background damping with time constant ``damping_time`` acts on
+every sphere (F = -(m/tau) v, T = -(I/tau) w): it vanishes at rest, so it does not change the relaxed
+state, only how fast it is reached.
+
+Every increment records one row (``Recorder``): wall gap, SVF, bulk SVF, pressures, contacts per fibre,
+energies by mode, kinetic energy, the quasi-static ratio, steps spent. A stage handler calls
+``self.tick`` between chunks: it reports progress and raises ``Cancelled`` when asked to stop, so what was
+recorded stays.
+"""
+import math
+import time
+
+import numpy as np
+
+from . import integrator as itg
+from .analysis import fibre_contacts, orientation_scalars, toll_contacts
+from .contact_hertz_mindlin import max_overlap_ratio, pair_overlaps
+from .network import fibre_directions
+
+
+BRAKE_CHECK = 200     # steps between overlap checks while a wall moves
+BRAKE_OVERLAP = 0.6   # a moving wall stops when the largest overlap passes this x the guard limit
+
+
+class Cancelled(Exception):
+    """The progress callback asked to stop; the runner keeps what was recorded."""
+
+
+ROW_FIELDS = (
+    "stage", "increment", "step", "time_s", "wall_gap_m", "svf", "bulk_svf", "pressure_top_pa",
+    "pressure_bottom_pa", "pressure_pa", "contacts_per_fibre", "sphere_contacts", "toll_contacts_per_fibre",
+    "toll_f", "toll_g", "energy_bond_normal_j", "energy_bond_shear_j", "energy_bond_twist_j",
+    "energy_bond_bending_j", "energy_contact_j", "energy_wall_contact_j", "energy_kinetic_j",
+    "ke_ratio", "relax_steps", "converged",
+)
+
+
+class Geometry:
+    """What the measurements need to know about the scene: walls, areas, fibre sizes."""
+
+    def __init__(self, scene, sim, bulk_margin):
+        self.area = float(sim.box_length[0] * sim.box_length[1])
+        self.segment_volume = np.pi * scene.radius**2 * 2.0 * scene.radius
+        self.fibre_volume = float(self.segment_volume.sum())
+        self.fibre_id = scene.fibre_id
+        self.n_fibres = int(scene.fibre_id.max()) + 1 if scene.n_spheres else 0
+        self.aspect_ratio = (scene.n_spheres / self.n_fibres) if self.n_fibres else 0.0
+        self.bulk_margin = bulk_margin
+        self.bottom = self.top = None
+        if sim.walls is not None:
+            nz = sim.walls.normal[:, 2]
+            ups = np.nonzero(nz > 0.999)[0]
+            downs = np.nonzero(nz < -0.999)[0]
+            if ups.size:
+                self.bottom = int(ups[np.argmin(sim.walls.origin[ups, 2])])
+            if downs.size:
+                self.top = int(downs[np.argmax(sim.walls.origin[downs, 2])])
+
+    def require_walls(self, kind):
+        if self.bottom is None or self.top is None:
+            raise ValueError(f"a {kind} stage needs a bottom wall (normal +z) and a top wall (normal -z)")
+
+
+class Recorder:
+    """Rows of measurements per stage, and position snapshots."""
+
+    def __init__(self):
+        self.rows = {name: [] for name in ROW_FIELDS}
+        self.snapshots = []          # (step, time, positions float32 [n, 3])
+
+    def add(self, row):
+        for name in ROW_FIELDS:
+            self.rows[name].append(row.get(name, math.nan))
+
+    def columns(self):
+        return {k: np.asarray(v, dtype=np.float64) for k, v in self.rows.items()}
+
+    def __len__(self):
+        return len(self.rows["step"])
+
+
+class ProtocolRunner:
+    """Runs ``spec.protocol`` on ``sim``. ``progress(stage_index, fraction, message)`` is called between
+    chunks; returning True cancels (``Cancelled`` is raised after the current chunk)."""
+
+    def __init__(self, spec, scene, sim, progress=None, recorder=None):
+        self.spec = spec
+        self.scene = scene
+        self.sim = sim
+        self.progress = progress
+        self.recorder = recorder or Recorder()
+        q = spec.numerics.quasi_static
+        self.qs = q
+        self.geometry = Geometry(scene, sim, spec.outputs.bulk_margin * scene.radius.max() * 2.0)
+        scale = spec.numerics.mass_scaling
+        self.gravity = tuple(g / scale for g in spec.body.gravity)   # m g unchanged by mass scaling
+        self.base_damping = spec.body.damping * scale
+        self.base_angular_damping = spec.body.angular_damping * scale
+        self.mass = float(np.mean(sim.particles.mass)) if scene.n_spheres else 0.0
+        self.inertia = float(np.mean(sim.particles.inertia)) if scene.n_spheres else 0.0
+        self.stage_index = 0
+        self.increment = 0
+        self.started = time.perf_counter()
+        self.stage_fraction = 0.0
+        self.stage_results = []
+
+    # -- plumbing ----------------------------------------------------------------------------------
+    def tick(self, fraction, message=""):
+        self.stage_fraction = min(max(fraction, 0.0), 1.0)
+        if self.progress is not None and self.progress(self.stage_index, self.stage_fraction, message):
+            raise Cancelled()
+
+    def _advance(self, steps, fraction_from=None, fraction_to=None, message=""):
+        """Run ``steps`` steps in chunks, reporting progress between chunks."""
+        chunk = self.spec.numerics.chunk_steps
+        done = 0
+        while done < steps:
+            k = min(chunk, steps - done)
+            self.sim.run(k, chunk=k)
+            done += k
+            if fraction_from is not None:
+                self.tick(fraction_from + (fraction_to - fraction_from) * done / steps, message)
+            elif self.progress is not None:
+                self.tick(self.stage_fraction, message)
+
+    def _quasi_static_body(self, tau=None):
+        tau = self.qs.damping_time if tau is None else tau
+        extra = (self.mass / tau, self.inertia / tau) if tau else (0.0, 0.0)
+        self.sim.set_body(gravity=self.gravity, damping=self.base_damping + extra[0],
+                          angular_damping=self.base_angular_damping + extra[1])
+
+    def weight_pressure(self):
+        g = -self.sim.body.gz
+        return float(np.sum(self.sim.particles.mass) * g / self.geometry.area)
+
+    # -- measurements ------------------------------------------------------------------------------
+    def wall_gap(self):
+        geo = self.geometry
+        if geo.top is None or geo.bottom is None:
+            return math.nan
+        w = self.sim.walls
+        return float(w.origin[geo.top, 2] - w.origin[geo.bottom, 2])
+
+    def mat_height(self):
+        """Height of an unconfined mat above the bottom wall: 99th percentile of the sphere tops."""
+        z = self.sim.particles.position[:, 2] + self.sim.particles.radius
+        base = self.sim.walls.origin[self.geometry.bottom, 2] if self.geometry.bottom is not None else 0.0
+        return float(np.percentile(z, 99.0) - base)
+
+    def pressures(self):
+        geo = self.geometry
+        p = self.sim.wall_pressures()
+        top = float(p[geo.top]) if geo.top is not None else math.nan
+        bottom = float(p[geo.bottom]) if geo.bottom is not None else math.nan
+        return top, bottom
+
+    def _largest_overlap_ratio(self):
+        sim = self.sim
+        ps = sim.particles
+        worst = 0.0
+        if sim.pairs is not None and sim.pairs.i.shape[0]:
+            worst = float(max_overlap_ratio(ps.position, ps.radius, sim.pairs, sim.box_length)[0])
+        if sim.walls is not None:
+            height = ((ps.position[:, None, :] - sim.walls.origin[None, :, :]) * sim.walls.normal[None]).sum(-1)
+            worst = max(worst, float(np.max((ps.radius[:, None] - height) / ps.radius[:, None])))
+        return worst
+
+    def top_wall_touched(self):
+        return bool(self.sim.walls.touching[self.geometry.top].any())
+
+    def elastic_energy(self, e):
+        return (e["bond_normal"] + e["bond_shear"] + e["bond_twist"] + e["bond_bending"] + e["contact"]
+                + e["wall_contact"])
+
+    def measure(self, relax_steps=0, converged=True, confined=True):
+        sim = self.sim
+        geo = self.geometry
+        ps = sim.particles
+        e = sim.energies()
+        kinetic = e["kinetic_translational"] + e["kinetic_rotational"]
+        elastic = self.elastic_energy(e)
+        gap = self.wall_gap() if confined else self.mat_height()
+        svf = geo.fibre_volume / (geo.area * gap) if gap > 0 else math.nan
+        bulk = math.nan
+        if geo.bottom is not None and gap > 2.0 * geo.bulk_margin:
+            z = ps.position[:, 2] - sim.walls.origin[geo.bottom, 2]
+            inside = (z >= geo.bulk_margin) & (z <= gap - geo.bulk_margin)
+            bulk = float(geo.segment_volume[inside].sum() / (geo.area * (gap - 2.0 * geo.bulk_margin)))
+        per_fibre, sphere_contacts = fibre_contacts(ps.position, ps.radius, sim.pairs, sim.box_length,
+                                                    geo.fibre_id)
+        directions = fibre_directions(ps.position, self.scene.bond_pairs, geo.fibre_id, sim.box_length,
+                                      sim.periodic)
+        f, g = orientation_scalars(directions)
+        phi_for_toll = bulk if math.isfinite(bulk) else svf
+        p_top, p_bottom = self.pressures()
+        row = {
+            "stage": self.stage_index, "increment": self.increment, "step": sim.step, "time_s": sim.time,
+            "wall_gap_m": gap, "svf": svf, "bulk_svf": bulk, "pressure_top_pa": p_top,
+            "pressure_bottom_pa": p_bottom, "pressure_pa": 0.5 * (p_top + p_bottom) if confined else p_bottom,
+            "contacts_per_fibre": float(per_fibre.mean()) if per_fibre.size else 0.0,
+            "sphere_contacts": sphere_contacts,
+            "toll_contacts_per_fibre": toll_contacts(phi_for_toll, geo.aspect_ratio, f, g),
+            "toll_f": f, "toll_g": g,
+            "energy_bond_normal_j": e["bond_normal"], "energy_bond_shear_j": e["bond_shear"],
+            "energy_bond_twist_j": e["bond_twist"], "energy_bond_bending_j": e["bond_bending"],
+            "energy_contact_j": e["contact"], "energy_wall_contact_j": e["wall_contact"],
+            "energy_kinetic_j": kinetic, "ke_ratio": kinetic / elastic if elastic > 0 else math.inf,
+            "relax_steps": relax_steps, "converged": 1.0 if converged else 0.0,
+        }
+        self.recorder.add(row)
+        every = self.spec.outputs.snapshot_every
+        if every and (len(self.recorder) - 1) % every == 0:
+            self.snapshot()
+        return row
+
+    def snapshot(self):
+        s = self.recorder.snapshots
+        if s and s[-1][0] == self.sim.step:
+            return
+        s.append((self.sim.step, self.sim.time, self.sim.particles.position.astype(np.float32)))
+
+    # -- quasi-static relaxation -------------------------------------------------------------------
+    def is_quasi_static(self, check_pressure=True):
+        q = self.qs
+        sim = self.sim
+        e = sim.energies()
+        kinetic = e["kinetic_translational"] + e["kinetic_rotational"]
+        resting = 0.5 * float(np.sum(sim.particles.mass)) * q.rest_speed**2
+        calm = kinetic <= q.ke_ratio * self.elastic_energy(e) or kinetic <= resting
+        if not calm or not check_pressure or self.geometry.top is None:
+            return calm
+        top, bottom = self.pressures()
+        w = self.weight_pressure()
+        return abs(top - (bottom - w)) <= q.pressure_tolerance * max(top, bottom, 0.0) + q.pressure_floor
+
+    def relax(self, max_steps=None, min_steps=0, check_pressure=True, message="relaxing"):
+        """Run until quasi-static (see the module docstring) or ``max_steps``; (steps, converged)."""
+        q = self.qs
+        cap = q.max_relax_steps if max_steps is None else max_steps
+        done = 0
+        streak = 0
+        while done < cap:
+            k = min(q.check_every, cap - done)
+            self._advance(k, message=message)
+            done += k
+            if done < min_steps:
+                continue
+            streak = streak + 1 if self.is_quasi_static(check_pressure) else 0
+            if streak >= q.checks_in_a_row:
+                return done, True
+        return done, False
+
+    # -- wall motion -------------------------------------------------------------------------------
+    def move_top_wall(self, distance, speed, fraction, message, brake_at=None):
+        """Move the top wall by ``distance`` (m, negative: down) at ``speed`` (m/s), landing exactly.
+
+        With ``brake_at`` (a fraction of the overlap guard's limit), the move stops early once the
+        largest contact overlap passes it (checked every ``BRAKE_CHECK`` steps): a jammed stack of
+        crossings between the walls takes wall travel as overlap, whatever the speed, and the caller
+        then relaxes and continues with smaller steps instead of tripping the guard. Returns True when
+        the wall went the whole way.
+        """
+        sim = self.sim
+        top = self.geometry.top
+        steps = max(int(math.ceil(abs(distance) / (speed * sim.dt))), 1)
+        target = float(sim.walls.origin[top, 2] + distance)
+        sim.walls.velocity[top, :] = 0.0
+        sim.walls.velocity[top, 2] = distance / (steps * sim.dt)
+        limit = None if brake_at is None else brake_at * float(sim.guard_limits[0])
+        done = 0
+        try:
+            while done < steps:
+                k = min(BRAKE_CHECK if limit is not None else self.spec.numerics.chunk_steps, steps - done)
+                self._advance(k)
+                done += k
+                self.tick(fraction, message)
+                if limit is not None and done < steps and self._largest_overlap_ratio() > limit:
+                    return False
+        finally:
+            sim.walls.velocity[top, :] = 0.0
+        sim.walls.origin[top, 2] = target    # no drift from summing velocity x dt
+        return True
+
+    # -- stages ------------------------------------------------------------------------------------
+    def run(self):
+        handlers = {"deposit": self._deposit, "relax": self._relax, "compress": self._compress,
+                    "unload": self._unload, "hold": self._hold, "run": self._run}
+        for index in range(self.stage_index, len(self.spec.protocol)):
+            self.stage_index = index
+            self.increment = 0
+            stage = self.spec.protocol[index]
+            first = len(self.recorder)
+            started = self.sim.step
+            outcome = {"interrupted": True}
+            try:
+                self.tick(0.0, f"{stage.kind} started")
+                outcome = handlers[stage.kind](stage) or {}
+            finally:
+                # A stage that was cancelled or failed keeps its rows, marked as interrupted.
+                self.snapshot()
+                self.stage_results.append({"index": index, "kind": stage.kind, "first_row": first,
+                                           "rows": len(self.recorder) - first,
+                                           "steps": self.sim.step - started, **outcome})
+            self.tick(1.0, f"{stage.kind} done")
+        self.stage_index = len(self.spec.protocol)
+
+    def _steps_of(self, stage):
+        return stage.steps if stage.steps is not None else max(int(round(stage.time / self.sim.dt)), 1)
+
+    def _run(self, stage):
+        self.sim.set_body(gravity=self.gravity, damping=self.base_damping,
+                          angular_damping=self.base_angular_damping)
+        self._advance(self._steps_of(stage), 0.0, 1.0, "running")
+        self.measure(confined=self._confined())
+        return {}
+
+    def _hold(self, stage):
+        self._quasi_static_body()
+        self._advance(self._steps_of(stage), 0.0, 1.0, "holding")
+        self.measure(confined=self._confined())
+        return {}
+
+    def _relax(self, stage):
+        self._quasi_static_body()
+        steps, ok = self.relax(max_steps=stage.max_steps, check_pressure=self._confined())
+        self.measure(steps, ok, confined=self._confined())
+        return {"converged": ok}
+
+    def _confined(self):
+        geo = self.geometry
+        return geo.top is not None and self.top_wall_touched()
+
+    def _landed_fibres(self):
+        """Fibres touching the bottom wall, or touching (through any chain of contacts) one that does."""
+        sim = self.sim
+        fid = self.geometry.fibre_id
+        ps = sim.particles
+        landed = np.zeros(self.geometry.n_fibres, dtype=bool)
+        landed[np.unique(fid[sim.walls.touching[self.geometry.bottom] != 0])] = True
+        if sim.pairs is None or sim.pairs.i.shape[0] == 0:
+            return landed
+        touching = pair_overlaps(ps.position, ps.radius, sim.pairs, sim.box_length) > 0.0
+        a = fid[sim.pairs.i[touching]]
+        b = fid[sim.pairs.j[touching]]
+        while True:
+            grow = landed[a] != landed[b]
+            if not grow.any():
+                return landed
+            landed[a[grow]] = True
+            landed[b[grow]] = True
+
+    def _deposit(self, stage):
+        """Fibres fall at a terminal speed until they land, then the network settles under gravity.
+
+        Falling: a carrier force m g_fall (g_fall = fall_speed / tau) against a drag m / tau
+        (tau = fall_damping_time) gives the terminal speed fall_speed. Every ``check_every`` steps a
+        fibre that touches the bottom wall, or a chain of fibres that does, loses its carrier force; one
+        that bounces off gets it back. So the mat is never loaded by the amplified force that sped up
+        the fall, only by true gravity. The fall ends when every fibre has landed.
+        Settling: true gravity g with a drag of time constant sqrt(D / g) (about critical for a sphere
+        sinking by one diameter), until the bottom wall carries the weight within 5 % and the kinetic
+        energy is below a tenth of the work of lowering the network by one diameter.
+        """
+        sim = self.sim
+        ps = sim.particles
+        geo = self.geometry
+        geo.require_walls("deposit")
+        fid = geo.fibre_id
+        had_constraints = sim.constraints is not None
+        if not had_constraints:
+            n = len(fid)
+            sim.constraints = itg.Constraints(np.zeros(n, np.uint8), np.zeros(n, np.uint8), np.zeros((n, 3)),
+                                              np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3)))
+        carrier = sim.constraints.applied_force
+        base_force = carrier.copy()
+        tau = stage.fall_damping_time
+        g_fall = stage.fall_speed / tau
+        sim.set_body(gravity=self.gravity, damping=self.base_damping + self.mass / tau,
+                     angular_damping=self.base_angular_damping + self.inertia / tau)
+        ps.velocity[:, :] = 0.0
+        ps.velocity[:, 2] = -stage.fall_speed
+        carrier[:, 2] = base_force[:, 2] - ps.mass * g_fall
+        height = float(ps.position[:, 2].max() - sim.walls.origin[geo.bottom, 2])
+        expected = max(int(height / stage.fall_speed / sim.dt), 1)
+        landed = np.zeros(geo.n_fibres, dtype=bool)
+        done = 0
+        while done < stage.max_steps:
+            k = min(self.qs.check_every, stage.max_steps - done)
+            self._advance(k)
+            done += k
+            landed = self._landed_fibres()
+            carrier[:, 2] = np.where(landed[fid], base_force[:, 2], base_force[:, 2] - ps.mass * g_fall)
+            self.tick(0.5 * min(done / expected, 1.0), f"falling: {int(landed.sum())}/{geo.n_fibres} landed")
+            if landed.all():
+                break
+        fall_steps = done
+        carrier[:] = base_force
+        if not had_constraints:
+            sim.constraints = None
+        g = -self.gravity[2]
+        diameter = 2.0 * float(ps.radius.mean())
+        tau_settle = math.sqrt(diameter / g) if g > 0 else self.qs.damping_time
+        self._quasi_static_body(tau_settle)
+        weight = self.weight_pressure()
+        lowering = float(np.sum(ps.mass)) * g * diameter
+        done = 0
+        ok = False
+        streak = 0
+        while done < stage.max_steps:
+            k = min(self.qs.check_every, stage.max_steps - done)
+            self._advance(k)
+            done += k
+            carried = self.pressures()[1]
+            calm = sum(sim.kinetic_energy()) <= 0.1 * lowering
+            streak = streak + 1 if calm and abs(carried - weight) <= 0.05 * weight else 0
+            self.tick(0.5 + 0.5 * min(done / max(stage.max_steps, 1), 1.0),
+                      f"settling: bottom wall carries {carried / weight if weight else 0:.2f} of the weight")
+            if streak >= self.qs.checks_in_a_row:
+                ok = True
+                break
+        settle_steps = done
+        row = self.measure(settle_steps, ok, confined=False)
+        return {"fall_steps": fall_steps, "settle_steps": settle_steps, "converged": ok,
+                "fibres_landed": int(landed.sum()), "settled_svf": row["svf"], "mat_height_m": row["wall_gap_m"]}
+
+    def _place_top_wall_on_mat(self):
+        """Bring a top wall that does not touch the network down onto its highest sphere."""
+        sim = self.sim
+        geo = self.geometry
+        if not self.top_wall_touched():
+            highest = float(np.max(sim.particles.position[:, 2] + sim.particles.radius))
+            sim.walls.origin[geo.top, 2] = min(float(sim.walls.origin[geo.top, 2]), highest)
+
+    def _compress(self, stage):
+        self.geometry.require_walls("compress")
+        geo = self.geometry
+        self._place_top_wall_on_mat()
+        self._quasi_static_body()
+        gap0 = self.wall_gap()
+        target_gap = 0.0
+        if stage.target_svf is not None:
+            target_gap = geo.fibre_volume / (geo.area * stage.target_svf)
+        elif stage.target_strain is not None:
+            target_gap = gap0 * (1.0 - stage.target_strain)
+        if target_gap >= gap0 and stage.target_pressure is None:
+            self.measure(0, True)
+            return {"reached": True, "note": f"already at or beyond the target (gap {gap0:.4g} m)"}
+        step = stage.strain_increment * gap0
+        min_gap = geo.fibre_volume / (geo.area * stage.max_svf)
+        reached = False
+        jammed = None
+        min_step = stage.strain_increment * gap0 / 256.0
+        limit = BRAKE_OVERLAP * float(self.sim.guard_limits[0])
+        for _ in range(stage.max_increments):
+            gap = self.wall_gap()
+            if step <= min_step and self._largest_overlap_ratio() > limit:
+                # Even the smallest step overloads a contact: the stack is jammed; stop here rather
+                # than trip the guard, and say so.
+                jammed = (f"jammed at SVF {geo.fibre_volume / (geo.area * gap):.4g}: largest overlap "
+                          f"{self._largest_overlap_ratio():.3g} R with wall steps of {min_step:.3g} m")
+                break
+            if stage.target_pressure is not None:
+                fraction = 0.0
+                p = self.pressures()[0]
+                if p > 0:
+                    fraction = min(math.log(max(p, 1.0)) / math.log(max(stage.target_pressure, 1.0 + 1e-9)),
+                                   1.0)
+                new_gap = max(gap - step, min_gap)
+            else:
+                fraction = (gap0 - gap) / (gap0 - target_gap)
+                new_gap = max(gap - step, target_gap)
+            self.increment += 1
+            whole = self.move_top_wall(new_gap - gap, stage.wall_speed, fraction, "compressing",
+                                       brake_at=BRAKE_OVERLAP)
+            new_gap = self.wall_gap()
+            # A wall still approaching the mat has nothing to relax.
+            steps, ok = self.relax() if self.top_wall_touched() else (0, True)
+            row = self.measure(steps, ok)
+            # Jammed load paths take wall travel as overlap: smaller steps while overlaps are large.
+            if not whole or self._largest_overlap_ratio() > 0.4 * self.sim.guard_limits[0]:
+                step = max(0.5 * step, stage.strain_increment * gap0 / 256.0)
+            if stage.target_pressure is not None:
+                if row["pressure_pa"] >= stage.target_pressure:
+                    reached = True
+                    break
+                if new_gap <= min_gap:
+                    break
+            elif new_gap <= target_gap * (1.0 + 1e-12):
+                reached = True
+                break
+        return {"reached": reached, "increments": self.increment}
+
+    def _unload(self, stage):
+        self.geometry.require_walls("unload")
+        geo = self.geometry
+        self._quasi_static_body()
+        gap0 = self.wall_gap()
+        step = stage.strain_increment * gap0
+        target_gap = math.inf
+        if stage.target_svf is not None:
+            target_gap = geo.fibre_volume / (geo.area * stage.target_svf)
+        reached = False
+        for _ in range(stage.max_increments):
+            gap = self.wall_gap()
+            new_gap = min(gap + step, target_gap)
+            self.increment += 1
+            p = self.pressures()[0]
+            fraction = 0.0
+            if stage.target_svf is not None:
+                fraction = (gap - gap0) / max(target_gap - gap0, 1e-300)
+            elif p > 0 and self.recorder.rows["pressure_top_pa"]:
+                p_start = max(self.recorder.rows["pressure_top_pa"][-1], 1.0)
+                fraction = 1.0 - math.log(max(p, 1.0)) / math.log(max(p_start, 1.0 + 1e-9))
+            self.move_top_wall(new_gap - gap, stage.wall_speed, fraction, "unloading")
+            steps, ok = self.relax()
+            row = self.measure(steps, ok)
+            if new_gap >= target_gap * (1.0 - 1e-12):
+                reached = True
+                break
+            if stage.target_pressure is not None and row["pressure_top_pa"] <= stage.target_pressure:
+                reached = True
+                break
+            if not self.top_wall_touched():
+                reached = True
+                break
+        return {"reached": reached, "increments": self.increment}

@@ -1,0 +1,254 @@
+"""Result files: one HDF5 file per run, H5MD 1.1 where it fits, plus an XDMF sidecar for ParaView.
+
+Layout (documented for users in docs/results.md)::
+
+    /h5md                      version [1, 1]; author, creator (fibredem, engine version)
+    /particles/fibres          box (dimension, boundary, edges), position {step, time, value [T, n, 3]},
+                               radius [n], species (fibre id) [n], index_in_fibre [n]
+    /connectivity/fibres_bonds [nb, 2] sphere indices; attribute particles_group = "fibres"
+    /observables/<name>        {step, time, value} per recorded row (one per increment)
+    /curves                    the same rows as a table: one column dataset per field, attribute columns
+    /stages                    one JSON attribute per stage (kind, rows, steps, outcome)
+    /parameters                spec (JSON, after defaults), seed, engine_version, git_commit, machine
+    /summary                   summary metrics as attributes (and all of them as JSON)
+    /state                     every array of the final state (float64): a restart point and the
+                               input of a ``network: {kind: result}`` run
+
+Writes go to a temporary file beside the target, which is renamed when complete: a crash never leaves a
+half-written file under the final name.
+"""
+import json
+import os
+import platform
+import subprocess
+import tempfile
+
+import h5py
+import numpy as np
+
+from . import __version__
+
+STATE_GROUP = "state"
+
+
+def git_commit():
+    """The commit of the source tree this engine runs from, or 'unknown' outside a git checkout."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        out = subprocess.run(["git", "-C", here, "rev-parse", "HEAD"], capture_output=True, text=True,
+                             timeout=5)
+        if out.returncode == 0:
+            dirty = subprocess.run(["git", "-C", here, "status", "--porcelain", "--untracked-files=no"],
+                                   capture_output=True, text=True, timeout=5).stdout.strip()
+            return out.stdout.strip() + ("-dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return "unknown"
+
+
+def machine():
+    import numba
+    return {"node": platform.node(), "platform": platform.platform(), "python": platform.python_version(),
+            "cpus": os.cpu_count(), "numba": numba.__version__, "numba_threads": numba.get_num_threads()}
+
+
+def _temporary_beside(path, suffix):
+    directory = os.path.dirname(os.path.abspath(path)) or "."
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=suffix, dir=directory)
+    os.close(fd)
+    return tmp
+
+
+def atomic_write(path, write, suffix=""):
+    """Call ``write(temporary_path)``, then rename onto ``path``; the temporary goes on failure."""
+    tmp = _temporary_beside(path, suffix)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _json_attr(value):
+    return json.dumps(value, default=_jsonable)
+
+
+def _jsonable(x):
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(f"not JSON serialisable: {type(x)}")
+
+
+def write_result(path, *, spec, scene, sim, recorder, stages, summary, extra_parameters=None):
+    """Write the run's HDF5 file atomically and its XDMF sidecar; returns the XDMF path."""
+    def write(tmp):
+        with h5py.File(tmp, "w") as f:
+            h5md = f.create_group("h5md")
+            h5md.attrs["version"] = np.array([1, 1], dtype=np.int32)
+            f.create_group("h5md/author").attrs["name"] = "fibredem"
+            creator = f.create_group("h5md/creator")
+            creator.attrs["name"] = "fibredem"
+            creator.attrs["version"] = __version__
+
+            part = f.create_group("particles/fibres")
+            box = part.create_group("box")
+            box.attrs["dimension"] = np.int32(3)
+            box.attrs["boundary"] = np.array([b"periodic" if p else b"none" for p in sim.periodic])
+            box.create_dataset("edges", data=np.asarray(sim.box_length, dtype=np.float64)).attrs["unit"] = "m"
+            pos = part.create_group("position")
+            snaps = recorder.snapshots
+            n = scene.n_spheres
+            pos.create_dataset("step", data=np.array([s[0] for s in snaps], dtype=np.int64))
+            pos.create_dataset("time", data=np.array([s[1] for s in snaps], dtype=np.float64)).attrs["unit"] = "s"
+            value = np.stack([s[2] for s in snaps]) if snaps else np.zeros((0, n, 3), dtype=np.float32)
+            pos.create_dataset("value", data=value, chunks=(1, max(n, 1), 3) if snaps else None,
+                               compression="gzip" if snaps else None).attrs["unit"] = "m"
+            part.create_dataset("radius", data=scene.radius).attrs["unit"] = "m"
+            part.create_dataset("species", data=scene.fibre_id.astype(np.int64))
+            part.create_dataset("index_in_fibre", data=scene.index_in_fibre.astype(np.int64))
+            bonds = f.create_dataset("connectivity/fibres_bonds",
+                                     data=np.asarray(scene.bond_pairs, dtype=np.int64).reshape(-1, 2))
+            bonds.attrs["particles_group"] = "fibres"
+
+            columns = recorder.columns()
+            steps = columns["step"].astype(np.int64)
+            times = columns["time_s"]
+            obs = f.create_group("observables")
+            curves = f.create_group("curves")
+            for name, col in columns.items():
+                if name in ("step", "time_s"):
+                    continue
+                g = obs.create_group(name)
+                g.create_dataset("step", data=steps)
+                g.create_dataset("time", data=times)
+                g.create_dataset("value", data=col)
+            for name, col in columns.items():
+                curves.create_dataset(name, data=col)
+            curves.attrs["columns"] = _json_attr(list(columns))
+
+            st = f.create_group("stages")
+            st.attrs["count"] = len(stages)
+            for s in stages:
+                st.attrs[f"{s['index']:03d}"] = _json_attr(s)
+
+            par = f.create_group("parameters")
+            par.attrs["spec"] = spec.model_dump_json()
+            par.attrs["seed"] = spec.seed
+            par.attrs["engine_version"] = __version__
+            par.attrs["git_commit"] = git_commit()
+            par.attrs["machine"] = _json_attr(machine())
+            par.attrs["dt_s"] = sim.dt
+            par.attrs["critical_dt_s"] = sim.critical_dt
+            par.attrs["critical_dt_limited_by"] = sim.critical_dt_limit
+            for k, v in (extra_parameters or {}).items():
+                par.attrs[k] = _json_attr(v) if isinstance(v, (dict, list)) else v
+
+            summ = f.create_group("summary")
+            summ.attrs["json"] = _json_attr(summary)
+            for k, v in _flatten(summary).items():
+                if isinstance(v, (bool, int, float, str, np.floating, np.integer)):
+                    summ.attrs[k] = v
+
+            write_state(f.create_group(STATE_GROUP), sim.state())
+    atomic_write(path, write, suffix=".h5")
+    xdmf = os.path.splitext(path)[0] + ".xdmf"
+    atomic_write(xdmf, lambda tmp: _write_xdmf(tmp, os.path.basename(path), scene.n_spheres,
+                                               recorder.snapshots), suffix=".xdmf")
+    return xdmf
+
+
+def write_state(group, state):
+    for k, v in state.items():
+        group.create_dataset(k, data=v)
+
+
+def read_state(group):
+    out = {}
+
+    def visit(name, obj):
+        if isinstance(obj, h5py.Dataset):
+            out[name] = obj[()]
+    group.visititems(visit)
+    return out
+
+
+def _flatten(d, prefix=""):
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def _write_xdmf(tmp, h5_name, n, snapshots):
+    grids = []
+    for t, (step, time, _) in enumerate(snapshots):
+        grids.append(f"""      <Grid Name="step {step}" GridType="Uniform">
+        <Time Value="{time:.9g}"/>
+        <Topology TopologyType="Polyvertex" NumberOfElements="{n}"/>
+        <Geometry GeometryType="XYZ">
+          <DataItem ItemType="HyperSlab" Dimensions="{n} 3" Type="HyperSlab">
+            <DataItem Dimensions="3 3" Format="XML">{t} 0 0  1 1 1  1 {n} 3</DataItem>
+            <DataItem Dimensions="{len(snapshots)} {n} 3" NumberType="Float" Precision="4"
+                      Format="HDF">{h5_name}:/particles/fibres/position/value</DataItem>
+          </DataItem>
+        </Geometry>
+        <Attribute Name="fibre" AttributeType="Scalar" Center="Node">
+          <DataItem Dimensions="{n}" NumberType="Int" Precision="8" Format="HDF">{h5_name}:/particles/fibres/species</DataItem>
+        </Attribute>
+        <Attribute Name="radius" AttributeType="Scalar" Center="Node">
+          <DataItem Dimensions="{n}" NumberType="Float" Precision="8" Format="HDF">{h5_name}:/particles/fibres/radius</DataItem>
+        </Attribute>
+      </Grid>""")
+    text = ("""<?xml version="1.0" ?>
+<!DOCTYPE Xdmf SYSTEM "Xdmf.dtd" []>
+<Xdmf Version="3.0">
+  <Domain>
+    <Grid Name="fibres" GridType="Collection" CollectionType="Temporal">
+""" + "\n".join(grids) + """
+    </Grid>
+  </Domain>
+</Xdmf>
+""")
+    with open(tmp, "w") as f:
+        f.write(text)
+
+
+def read_summary(path):
+    """(summary dict, parameters dict, curves dict of arrays) of a result file."""
+    with h5py.File(path, "r") as f:
+        summary = json.loads(f["summary"].attrs["json"])
+        par = f["parameters"]
+        parameters = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in par.attrs.items()}
+        parameters = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in parameters.items()}
+        curves = {k: f["curves"][k][()] for k in json.loads(f["curves"].attrs["columns"])}
+    return summary, parameters, curves
+
+
+def read_final_state(path):
+    """(state arrays, scene arrays) of a result: what a ``network: {kind: result}`` run starts from."""
+    with h5py.File(path, "r") as f:
+        if STATE_GROUP not in f:
+            raise ValueError(f"{path}: no /{STATE_GROUP} group (not a complete fibredem result)")
+        state = read_state(f[STATE_GROUP])
+        part = f["particles/fibres"]
+        scene = {"radius": part["radius"][()], "fibre_id": part["species"][()],
+                 "index_in_fibre": part["index_in_fibre"][()],
+                 "bond_pairs": f["connectivity/fibres_bonds"][()],
+                 "box_length": part["box/edges"][()],
+                 "periodic": [b == b"periodic" for b in part["box"].attrs["boundary"]]}
+    return state, scene
+
+
+def read_stages(path):
+    """The stage records of a result file, in order."""
+    with h5py.File(path, "r") as f:
+        st = f["stages"].attrs
+        return [json.loads(st[f"{i:03d}"]) for i in range(int(st["count"]))]

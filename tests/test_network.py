@@ -1,0 +1,110 @@
+"""Network generation and the analysis formulas, against closed forms."""
+import math
+
+import numpy as np
+import pytest
+
+from engine.analysis import (fibre_contacts, max_unforced_packing, orientation_scalars, svf_at_pressure,
+                             toll_contacts, van_wyk_fit)
+from engine.neighbors import build_pairs
+from engine.network import draw_lengths, fibre_directions, place_fibres, spheres_per_fibre
+from engine.spec import FibresSpec, LognormalLength, NormalLength, ShapeSpec, TableLength
+
+D = 18e-6
+
+
+def test_length_distributions_have_the_requested_moments():
+    """Sample moments of 20,000 draws within 2 % (standard error of the mean is 0.3 % here)."""
+    rng = np.random.default_rng(0)
+    for dist in (NormalLength(mean=1e-3, std=0.2e-3), LognormalLength(mean=1e-3, std=0.5e-3)):
+        x = draw_lengths(dist, 20000, rng)
+        assert x.mean() == pytest.approx(1e-3, rel=0.02)
+        assert x.std() == pytest.approx(dist.std, rel=0.03)
+    table = TableLength(lengths=[0.5e-3, 2e-3], weights=[3, 1])
+    x = draw_lengths(table, 20000, rng)
+    assert np.mean(x == 0.5e-3) == pytest.approx(0.75, abs=0.01)
+    assert list(spheres_per_fibre([0.5e-3, 2e-3, 1e-6], D)) == [28, 111, 2]
+
+
+@pytest.mark.parametrize("orientation, f, g", [
+    ({"kind": "isotropic"}, math.pi / 4, 0.5),
+    ({"kind": "planar", "tilt": 0.0}, 2 / math.pi, 2 / math.pi),
+])
+def test_orientation_scalars_match_toll(orientation, f, g):
+    """Toll (1993, Polym. Eng. Sci. 33:1214): f = pi/4, g = 1/2 for 3D random fibres; f = g = 2/pi for
+    planar random. 1500 directions: sampling error ~1 %; tolerance 2 %."""
+    spec = FibresSpec(orientation=orientation)
+    from engine.network import first_direction
+    rng = np.random.default_rng(1)
+    p = np.array([first_direction(spec.orientation, rng) for _ in range(1500)])
+    fm, gm = orientation_scalars(p)
+    assert fm == pytest.approx(f, rel=0.02)
+    assert gm == pytest.approx(g, rel=0.02)
+    aligned = np.tile([1.0, 0.0, 0.0], (10, 1))
+    assert orientation_scalars(aligned) == pytest.approx((0.0, 1.0))
+
+
+def test_placed_fibres_do_not_overlap_and_keep_their_bond_length():
+    rng = np.random.default_rng(2)
+    shape = ShapeSpec(curl=0.2, kink_probability=0.1, kink_angle=0.8)
+    spec = FibresSpec(orientation={"kind": "planar", "tilt": 0.2})
+    box = (0.4e-3, 0.4e-3)
+    fibres = place_fibres([12] * 80, D, box, D, 10 * D, spec.orientation, shape, rng)
+    centres = np.concatenate(fibres)
+    fid = np.repeat(np.arange(80), 12)
+    d = centres[:, None, :] - centres[None, :, :]
+    d[..., :2] -= np.asarray(box) * np.round(d[..., :2] / np.asarray(box))
+    r = np.sqrt((d**2).sum(-1))
+    idx = np.tile(np.arange(12), 80)
+    neighbour = (fid[:, None] == fid[None, :]) & (np.abs(idx[:, None] - idx[None, :]) <= 1)
+    assert r[~neighbour].min() >= 1.05 * D * (1 - 1e-12)
+    for f in fibres:
+        assert np.allclose(np.linalg.norm(np.diff(f, axis=0), axis=1), D, rtol=1e-12)
+        assert f[:, 2].min() >= D - 1e-12 and f[:, 2].max() <= 10 * D + 1e-12
+
+
+def test_van_wyk_fit_recovers_its_parameters():
+    """Synthetic P = k (phi^n - phi0^n) with k = 2e7 Pa, n = 3.2, phi0 = 0.05: recovered to 1e-4."""
+    phi = np.linspace(0.07, 0.3, 25)
+    p = 2e7 * (phi**3.2 - 0.05**3.2)
+    fit = van_wyk_fit(phi, p, p_min=0.0)
+    assert fit["n"] == pytest.approx(3.2, rel=1e-4)
+    assert fit["phi0"] == pytest.approx(0.05, rel=1e-4)
+    assert fit["k_pa"] == pytest.approx(2e7, rel=1e-3)
+    assert fit["r2"] > 0.999999
+
+
+def test_svf_at_pressure_interpolates_in_log_pressure():
+    phi = np.array([0.05, 0.06, 0.07])
+    p = np.array([10.0, 1000.0, 1e5])
+    assert svf_at_pressure(phi, p, 100.0) == pytest.approx(0.055, rel=1e-12)
+    assert math.isnan(svf_at_pressure(phi, p, 1e6))
+
+
+def test_toll_and_caging_formulas():
+    """Thesis Eq. 2 and Eq. 4 by hand."""
+    assert toll_contacts(0.1, 50, 2 / math.pi, 2 / math.pi) == pytest.approx(
+        8 / math.pi * 0.1 * 50 * 2 / math.pi + 4 * 0.1 * (2 / math.pi + 1))
+    assert max_unforced_packing(37.0, 8.0) == pytest.approx(math.pi / 8 * 8 / 37)
+
+
+def test_contacts_per_fibre_counts_fibres_not_sphere_pairs():
+    """Fibre 0 lies on fibre 1 along four sphere contacts, fibre 2 crosses fibre 0 once: fibre 0 has 2
+    contacts, fibres 1 and 2 have 1 each; 5 touching sphere pairs."""
+    a = np.array([[k * D, 0.0, 0.0] for k in range(4)])
+    b = a + [0.0, 0.0, -0.95 * D]
+    c = np.array([[2.0 * D, -2 * D + k * D, 0.95 * D] for k in range(4)])
+    position = np.concatenate([a, b, c])
+    radius = np.full(12, 0.5 * D)
+    fid = np.repeat([0, 1, 2], 4)
+    pairs_b = np.array([(f * 4 + k, f * 4 + k + 1) for f in range(3) for k in range(3)])
+    from engine.bonds import make_bonds
+    box = np.array([1.0, 1.0, 1.0])
+    periodic = np.zeros(3, dtype=np.uint8)
+    bonds = make_bonds(pairs_b, position, np.tile([1.0, 0, 0, 0], (12, 1)), np.zeros((9, 4)), box, periodic)
+    pairs = build_pairs(position, radius, 0.1 * D, bonds, box, periodic)
+    per_fibre, sphere_contacts = fibre_contacts(position, radius, pairs, box, fid)
+    assert list(per_fibre) == [2, 1, 1]
+    assert sphere_contacts == 5
+    directions = fibre_directions(position, pairs_b, fid, box, periodic)
+    assert np.allclose(directions[2], [0.0, 1.0, 0.0])

@@ -1,0 +1,154 @@
+"""Protocols, result files and restarts on a tiny generated network (144 spheres)."""
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from engine.results import read_state, read_summary, write_state
+from engine.runner import make_simulation, run_spec
+from engine.spec import Spec
+
+ROOT = Path(__file__).resolve().parents[1]
+
+TINY = {
+    "box": {"length": [0.13e-3, 0.13e-3, 1e-3]},
+    "material": {"restitution": 0.5},
+    "body": {"gravity": [0.0, 0.0, -200.0]},
+    "network": {"kind": "generated", "spawn_svf": 0.05,
+                "fibres": {"count": 24, "length": {"kind": "fixed", "value": 0.108e-3},
+                           "orientation": {"kind": "planar", "tilt": 0.3}, "shape": {"curl": 0.15}}},
+    "protocol": [{"kind": "deposit"},
+                 {"kind": "compress", "target_pressure": 3e4, "strain_increment": 0.02},
+                 {"kind": "unload", "strain_increment": 0.02}],
+    "numerics": {"quasi_static": {"max_relax_steps": 20000}},
+    "outputs": {"snapshot_every": 2},
+    "seed": 3,
+}
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "tiny.h5"
+    spec = Spec.model_validate(TINY)
+    outcome = run_spec(spec, output=str(out))
+    return spec, outcome, out
+
+
+def test_tiny_run_completes_and_writes_an_h5md_file(tiny_run):
+    spec, outcome, out = tiny_run
+    assert outcome.summary["status"] == "completed", outcome.summary["reason"]
+    assert not list(out.parent.glob(".tmp-*"))
+    with h5py.File(out) as f:
+        assert list(f["h5md"].attrs["version"]) == [1, 1]
+        n = outcome.scene.n_spheres
+        pos = f["particles/fibres/position/value"]
+        assert pos.shape[1:] == (n, 3) and pos.shape[0] == f["particles/fibres/position/step"].shape[0] >= 3
+        assert f["connectivity/fibres_bonds"].shape == (n - 24, 2)
+        assert json.loads(f["parameters"].attrs["spec"]) == json.loads(spec.model_dump_json())
+        assert f["parameters"].attrs["git_commit"]
+        assert "particles/position" in f["state"] and "pairs/i" in f["state"]
+    assert Path(outcome.paths["xdmf"]).read_text().count("<Grid Name=\"step") == pos.shape[0]
+    for png in outcome.paths["plots"]:
+        assert Path(png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_recorded_svf_is_fibre_volume_over_box_volume(tiny_run):
+    """SVF = (sum over spheres of pi R^2 x D) / (area x gap), the thesis' fibre volume."""
+    spec, outcome, out = tiny_run
+    summary, parameters, curves = read_summary(out)
+    d = spec.material.diameter
+    volume = outcome.scene.n_spheres * math.pi * (d / 2) ** 2 * d
+    area = spec.box.length[0] * spec.box.length[1]
+    confined = curves["stage"] > 0
+    assert np.allclose(curves["svf"][confined], volume / (area * curves["wall_gap_m"][confined]), rtol=1e-12)
+    stages = summary["stages"]
+    assert stages[1]["reached"] and stages[2]["reached"]
+    assert summary["settled_svf"] > 0
+    # Quasi-static rows: top and bottom pressure agree within the tolerance where converged.
+    ok = (curves["converged"] == 1) & (curves["pressure_top_pa"] > 50)
+    top, bottom = curves["pressure_top_pa"][ok], curves["pressure_bottom_pa"][ok]
+    assert np.all(np.abs(top - bottom) <= 0.1 * np.maximum(top, bottom) + 5.0 + 1.0)
+
+
+def test_a_cancelled_run_keeps_what_it_computed(tmp_path):
+    spec = Spec.model_validate(TINY)
+    calls = {"rows": 0}
+
+    def progress(stage, fraction, message):
+        return stage == 1 and fraction > 0.2
+
+    out = tmp_path / "cancelled.h5"
+    outcome = run_spec(spec, output=str(out), progress=progress, plots=False)
+    assert outcome.summary["status"] == "cancelled"
+    summary, _, curves = read_summary(out)
+    assert summary["status"] == "cancelled"
+    assert curves["step"].shape[0] >= 2        # the deposit row and at least one increment
+    assert summary["stages"][-1]["kind"] == "compress"
+    del calls
+
+
+def test_a_result_network_starts_from_the_final_state(tiny_run, tmp_path):
+    spec, outcome, out = tiny_run
+    follow = Spec.model_validate({**TINY, "network": {"kind": "result", "path": str(out)},
+                                  "protocol": [{"kind": "run", "steps": 10}]})
+    scene, sim = make_simulation(follow)
+    assert np.array_equal(sim.particles.position, outcome.sim.particles.position)
+    # Bond rest frames come along: the bonds carry the same elastic energy as at the end of the run.
+    assert sim.energies()["bond_bending"] == pytest.approx(outcome.sim.energies()["bond_bending"], rel=1e-12)
+
+
+def test_a_checkpoint_resumes_bitwise(tmp_path):
+    spec = Spec.model_validate({**TINY, "protocol": [{"kind": "run", "steps": 10}]})
+    _, a = make_simulation(spec)
+    a.run(3000, chunk=3000)
+    _, b = make_simulation(spec)
+    b.run(1700, chunk=1700)
+    with h5py.File(tmp_path / "ck.h5", "w") as f:
+        write_state(f.create_group("state"), b.state())
+    _, c = make_simulation(spec)
+    with h5py.File(tmp_path / "ck.h5") as f:
+        c.load_state(read_state(f["state"]))
+    c.run(1300, chunk=1300)
+    assert c.step == a.step
+    assert np.array_equal(c.particles.position, a.particles.position)
+    assert np.array_equal(c.particles.velocity, a.particles.velocity)
+
+
+def test_cli_run_show_plot(tmp_path):
+    spec = {**TINY, "protocol": [{"kind": "deposit"}], "outputs": {"plots": False}}
+    path = tmp_path / "spec.json"
+    path.write_text(json.dumps(spec))
+    out = tmp_path / "cli.h5"
+    run = subprocess.run([sys.executable, "-m", "engine.cli", "run", str(path), "-o", str(out), "-q"],
+                         cwd=ROOT, capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert "settled_svf" in run.stdout
+    show = subprocess.run([sys.executable, "-m", "engine.cli", "show", str(out), "--json"], cwd=ROOT,
+                          capture_output=True, text=True)
+    assert json.loads(show.stdout)["summary"]["settled_svf"] > 0
+    plot = subprocess.run([sys.executable, "-m", "engine.cli", "plot", str(out)], cwd=ROOT,
+                          capture_output=True, text=True)
+    assert plot.returncode == 0, plot.stderr
+    assert (tmp_path / "cli_pressure.png").exists()
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"protocol": [{"kind": "compress", "target_svf": 0.2, "target_pressure": 100}]},
+     "exactly one of target_svf, target_strain, target_pressure"),
+    ({"network": {"kind": "generated", "fibres": {"length": {"kind": "fixed", "value": 0.2e-3}}},
+      "box": {"length": [0.16e-3, 0.16e-3, 1e-3]}}, "shorter than 0.9 x the box"),
+    ({"network": {"kind": "generated", "fibres": {"length": {"kind": "fixed", "value": -1.0}}}},
+     "greater than 0"),
+    ({"network": {"kind": "generated", "fibres": {"count": 10**6,
+                                                    "length": {"kind": "fixed", "value": 0.1e-3}}},
+      "numerics": {"max_spheres": 1000}}, "above numerics.max_spheres = 1000"),
+])
+def test_bad_protocol_and_network_specs_are_refused(change, message):
+    with pytest.raises(ValidationError, match=message):
+        Spec.model_validate({**TINY, **change})
