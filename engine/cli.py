@@ -149,7 +149,8 @@ def _demo(args):
     return run_demo(args.directory)
 
 
-def main(argv=None):
+def build_parser():
+    """The engine's commands; ``service.cli`` adds the service's to the same parser."""
     parser = argparse.ArgumentParser(prog="fibredem", description="DEM of fibre networks")
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser("demo", help="deposit, compress and unload a small network; print its metrics")
@@ -173,6 +174,11 @@ def main(argv=None):
     plot = sub.add_parser("plot", help="(re)write the PNG plots of a result file")
     plot.add_argument("result")
     plot.set_defaults(func=_plot)
+    return parser, sub
+
+
+def main(argv=None):
+    parser, _ = build_parser()
     args = parser.parse_args(argv)
     return args.func(args)
 

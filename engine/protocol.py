@@ -96,7 +96,7 @@ class ProtocolRunner:
     """Runs ``spec.protocol`` on ``sim``. ``progress(stage_index, fraction, message)`` is called between
     chunks; returning True cancels (``Cancelled`` is raised after the current chunk)."""
 
-    def __init__(self, spec, scene, sim, progress=None, recorder=None):
+    def __init__(self, spec, scene, sim, progress=None, recorder=None, on_stage_end=None):
         self.spec = spec
         self.scene = scene
         self.sim = sim
@@ -116,6 +116,7 @@ class ProtocolRunner:
         self.started = time.perf_counter()
         self.stage_fraction = 0.0
         self.stage_results = []
+        self.on_stage_end = on_stage_end     # called with the runner after each completed stage
 
     # -- plumbing ----------------------------------------------------------------------------------
     def tick(self, fraction, message=""):
@@ -314,6 +315,10 @@ class ProtocolRunner:
                 self.stage_results.append({"index": index, "kind": stage.kind, "first_row": first,
                                            "rows": len(self.recorder) - first,
                                            "steps": self.sim.step - started, **outcome})
+            self.stage_index = index + 1          # what a checkpoint taken now resumes from
+            if self.on_stage_end is not None:
+                self.on_stage_end(self)
+            self.stage_index = index
             self.tick(1.0, f"{stage.kind} done")
         self.stage_index = len(self.spec.protocol)
 

@@ -252,3 +252,36 @@ def read_stages(path):
     with h5py.File(path, "r") as f:
         st = f["stages"].attrs
         return [json.loads(st[f"{i:03d}"]) for i in range(int(st["count"]))]
+
+
+def save_checkpoint(path, spec, runner):
+    """Everything a run needs to continue after its last completed stage, written atomically."""
+    def write(tmp):
+        with h5py.File(tmp, "w") as f:
+            f.attrs["spec"] = spec.model_dump_json()
+            f.attrs["stage_index"] = runner.stage_index
+            f.attrs["stage_results"] = _json_attr(runner.stage_results)
+            write_state(f.create_group(STATE_GROUP), runner.sim.state())
+            rows = f.create_group("rows")
+            for k, v in runner.recorder.columns().items():
+                rows.create_dataset(k, data=v)
+            snaps = f.create_group("snapshots")
+            for n, (step, time, value) in enumerate(runner.recorder.snapshots):
+                d = snaps.create_dataset(f"{n:06d}", data=value)
+                d.attrs["step"] = step
+                d.attrs["time"] = time
+    atomic_write(path, write, suffix=".h5")
+
+
+def load_checkpoint(path, spec, runner):
+    """Restore a ``save_checkpoint`` file into a fresh runner of the same spec."""
+    with h5py.File(path, "r") as f:
+        if f.attrs["spec"] != spec.model_dump_json():
+            raise ValueError(f"{path}: the checkpoint belongs to a different spec")
+        runner.sim.load_state(read_state(f[STATE_GROUP]))
+        runner.stage_index = int(f.attrs["stage_index"])
+        runner.stage_results = json.loads(f.attrs["stage_results"])
+        for k in runner.recorder.rows:
+            runner.recorder.rows[k] = list(f["rows"][k][()])
+        runner.recorder.snapshots = [(int(d.attrs["step"]), float(d.attrs["time"]), d[()])
+                                     for _, d in sorted(f["snapshots"].items())]

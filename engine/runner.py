@@ -42,10 +42,20 @@ class RunOutcome:
         self.paths = paths
 
 
-def run_spec(spec: Spec, output=None, progress=None, plots=None):
-    """Run ``spec``; with ``output`` write the HDF5 result (+ XDMF, + PNG plots unless disabled)."""
+def run_spec(spec: Spec, output=None, progress=None, plots=None, checkpoint=None):
+    """Run ``spec``; with ``output`` write the HDF5 result (+ XDMF, + PNG plots unless disabled).
+
+    With ``checkpoint`` (a path), the full state and everything recorded are saved there (atomically)
+    after every completed stage, and a run that finds the file resumes after the last saved stage: a
+    redelivered job gives the same result as an uninterrupted one (bitwise: chunked runs are exact).
+    """
     scene, sim = make_simulation(spec)
     runner = ProtocolRunner(spec, scene, sim, progress=progress)
+    if checkpoint is not None:
+        from .results import load_checkpoint, save_checkpoint
+        if os.path.exists(checkpoint):
+            load_checkpoint(checkpoint, spec, runner)
+        runner.on_stage_end = lambda r: save_checkpoint(checkpoint, spec, r)
     started = time.perf_counter()
     status, reason = "completed", None
     try:

@@ -103,8 +103,6 @@ class _Length(_Strict):
 class FixedLength(_Strict):
     kind: Literal["fixed"] = "fixed"
     value: float = Field(0.36e-3, gt=0, le=0.1, description="fibre length, m")
-    min: float = 0.0
-    max: float = math.inf
 
 
 class NormalLength(_Length):

@@ -152,3 +152,22 @@ def test_cli_run_show_plot(tmp_path):
 def test_bad_protocol_and_network_specs_are_refused(change, message):
     with pytest.raises(ValidationError, match=message):
         Spec.model_validate({**TINY, **change})
+
+
+def test_a_run_resumed_from_its_stage_checkpoint_matches_an_uninterrupted_run(tiny_run, tmp_path):
+    """A job stopped after its first stage and started again from the checkpoint (as a redelivered
+    worker task does) ends bitwise where the uninterrupted run ended."""
+    spec, whole, _ = tiny_run
+    checkpoint = tmp_path / "job.ckpt.h5"
+
+    def stop_after_deposit(stage, fraction, message):
+        return stage >= 1
+
+    first = run_spec(spec, progress=stop_after_deposit, checkpoint=str(checkpoint))
+    assert first.summary["status"] == "cancelled" and checkpoint.exists()
+    resumed = run_spec(spec, output=str(tmp_path / "resumed.h5"), checkpoint=str(checkpoint), plots=False)
+    assert resumed.summary["status"] == "completed"
+    assert resumed.sim.step == whole.sim.step
+    assert np.array_equal(resumed.sim.particles.position, whole.sim.particles.position)
+    a, b = resumed.runner.recorder.columns(), whole.runner.recorder.columns()
+    assert np.array_equal(a["pressure_top_pa"], b["pressure_top_pa"])

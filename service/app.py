@@ -1,0 +1,412 @@
+"""The REST API (FastAPI; OpenAPI at /docs). Job lifecycle shaped after OGC API - Processes.
+
+Every route is thin: validate (the engine's pydantic Spec, declared once), check the caller's rights and
+limits, read or write the catalog, hand job ids to the dispatcher. Results are served from the HDF5 file
+(source of truth) with a sha256 ETag and Range support.
+"""
+import csv
+import io
+import itertools
+import json
+import math
+import os
+import re
+
+import h5py
+from fastapi import Depends, FastAPI, Header, HTTPException, Query, Request
+from fastapi.responses import JSONResponse, Response, StreamingResponse
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from sqlalchemy import func, select
+
+from engine.spec import Spec
+
+from .catalog import ACTIVE, METRICS, STATUSES, Catalog, Job, Sweep, indexed_fields, now
+from .settings import Settings
+
+
+class JobRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    spec: Spec
+    tags: list[str] = Field([], max_length=20, description="free labels to filter by")
+
+
+class SweepRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    base: dict = Field(description="a spec (JSON) that each combination starts from")
+    parameters: dict[str, list] = Field(description="dotted spec path -> values; one job per combination",
+                                        min_length=1)
+    tags: list[str] = Field([], max_length=20)
+
+
+def _iso(t):
+    return t.isoformat() if t else None
+
+
+def status_document(job, base=""):
+    href = f"{base}/jobs/{job.id}"
+    links = [{"href": href, "rel": "self", "type": "application/json"}]
+    if job.result_path:
+        links += [{"href": f"{href}/results", "rel": "results", "type": "application/json"},
+                  {"href": f"{href}/results/result.h5", "rel": "enclosure", "type": "application/x-hdf5"}]
+    return {"jobID": job.id, "status": job.status, "progress": job.progress, "stage": job.stage,
+            "message": job.message, "created": _iso(job.created), "started": _iso(job.started),
+            "finished": _iso(job.finished), "updated": _iso(job.updated), "eta_s": job.eta_s,
+            "attempts": job.attempts, "tags": job.tags, "sweepID": job.sweep_id, "links": links}
+
+
+def _set_path(document, path, value):
+    keys = path.split(".")
+    node = document
+    for k in keys[:-1]:
+        if isinstance(node, list):
+            node = node[int(k)]
+        else:
+            node = node.setdefault(k, {})
+    if isinstance(node, list):
+        node[int(keys[-1])] = value
+    else:
+        node[keys[-1]] = value
+
+
+class _BodyLimit:
+    """ASGI middleware: 413 for request bodies above the limit (declared or streamed)."""
+
+    def __init__(self, app, limit):
+        self.app = app
+        self.limit = limit
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        declared = dict(scope.get("headers") or {}).get(b"content-length")
+        if declared is not None and declared.isdigit() and int(declared) > self.limit:
+            return await self._reject(send)
+        seen = 0
+
+        async def limited():
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > self.limit:
+                    raise _TooLarge()
+            return message
+        try:
+            await self.app(scope, limited, send)
+        except _TooLarge:
+            await self._reject(send)
+
+    async def _reject(self, send):
+        body = json.dumps({"detail": f"request body above the limit of {self.limit} bytes"}).encode()
+        await send({"type": "http.response.start", "status": 413,
+                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+        await send({"type": "http.response.body", "body": body})
+
+
+class _TooLarge(Exception):
+    pass
+
+
+def create_app(settings: Settings | None = None, dispatcher=None):
+    """The API on ``settings``' catalog. ``dispatcher(job_id)`` queues a job (Celery or embedded)."""
+    settings = settings or Settings()
+    catalog = Catalog(settings.database_url)
+    app = FastAPI(title="fibredem", version="0.1.0",
+                  description="DEM simulations of fibre networks: submit a spec, follow the job, fetch results.")
+    app.state.settings = settings
+    app.state.catalog = catalog
+    app.state.dispatch = dispatcher or (lambda job_id: None)
+    app.add_middleware(_BodyLimit, limit=settings.max_body_bytes)
+
+    def user(authorization: str | None = Header(None)):
+        if not settings.auth:
+            return catalog.local_user()
+        if not authorization or not authorization.lower().startswith("bearer "):
+            raise HTTPException(401, "missing bearer token (Authorization: Bearer <token>)",
+                                headers={"WWW-Authenticate": "Bearer"})
+        found = catalog.user_for_token(authorization.split(None, 1)[1].strip())
+        if found is None:
+            raise HTTPException(401, "unknown token", headers={"WWW-Authenticate": "Bearer"})
+        return found
+
+    def own_job(session, job_id, owner):
+        job = session.get(Job, job_id)
+        if job is None or job.owner_id != owner.id:
+            raise HTTPException(404, f"no job {job_id}")     # another user's job does not exist for you
+        return job
+
+    def check_limits(spec, where="spec"):
+        n = spec.sphere_count()
+        if n is not None and n > settings.max_spheres:
+            raise HTTPException(422, [{"loc": ["body", where, "network"], "input": n,
+                                       "msg": f"{n} spheres is above this server's limit of {settings.max_spheres}"}])
+        for k, stage in enumerate(spec.protocol):
+            t = getattr(stage, "time", None)
+            if t is not None and t > settings.max_simulated_time_s:
+                raise HTTPException(422, [{"loc": ["body", where, "protocol", k, "time"], "input": t,
+                                           "msg": f"simulated time above this server's limit of "
+                                                  f"{settings.max_simulated_time_s:g} s"}])
+        if spec.network.kind == "result":
+            raise HTTPException(422, [{"loc": ["body", where, "network", "kind"], "input": "result",
+                                       "msg": "result networks read server files: submit the network explicitly"}])
+
+    def check_quota(session, owner, adding=1):
+        active = session.scalar(select(func.count()).select_from(Job).where(
+            Job.owner_id == owner.id, Job.status.in_(ACTIVE)))
+        if active + adding > settings.max_queued_per_user:
+            raise HTTPException(429, f"{active} jobs queued or running; the quota is {settings.max_queued_per_user}")
+
+    def new_job(session, owner, spec, tags, **extra):
+        job = Job(owner_id=owner.id, spec=json.loads(spec.model_dump_json()), tags=tags, **indexed_fields(spec),
+                  **extra)
+        session.add(job)
+        return job
+
+    @app.post("/jobs", status_code=201)
+    def submit(body: JobRequest, request: Request, owner=Depends(user),
+               idempotency_key: str | None = Header(None, max_length=200)):
+        check_limits(body.spec)
+        with catalog.session() as s, s.begin():
+            if idempotency_key:
+                existing = s.scalar(select(Job).where(Job.owner_id == owner.id,
+                                                      Job.idempotency_key == idempotency_key))
+                if existing is not None:
+                    return JSONResponse(status_document(existing), status_code=200,
+                                        headers={"Location": f"/jobs/{existing.id}"})
+            check_quota(s, owner)
+            job = new_job(s, owner, body.spec, body.tags, idempotency_key=idempotency_key)
+            s.flush()
+            doc = status_document(job)
+            job_id = job.id
+        app.state.dispatch(job_id)
+        return JSONResponse(doc, status_code=201, headers={"Location": f"/jobs/{job_id}"})
+
+    @app.get("/jobs/{job_id}")
+    def job_status(job_id: str, owner=Depends(user)):
+        with catalog.session() as s:
+            return status_document(own_job(s, job_id, owner))
+
+    metric_pattern = re.compile(r"^([a-z_0-9]+):([^:]*):([^:]*)$")
+
+    @app.get("/jobs")
+    def list_jobs(owner=Depends(user), status: list[str] = Query([]), tag: str | None = None,
+                  created_after: str | None = None, created_before: str | None = None,
+                  fibre_length_min: float | None = None, fibre_length_max: float | None = None,
+                  fibre_count: int | None = None, adhesion: bool | None = None,
+                  metric: list[str] = Query([], description="NAME:MIN:MAX (either bound may be empty)"),
+                  sort: str = "-created", limit: int = Query(50, ge=1, le=500), offset: int = Query(0, ge=0)):
+        q = select(Job).where(Job.owner_id == owner.id)
+        for st in status:
+            if st not in STATUSES:
+                raise HTTPException(422, [{"loc": ["query", "status"], "input": st, "msg": f"one of {STATUSES}"}])
+        if status:
+            q = q.where(Job.status.in_(status))
+        import datetime as dt
+        for name, value, op in (("created_after", created_after, "ge"), ("created_before", created_before, "le")):
+            if value is not None:
+                try:
+                    t = dt.datetime.fromisoformat(value)
+                except ValueError:
+                    raise HTTPException(422, [{"loc": ["query", name], "input": value, "msg": "ISO 8601 time"}])
+                if t.tzinfo is None:
+                    t = t.replace(tzinfo=dt.timezone.utc)
+                q = q.where(Job.created >= t if op == "ge" else Job.created <= t)
+        if fibre_length_min is not None:
+            q = q.where(Job.fibre_length_m >= fibre_length_min)
+        if fibre_length_max is not None:
+            q = q.where(Job.fibre_length_m <= fibre_length_max)
+        if fibre_count is not None:
+            q = q.where(Job.fibre_count == fibre_count)
+        if adhesion is not None:
+            q = q.where(Job.adhesion == adhesion)
+        for m in metric:
+            match = metric_pattern.match(m)
+            if not match or match.group(1) not in METRICS:
+                raise HTTPException(422, [{"loc": ["query", "metric"], "input": m,
+                                           "msg": f"NAME:MIN:MAX with NAME one of {METRICS}"}])
+            column = getattr(Job, match.group(1))
+            try:
+                lo = float(match.group(2)) if match.group(2) else None
+                hi = float(match.group(3)) if match.group(3) else None
+            except ValueError:
+                raise HTTPException(422, [{"loc": ["query", "metric"], "input": m, "msg": "bounds must be numbers"}])
+            if lo is not None:
+                q = q.where(column >= lo)
+            if hi is not None:
+                q = q.where(column <= hi)
+        key = sort.lstrip("-")
+        sortable = ("created", "updated", "progress", "status", "fibre_length_m", "fibre_count") + METRICS
+        if key not in sortable:
+            raise HTTPException(422, [{"loc": ["query", "sort"], "input": sort, "msg": f"one of {sortable}"}])
+        column = getattr(Job, key)
+        q = q.order_by(column.desc() if sort.startswith("-") else column.asc(), Job.id)
+        with catalog.session() as s:
+            jobs = s.scalars(q).all()
+            if tag is not None:
+                jobs = [j for j in jobs if tag in (j.tags or [])]
+            total = len(jobs)
+            page = jobs[offset:offset + limit]
+            items = []
+            for j in page:
+                doc = status_document(j)
+                doc["metrics"] = {m: getattr(j, m) for m in METRICS}
+                doc["fibre_length_m"] = j.fibre_length_m
+                items.append(doc)
+        return {"jobs": items, "total": total, "limit": limit, "offset": offset}
+
+    def finished_result(s, job_id, owner):
+        job = own_job(s, job_id, owner)
+        if not job.result_path or not os.path.exists(job.result_path):
+            raise HTTPException(409, f"job {job_id} has no result file yet (status {job.status})")
+        return job
+
+    @app.get("/jobs/{job_id}/results")
+    def results(job_id: str, owner=Depends(user)):
+        with catalog.session() as s:
+            job = finished_result(s, job_id, owner)
+            base = f"/jobs/{job_id}/results"
+            plots = sorted(p for p in os.listdir(os.path.dirname(job.result_path)) if p.endswith(".png"))
+            return {"jobID": job_id, "status": job.status, "summary": job.summary,
+                    "sha256": job.result_sha256, "bytes": job.result_bytes,
+                    "links": {"hdf5": f"{base}/result.h5", "curves_json": f"{base}/curves?format=json",
+                              "curves_csv": f"{base}/curves?format=csv",
+                              "plots": [f"{base}/plots/{p}" for p in plots]}}
+
+    @app.get("/jobs/{job_id}/results/result.h5")
+    def download(job_id: str, owner=Depends(user), range_header: str | None = Header(None, alias="range"),
+                 if_none_match: str | None = Header(None)):
+        with catalog.session() as s:
+            job = finished_result(s, job_id, owner)
+            path, size, etag = job.result_path, job.result_bytes, f'"{job.result_sha256}"'
+        if if_none_match == etag:
+            return Response(status_code=304, headers={"ETag": etag})
+        start, end, status = 0, size - 1, 200
+        if range_header:
+            match = re.match(r"bytes=(\d*)-(\d*)$", range_header.strip())
+            if not match or (not match.group(1) and not match.group(2)):
+                raise HTTPException(416, "Range must be bytes=START-END", headers={"Content-Range": f"bytes */{size}"})
+            if match.group(1):
+                start = int(match.group(1))
+                end = min(int(match.group(2)), size - 1) if match.group(2) else size - 1
+            else:
+                start = max(size - int(match.group(2)), 0)
+            if start > end or start >= size:
+                raise HTTPException(416, "range not satisfiable", headers={"Content-Range": f"bytes */{size}"})
+            status = 206
+
+        def body():
+            with open(path, "rb") as f:
+                f.seek(start)
+                left = end - start + 1
+                while left > 0:
+                    block = f.read(min(1 << 20, left))
+                    if not block:
+                        break
+                    left -= len(block)
+                    yield block
+        headers = {"ETag": etag, "Content-Length": str(end - start + 1), "Accept-Ranges": "bytes",
+                   "Content-Disposition": f'attachment; filename="{job_id}.h5"'}
+        if status == 206:
+            headers["Content-Range"] = f"bytes {start}-{end}/{size}"
+        return StreamingResponse(body(), status_code=status, media_type="application/x-hdf5", headers=headers)
+
+    @app.get("/jobs/{job_id}/results/curves")
+    def curves(job_id: str, owner=Depends(user), format: str = Query("json", pattern="^(json|csv)$")):
+        with catalog.session() as s:
+            job = finished_result(s, job_id, owner)
+            path = job.result_path
+        with h5py.File(path, "r") as f:
+            names = json.loads(f["curves"].attrs["columns"])
+            cols = {k: f["curves"][k][()].tolist() for k in names}
+        if format == "json":
+            clean = {k: [None if (isinstance(x, float) and not math.isfinite(x)) else x for x in v]
+                     for k, v in cols.items()}
+            return clean
+        out = io.StringIO()
+        writer = csv.writer(out)
+        writer.writerow(names)
+        writer.writerows(zip(*[cols[k] for k in names]))
+        return Response(out.getvalue(), media_type="text/csv")
+
+    @app.get("/jobs/{job_id}/results/plots/{name}")
+    def plot(job_id: str, name: str, owner=Depends(user)):
+        if not re.fullmatch(r"[A-Za-z0-9_.-]+\.png", name):
+            raise HTTPException(404, f"no plot {name}")
+        with catalog.session() as s:
+            job = finished_result(s, job_id, owner)
+            path = os.path.join(os.path.dirname(job.result_path), name)
+        if not os.path.exists(path):
+            raise HTTPException(404, f"no plot {name}")
+        with open(path, "rb") as f:
+            return Response(f.read(), media_type="image/png")
+
+    @app.delete("/jobs/{job_id}")
+    def cancel(job_id: str, owner=Depends(user)):
+        with catalog.session() as s, s.begin():
+            job = own_job(s, job_id, owner)
+            if job.status == "accepted":
+                job.status = "dismissed"
+                job.cancel_requested = True
+                job.message = "cancelled before it started"
+                job.finished = job.updated = now()
+            elif job.status == "running":
+                job.cancel_requested = True     # the worker stops after its current chunk
+                job.message = "cancel requested"
+                job.updated = now()
+            else:
+                job.status = "dismissed"
+                job.updated = now()
+            return status_document(job)
+
+    @app.post("/sweeps", status_code=201)
+    def sweep(body: SweepRequest, owner=Depends(user)):
+        names = list(body.parameters)
+        combos = list(itertools.product(*[body.parameters[n] for n in names]))
+        if len(combos) > settings.max_sweep_jobs:
+            raise HTTPException(422, [{"loc": ["body", "parameters"], "input": len(combos),
+                                       "msg": f"{len(combos)} combinations; at most {settings.max_sweep_jobs}"}])
+        specs = []
+        for values in combos:
+            document = json.loads(json.dumps(body.base))
+            try:
+                for n, v in zip(names, values):
+                    _set_path(document, n, v)
+            except (KeyError, IndexError, ValueError, TypeError) as err:
+                raise HTTPException(422, [{"loc": ["body", "parameters", n], "input": v,
+                                           "msg": f"cannot set {n}: {err}"}])
+            try:
+                spec = Spec.model_validate(document)
+            except ValidationError as err:
+                raise HTTPException(422, [{"loc": ["body", "base", *e["loc"]], "input": e.get("input"),
+                                           "msg": e["msg"] + f" (with {dict(zip(names, values))})"}
+                                          for e in err.errors(include_url=False)])
+            check_limits(spec, where="base")
+            specs.append((spec, dict(zip(names, values))))
+        with catalog.session() as s, s.begin():
+            check_quota(s, owner, adding=len(specs))
+            sw = Sweep(owner_id=owner.id, parameters=body.parameters)
+            s.add(sw)
+            s.flush()
+            jobs = [new_job(s, owner, spec, body.tags, sweep_id=sw.id, sweep_values=values)
+                    for spec, values in specs]
+            s.flush()
+            ids = [j.id for j in jobs]
+            sweep_id = sw.id
+        for job_id in ids:
+            app.state.dispatch(job_id)
+        return JSONResponse({"sweepID": sweep_id, "jobs": ids}, status_code=201,
+                            headers={"Location": f"/sweeps/{sweep_id}"})
+
+    @app.get("/sweeps/{sweep_id}")
+    def sweep_table(sweep_id: str, owner=Depends(user)):
+        with catalog.session() as s:
+            sw = s.get(Sweep, sweep_id)
+            if sw is None or sw.owner_id != owner.id:
+                raise HTTPException(404, f"no sweep {sweep_id}")
+            jobs = s.scalars(select(Job).where(Job.sweep_id == sweep_id).order_by(Job.created, Job.id)).all()
+            rows = [{"jobID": j.id, "status": j.status, "progress": j.progress, **(j.sweep_values or {}),
+                     **{m: getattr(j, m) for m in METRICS}} for j in jobs]
+        return {"sweepID": sweep_id, "parameters": sw.parameters, "columns": list(rows[0]) if rows else [],
+                "rows": rows}
+
+    return app

@@ -1,0 +1,148 @@
+"""The job catalog: users, jobs and sweeps in a SQL database through SQLAlchemy (SQLite by default,
+PostgreSQL by URL). The HDF5 file stays the source of truth for results; the catalog indexes a few
+spec fields and summary metrics as columns so that designers can filter and sort across jobs."""
+import datetime as dt
+import hashlib
+import secrets
+import uuid
+
+from sqlalchemy import (JSON, Boolean, DateTime, Float, ForeignKey, Integer, String, Text, UniqueConstraint,
+                        create_engine, event, select)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, sessionmaker
+
+STATUSES = ("accepted", "running", "successful", "failed", "dismissed")
+ACTIVE = ("accepted", "running")
+
+#: Summary metrics indexed as columns (name in the summary -> column), filterable as metric ranges.
+METRICS = ("settled_svf", "unloaded_svf", "threshold_svf", "van_wyk_n", "max_pressure_pa", "final_svf",
+           "final_contacts_per_fibre", "deposited_contacts_per_fibre")
+#: Spec fields indexed as columns, filterable by value or range.
+SPEC_FIELDS = ("fibre_count", "fibre_length_m", "spheres", "friction", "adhesion")
+
+
+def now():
+    return dt.datetime.now(dt.timezone.utc)
+
+
+def hash_token(token):
+    return hashlib.sha256(token.encode()).hexdigest()
+
+
+class Base(DeclarativeBase):
+    pass
+
+
+class User(Base):
+    __tablename__ = "users"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(200), unique=True)
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True, index=True)
+    created: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=now)
+
+
+class Sweep(Base):
+    __tablename__ = "sweeps"
+    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=lambda: uuid.uuid4().hex)
+    owner_id: Mapped[int] = mapped_column(ForeignKey("users.id"), index=True)
+    parameters: Mapped[dict] = mapped_column(JSON)
+    created: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=now)
+
+
+class Job(Base):
+    __tablename__ = "jobs"
+    __table_args__ = (UniqueConstraint("owner_id", "idempotency_key"),)
+    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=lambda: uuid.uuid4().hex)
+    owner_id: Mapped[int] = mapped_column(ForeignKey("users.id"), index=True)
+    idempotency_key: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    sweep_id: Mapped[str | None] = mapped_column(ForeignKey("sweeps.id"), nullable=True, index=True)
+    sweep_values: Mapped[dict | None] = mapped_column(JSON, nullable=True)
+    spec: Mapped[dict] = mapped_column(JSON)
+    tags: Mapped[list] = mapped_column(JSON, default=list)
+    status: Mapped[str] = mapped_column(String(16), default="accepted", index=True)
+    progress: Mapped[float] = mapped_column(Float, default=0.0)
+    stage: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    message: Mapped[str | None] = mapped_column(Text, nullable=True)
+    eta_s: Mapped[float | None] = mapped_column(Float, nullable=True)
+    cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    created: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=now, index=True)
+    started: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    finished: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    updated: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=now)
+    result_path: Mapped[str | None] = mapped_column(Text, nullable=True)
+    result_sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    result_bytes: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    summary: Mapped[dict | None] = mapped_column(JSON, nullable=True)
+    # Indexed spec fields.
+    fibre_count: Mapped[int | None] = mapped_column(Integer, nullable=True, index=True)
+    fibre_length_m: Mapped[float | None] = mapped_column(Float, nullable=True, index=True)
+    spheres: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    friction: Mapped[float | None] = mapped_column(Float, nullable=True)
+    adhesion: Mapped[bool] = mapped_column(Boolean, default=False)
+    # Indexed summary metrics.
+    settled_svf: Mapped[float | None] = mapped_column(Float, nullable=True)
+    unloaded_svf: Mapped[float | None] = mapped_column(Float, nullable=True, index=True)
+    threshold_svf: Mapped[float | None] = mapped_column(Float, nullable=True)
+    van_wyk_n: Mapped[float | None] = mapped_column(Float, nullable=True)
+    max_pressure_pa: Mapped[float | None] = mapped_column(Float, nullable=True)
+    final_svf: Mapped[float | None] = mapped_column(Float, nullable=True)
+    final_contacts_per_fibre: Mapped[float | None] = mapped_column(Float, nullable=True)
+    deposited_contacts_per_fibre: Mapped[float | None] = mapped_column(Float, nullable=True)
+
+
+class Catalog:
+    """Sessions on one database; creates the tables it needs."""
+
+    def __init__(self, url):
+        self.url = url
+        kwargs = {"pool_pre_ping": True}
+        if url.startswith("sqlite"):
+            kwargs["connect_args"] = {"check_same_thread": False, "timeout": 30}
+        self.engine = create_engine(url, **kwargs)
+        if url.startswith("sqlite"):
+            @event.listens_for(self.engine, "connect")
+            def _wal(dbapi_connection, record):
+                cur = dbapi_connection.cursor()
+                cur.execute("PRAGMA journal_mode=WAL")   # readers do not block the worker's writes
+                cur.close()
+        Base.metadata.create_all(self.engine)
+        self.session = sessionmaker(self.engine, expire_on_commit=False)
+
+    def add_user(self, name):
+        """Create a user; returns the token (shown once, stored hashed)."""
+        token = "fd_" + secrets.token_urlsafe(32)
+        with self.session() as s, s.begin():
+            if s.scalar(select(User).where(User.name == name)) is not None:
+                raise ValueError(f"user {name!r} exists")
+            s.add(User(name=name, token_hash=hash_token(token)))
+        return token
+
+    def user_for_token(self, token):
+        with self.session() as s:
+            return s.scalar(select(User).where(User.token_hash == hash_token(token)))
+
+    def local_user(self):
+        """The user an unauthenticated loopback server acts as."""
+        with self.session() as s, s.begin():
+            user = s.scalar(select(User).where(User.name == "local"))
+            if user is None:
+                user = User(name="local", token_hash=hash_token(secrets.token_urlsafe(32)))
+                s.add(user)
+            return user
+
+
+def indexed_fields(spec):
+    """Spec columns of a job from its validated spec."""
+    net = spec.network
+    out = {"spheres": spec.sphere_count(), "friction": spec.material.friction, "adhesion": False,
+           "fibre_count": None, "fibre_length_m": None}
+    if net.kind == "generated":
+        length = net.fibres.length
+        out["fibre_count"] = net.fibres.count
+        out["fibre_length_m"] = length.value if length.kind == "fixed" else (
+            length.mean if length.kind != "table" else
+            sum(a * w for a, w in zip(length.lengths, length.weights)) / sum(length.weights))
+    elif net.kind == "explicit":
+        out["fibre_count"] = len(net.fibres)
+        out["fibre_length_m"] = sum(len(f.centres) for f in net.fibres) * spec.material.diameter / len(net.fibres)
+    return out

@@ -1,0 +1,166 @@
+"""``fibredem``: the engine's commands (run, validate, show, plot, schema) plus the service's:
+serve, worker, user add, submit, and the demo (a whole job through the embedded service)."""
+import ipaddress
+import json
+import os
+import socket
+import sys
+import threading
+import time
+
+
+def _loopback(host):
+    try:
+        return ipaddress.ip_address(socket.gethostbyname(host)).is_loopback
+    except (OSError, ValueError):
+        return False
+
+
+def _serve(args):
+    import uvicorn
+
+    from .server import build_app
+    from .settings import Settings
+
+    settings = Settings()
+    if not settings.auth and not _loopback(args.host):
+        print(f"refusing to serve on {args.host} without authentication: unset FIBREDEM_AUTH=0 or bind to "
+              f"127.0.0.1", file=sys.stderr)
+        return 2
+    mode = f"Celery workers via {settings.broker_url}" if settings.broker_url else "embedded worker"
+    print(f"fibredem API on http://{args.host}:{args.port} ({mode}; catalog {settings.database_url}; "
+          f"results in {settings.jobs_dir})", file=sys.stderr)
+    uvicorn.run(build_app(settings), host=args.host, port=args.port, log_level="warning")
+    return 0
+
+
+def _worker(args):
+    from worker.tasks import app
+
+    argv = ["worker", "--loglevel", "INFO", "-Q", "fibredem", "--concurrency", str(args.concurrency),
+            "--pool", "prefork" if args.concurrency > 1 else "solo"]
+    app.worker_main(argv)
+    return 0
+
+
+def _user_add(args):
+    from .catalog import Catalog
+    from .settings import Settings
+
+    token = Catalog(Settings().database_url).add_user(args.name)
+    print(token)
+    return 0
+
+
+def _progress_printer():
+    from tqdm import tqdm
+    bar = tqdm(total=100.0, file=sys.stderr, bar_format="{l_bar}{bar}| {elapsed}<{remaining}")
+
+    def show(doc):
+        bar.n = min(float(doc.get("progress") or 0.0), 100.0)
+        bar.set_description_str(f"{doc['status']} {doc.get('stage') or ''} {doc.get('message') or ''}"[:60])
+        bar.refresh()
+    return bar, show
+
+
+def _submit(args):
+    from .client import Client
+
+    with open(args.spec) as f:
+        spec = json.load(f)
+    client = Client(args.server, token=args.token)
+    doc = client.submit(spec, tags=args.tag or [], idempotency_key=args.idempotency_key)
+    print(f"job {doc['jobID']}: {doc['status']}", file=sys.stderr)
+    if not args.wait:
+        print(json.dumps(doc, indent=2))
+        return 0
+    bar, show = _progress_printer()
+    final = client.wait(doc["jobID"], progress=show)
+    bar.close()
+    if args.output and final["status"] in ("successful", "dismissed"):
+        client.download(doc["jobID"], args.output)
+        print(f"result: {args.output}", file=sys.stderr)
+    print(json.dumps(client.results(doc["jobID"])["summary"] if final["status"] != "failed" else final, indent=2))
+    return 0 if final["status"] == "successful" else 3
+
+
+def _demo(args):
+    """The README's first command: start the embedded service on a free loopback port, submit the demo
+    spec over HTTP, follow its progress, download the result and print the metrics and the files."""
+    import uvicorn
+
+    from engine.cli import _print_summary
+    from engine.demo import DEMO_SPEC
+
+    from .client import Client
+    from .server import build_app
+    from .settings import Settings
+
+    directory = os.path.abspath(args.directory)
+    os.environ.setdefault("FIBREDEM_AUTH", "0")
+    settings = Settings(data_dir=directory, broker_url="", auth=False)
+    app = build_app(settings)
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    while not server.started:
+        time.sleep(0.05)
+    url = f"http://127.0.0.1:{port}"
+    print(f"fibredem demo: embedded service at {url} (catalog and results in {directory})")
+    print(f"submitting: {DEMO_SPEC['network']['fibres']['count']} fibres deposited, compressed to "
+          f"{DEMO_SPEC['protocol'][1]['target_pressure']:g} Pa and unloaded")
+    client = Client(url)
+    doc = client.submit(DEMO_SPEC, tags=["demo"])
+    bar, show = _progress_printer()
+    final = client.wait(doc["jobID"], progress=show, poll_s=0.5)
+    bar.close()
+    if final["status"] != "successful":
+        print(f"job {doc['jobID']} {final['status']}: {final['message']}", file=sys.stderr)
+        server.should_exit = True
+        return 3
+    results = client.results(doc["jobID"])
+    job_dir = settings.job_dir(doc["jobID"])
+    files = {"hdf5": os.path.join(job_dir, "result.h5"), "xdmf": os.path.join(job_dir, "result.xdmf"),
+             "plots": [os.path.join(job_dir, os.path.basename(p)) for p in results["links"]["plots"]]}
+    _print_summary(results["summary"], files)
+    server.should_exit = True
+    thread.join(timeout=10)
+    return 0
+
+
+def main(argv=None):
+    from engine.cli import build_parser
+
+    parser, sub = build_parser()
+    demo = sub.choices["demo"]
+    demo.set_defaults(func=_demo)
+    serve = sub.add_parser("serve", help="run the API (embedded worker unless FIBREDEM_BROKER_URL is set)")
+    serve.add_argument("--host", default="127.0.0.1")
+    serve.add_argument("--port", type=int, default=8000)
+    serve.set_defaults(func=_serve)
+    worker = sub.add_parser("worker", help="run a Celery worker on FIBREDEM_BROKER_URL")
+    worker.add_argument("--concurrency", type=int, default=1)
+    worker.set_defaults(func=_worker)
+    user = sub.add_parser("user", help="manage API users")
+    user_sub = user.add_subparsers(dest="user_command", required=True)
+    add = user_sub.add_parser("add", help="create a user and print its API token")
+    add.add_argument("name")
+    add.set_defaults(func=_user_add)
+    submit = sub.add_parser("submit", help="submit a spec to a server")
+    submit.add_argument("spec")
+    submit.add_argument("--server", default=os.environ.get("FIBREDEM_SERVER", "http://127.0.0.1:8000"))
+    submit.add_argument("--token", default=None, help="API token (default: FIBREDEM_TOKEN)")
+    submit.add_argument("--tag", action="append")
+    submit.add_argument("--idempotency-key")
+    submit.add_argument("--wait", action="store_true", help="follow progress until the job ends")
+    submit.add_argument("-o", "--output", help="with --wait: download the HDF5 result here")
+    submit.set_defaults(func=_submit)
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

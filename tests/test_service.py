@@ -1,0 +1,289 @@
+"""The service end to end: real HTTP server processes, a real Redis broker and Celery worker process, a
+real catalog on SQLite and on PostgreSQL. Nothing is mocked."""
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import h5py
+import httpx
+import pytest
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.catalog import Catalog
+from service.client import Client
+from service.settings import Settings
+
+ROOT = Path(__file__).resolve().parents[1]
+POSTGRES = os.environ.get("FIBREDEM_TEST_POSTGRES", "postgresql+psycopg2://postgres@127.0.0.1:5432/test")
+REDIS = os.environ.get("FIBREDEM_TEST_REDIS", "redis://127.0.0.1:6379/9")
+
+#: A job of a few seconds: 24 fibres of 6 spheres deposited.
+FAST = {
+    "box": {"length": [0.13e-3, 0.13e-3, 1e-3]},
+    "material": {"restitution": 0.5},
+    "body": {"gravity": [0.0, 0.0, -200.0]},
+    "network": {"kind": "generated", "spawn_svf": 0.05,
+                "fibres": {"count": 24, "length": {"kind": "fixed", "value": 0.108e-3},
+                           "orientation": {"kind": "planar", "tilt": 0.3}, "shape": {"curl": 0.15}}},
+    "protocol": [{"kind": "deposit"}],
+    "outputs": {"plots": True},
+    "seed": 3,
+}
+#: A job that runs until cancelled: a 20-sphere fibre under gravity for 1 s of simulated time.
+LONG = {
+    "box": {"length": [1e-3, 1e-3, 1e-3], "periodic": [False, False, False]},
+    "network": {"kind": "explicit", "fibres": [{"centres": [[k * 18e-6, 0.0, 5e-4] for k in range(20)],
+                                                "constraints": [{"spheres": [0], "clamp": True}]}]},
+    "body": {"gravity": [0.0, 0.0, -9.81], "damping": 1e-7},
+    "protocol": [{"kind": "run", "time": 1.0}],
+    "numerics": {"chunk_steps": 5000},
+}
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _postgres_available():
+    try:
+        import sqlalchemy as sa
+        with sa.create_engine(POSTGRES).connect():
+            return True
+    except Exception:
+        return False
+
+
+def _fresh_postgres():
+    import sqlalchemy as sa
+    from service.catalog import Base
+    engine = sa.create_engine(POSTGRES)
+    Base.metadata.drop_all(engine)
+    engine.dispose()
+    return POSTGRES
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def database_url(request, tmp_path):
+    if request.param == "sqlite":
+        return "sqlite:///" + str(tmp_path / "catalog.db")
+    if not _postgres_available():
+        pytest.fail(f"PostgreSQL is not reachable at {POSTGRES} (.ci/run starts it)")
+    return _fresh_postgres()
+
+
+def _env(tmp_path, database_url, **extra):
+    env = dict(os.environ, FIBREDEM_DATA_DIR=str(tmp_path / "data"), FIBREDEM_DATABASE_URL=database_url,
+               FIBREDEM_PROGRESS_EVERY_S="0.2", NUMBA_NUM_THREADS="1", **extra)
+    return env
+
+
+class Server:
+    """``fibredem serve`` in a subprocess (and optionally ``fibredem worker``)."""
+
+    def __init__(self, tmp_path, database_url, broker=None, auth=True):
+        self.port = _free_port()
+        extra = {"FIBREDEM_BROKER_URL": broker or ""}
+        if not auth:
+            extra["FIBREDEM_AUTH"] = "0"
+        self.env = _env(tmp_path, database_url, **extra)
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.token = None
+        if auth:
+            self.token = subprocess.run([sys.executable, "-m", "service.cli", "user", "add", "alice"], env=self.env,
+                                        cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
+            self.other = subprocess.run([sys.executable, "-m", "service.cli", "user", "add", "bob"], env=self.env,
+                                        cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
+        self.procs = [subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(self.port)],
+                                       env=self.env, cwd=ROOT)]
+        if broker:
+            self.procs.append(subprocess.Popen([sys.executable, "-m", "service.cli", "worker"], env=self.env,
+                                               cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                httpx.get(self.url + "/docs", timeout=1.0)
+                break
+            except httpx.HTTPError:
+                if time.monotonic() > deadline:
+                    raise RuntimeError("server did not start")
+                time.sleep(0.2)
+
+    def client(self, token=None):
+        return Client(self.url, token=token or self.token)
+
+    def stop(self):
+        for p in self.procs:
+            p.send_signal(signal.SIGTERM)
+        for p in self.procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+@pytest.fixture
+def celery_server(tmp_path):
+    import redis
+    redis.Redis.from_url(REDIS).flushdb()
+    url = _fresh_postgres() if _postgres_available() else "sqlite:///" + str(tmp_path / "catalog.db")
+    server = Server(tmp_path, url, broker=REDIS)
+    yield server
+    server.stop()
+
+
+def test_celery_end_to_end_submit_progress_results_query_cancel_sweep(celery_server, tmp_path):
+    alice = celery_server.client()
+    first = alice.submit(FAST, tags=["e2e"])
+    assert first["status"] == "accepted"
+    seen = []
+    done = alice.wait(first["jobID"], progress=lambda d: seen.append(d["progress"]), poll_s=0.2, timeout_s=300)
+    assert done["status"] == "successful", done["message"]
+    assert seen == sorted(seen) and seen[-1] == 100.0
+    results = alice.results(first["jobID"])
+    assert results["summary"]["settled_svf"] > 0 and len(results["links"]["plots"]) == 3
+    path = alice.download(first["jobID"], str(tmp_path / "r.h5"))
+    with h5py.File(path) as f:
+        assert json.loads(f["summary"].attrs["json"])["settled_svf"] == results["summary"]["settled_svf"]
+
+    # A sweep over friction makes two jobs; its table holds their metrics.
+    sweep = alice.sweep(FAST, {"material.friction": [0.1, 0.5]})
+    for job_id in sweep["jobs"]:
+        assert alice.wait(job_id, poll_s=0.3, timeout_s=300)["status"] == "successful"
+    table = alice.sweep_table(sweep["sweepID"])
+    assert [r["material.friction"] for r in table["rows"]] == [0.1, 0.5]
+    assert all(r["settled_svf"] > 0 for r in table["rows"])
+
+    # Query across jobs by metric range and tag.
+    all_svf = sorted(r["settled_svf"] for r in table["rows"]) + [results["summary"]["settled_svf"]]
+    lo = min(all_svf)
+    found = alice.query(metric=f"settled_svf:{lo}:", status="successful")
+    assert found["total"] == 3
+    assert alice.query(tag="e2e")["total"] == 1
+    assert alice.query(metric=f"settled_svf:{max(all_svf) * 2}:")["total"] == 0
+
+    # Cancel a running job: it stops within 5 s and keeps what it computed.
+    long = alice.submit(LONG)
+    deadline = time.monotonic() + 120
+    while alice.status(long["jobID"])["progress"] <= 0.0:
+        assert time.monotonic() < deadline
+        time.sleep(0.2)
+    asked = time.monotonic()
+    alice.cancel(long["jobID"])
+    final = alice.wait(long["jobID"], poll_s=0.1, timeout_s=30)
+    assert final["status"] == "dismissed"
+    assert time.monotonic() - asked < 5.0
+    kept = alice.results(long["jobID"])
+    assert kept["summary"]["status"] == "cancelled" and kept["summary"]["steps"] > 0
+
+    # Another user sees none of it.
+    bob = celery_server.client(celery_server.other)
+    assert bob.query()["total"] == 0
+    assert bob.http.get(f"/jobs/{first['jobID']}").status_code == 404
+    assert bob.http.get(f"/jobs/{first['jobID']}/results/result.h5").status_code == 404
+    assert bob.http.delete(f"/jobs/{first['jobID']}").status_code == 404
+
+
+def test_embedded_end_to_end_with_range_download(tmp_path):
+    server = Server(tmp_path, "sqlite:///" + str(tmp_path / "catalog.db"), broker=None, auth=False)
+    try:
+        client = server.client()
+        job = client.submit(FAST)
+        again = client.submit(FAST, idempotency_key="k1")
+        assert client.submit(FAST, idempotency_key="k1")["jobID"] == again["jobID"]
+        assert client.wait(job["jobID"], poll_s=0.2, timeout_s=300)["status"] == "successful"
+        r = client.http.get(f"/jobs/{job['jobID']}/results/result.h5")
+        whole = r.content
+        assert r.headers["content-length"] == str(len(whole))
+        etag = r.headers["etag"]
+        part = client.http.get(f"/jobs/{job['jobID']}/results/result.h5", headers={"Range": "bytes=100-199"})
+        assert part.status_code == 206 and part.content == whole[100:200]
+        assert part.headers["content-range"] == f"bytes 100-199/{len(whole)}"
+        assert client.http.get(f"/jobs/{job['jobID']}/results/result.h5",
+                               headers={"If-None-Match": etag}).status_code == 304
+        csv_text = client.http.get(f"/jobs/{job['jobID']}/results/curves", params={"format": "csv"}).text
+        assert csv_text.splitlines()[0].startswith("stage,increment,step")
+    finally:
+        server.stop()
+
+
+@pytest.fixture
+def api(database_url, tmp_path):
+    settings = Settings(data_dir=str(tmp_path / "data"), database_url=database_url, broker_url="",
+                        max_queued_per_user=2, max_body_bytes=200_000, max_spheres=5000)
+    app = create_app(settings)      # no dispatcher: jobs stay accepted, which is what these tests need
+    catalog = app.state.catalog
+    tokens = {"alice": catalog.add_user("alice"), "bob": catalog.add_user("bob")}
+    client = TestClient(app)
+    return client, tokens
+
+
+def _auth(token):
+    return {"Authorization": f"Bearer {token}"}
+
+
+def test_errors_name_the_field_and_the_limit(api):
+    client, tokens = api
+    h = _auth(tokens["alice"])
+    bad = json.loads(json.dumps(FAST))
+    bad["material"]["diameter"] = -1.0
+    r = client.post("/jobs", json={"spec": bad}, headers=h)
+    assert r.status_code == 422
+    detail = r.json()["detail"][0]
+    assert detail["loc"][-2:] == ["material", "diameter"] and "greater than 0" in detail["msg"]
+    assert detail["input"] == -1.0
+    big = json.loads(json.dumps(FAST))
+    big["network"]["fibres"]["count"] = 10_000
+    r = client.post("/jobs", json={"spec": big}, headers=h)
+    assert r.status_code == 422 and "limit of 5000" in r.json()["detail"][0]["msg"]
+    assert client.post("/jobs", content=b"{not json", headers={**h, "content-type": "application/json"}
+                       ).status_code == 422
+    huge = {"spec": FAST, "tags": ["x" * 300_000]}
+    assert client.post("/jobs", json=huge, headers=h).status_code == 413
+    assert client.post("/jobs", json={"spec": FAST}).status_code == 401
+    assert client.post("/jobs", json={"spec": FAST}, headers=_auth("nope")).status_code == 401
+    assert client.get("/jobs", params={"metric": "bogus:1:2"}, headers=h).status_code == 422
+    assert client.get("/jobs", params={"sort": "password"}, headers=h).status_code == 422
+
+
+def test_quota_idempotency_and_ownership(api):
+    client, tokens = api
+    a, b = _auth(tokens["alice"]), _auth(tokens["bob"])
+    first = client.post("/jobs", json={"spec": FAST}, headers={**a, "Idempotency-Key": "same"})
+    assert first.status_code == 201 and first.headers["location"] == f"/jobs/{first.json()['jobID']}"
+    retry = client.post("/jobs", json={"spec": FAST}, headers={**a, "Idempotency-Key": "same"})
+    assert retry.status_code == 200 and retry.json()["jobID"] == first.json()["jobID"]
+    assert client.post("/jobs", json={"spec": FAST}, headers=a).status_code == 201
+    assert client.post("/jobs", json={"spec": FAST}, headers=a).status_code == 429
+    job_id = first.json()["jobID"]
+    assert client.get(f"/jobs/{job_id}", headers=b).status_code == 404
+    assert client.get("/jobs", headers=b).json()["total"] == 0
+    listed = client.get("/jobs", headers=a, params={"status": "accepted", "fibre_length_min": 1e-4}).json()
+    assert listed["total"] == 2
+    cancelled = client.delete(f"/jobs/{job_id}", headers=a).json()
+    assert cancelled["status"] == "dismissed"
+    assert client.post("/jobs", json={"spec": FAST}, headers=a).status_code == 201   # quota freed
+    assert client.get(f"/jobs/{job_id}/results", headers=a).status_code == 409
+
+
+def test_catalog_tokens_are_stored_hashed(database_url):
+    catalog = Catalog(database_url)
+    token = catalog.add_user(f"carol-{uuid.uuid4().hex[:6]}")
+    user = catalog.user_for_token(token)
+    assert user is not None and token not in user.token_hash and len(user.token_hash) == 64
+    assert catalog.user_for_token(token + "x") is None
+
+
+def test_serve_refuses_an_open_port_without_authentication(tmp_path):
+    env = _env(tmp_path, "sqlite:///" + str(tmp_path / "c.db"), FIBREDEM_AUTH="0")
+    r = subprocess.run([sys.executable, "-m", "service.cli", "serve", "--host", "0.0.0.0", "--port", "1"],
+                       env=env, cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "without authentication" in r.stderr

@@ -1,0 +1,162 @@
+"""Run one catalog job with the engine: the body of both the Celery task and the embedded worker.
+
+A job receives only its id. Between chunks the engine calls ``progress``: it writes progress, stage,
+message and ETA to the catalog (at most every ``progress_every_s``), and stops the run when the job's
+cancel flag is set or its wall-clock limit is passed. After every stage the full state is checkpointed
+(``engine.runner.run_spec(checkpoint=...)``), so a redelivered job resumes after its last completed
+stage and ends with the same result as an uninterrupted run. The result file is written to a temporary
+name and renamed; its sha256 and summary metrics go to the catalog.
+"""
+import datetime as dt
+import hashlib
+import os
+import time
+import traceback
+
+from sqlalchemy import select
+
+from service.catalog import METRICS, Job, now
+
+
+def _sha256(path):
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def claim(catalog, job_id, max_attempts):
+    """Mark the job running (one more attempt); None if it is not runnable any more."""
+    with catalog.session() as s, s.begin():
+        job = s.get(Job, job_id, with_for_update=True)
+        if job is None or job.status not in ("accepted", "running"):
+            return None
+        if job.cancel_requested:
+            job.status = "dismissed"
+            job.message = "cancelled before it started"
+            job.finished = job.updated = now()
+            return None
+        job.attempts += 1
+        if job.attempts > max_attempts:
+            job.status = "failed"
+            job.message = f"gave up after {max_attempts} attempts (the worker was lost each time)"
+            job.finished = job.updated = now()
+            return None
+        job.status = "running"
+        job.started = job.started or now()
+        job.updated = now()
+        return job.spec
+
+
+def execute_job(job_id, settings, catalog):
+    """Run the job to its end (successful, failed or dismissed). Returns the final status."""
+    from engine.errors import TimeStepError
+    from engine.runner import run_spec
+    from engine.spec import Spec
+
+    if settings.numba_threads:
+        import numba
+        numba.set_num_threads(min(settings.numba_threads, numba.config.NUMBA_NUM_THREADS))
+    spec_json = claim(catalog, job_id, settings.max_attempts)
+    if spec_json is None:
+        with catalog.session() as s:
+            job = s.get(Job, job_id)
+            return job.status if job else "missing"
+    try:
+        spec = Spec.model_validate(spec_json)
+    except Exception as err:     # a spec the API accepted but this engine version refuses
+        _finish(catalog, job_id, "failed", f"spec refused by the worker: {err}")
+        return "failed"
+    directory = settings.job_dir(job_id)
+    os.makedirs(directory, exist_ok=True)
+    output = os.path.join(directory, "result.h5")
+    checkpoint = os.path.join(directory, "checkpoint.h5")
+    started = time.monotonic()
+    state = {"last": 0.0, "cancel": False, "limit": False}
+    n_stages = len(spec.protocol)
+
+    def progress(stage, fraction, message):
+        t = time.monotonic()
+        if t - state["last"] < settings.progress_every_s and fraction < 1.0:
+            return state["cancel"] or state["limit"]
+        state["last"] = t
+        overall = (stage + fraction) / n_stages
+        elapsed = t - started
+        with catalog.session() as s, s.begin():
+            job = s.get(Job, job_id)
+            job.progress = round(100.0 * overall, 2)
+            job.stage = f"{stage + 1}/{n_stages} {spec.protocol[stage].kind}"
+            job.message = message
+            job.eta_s = elapsed * (1.0 - overall) / overall if overall > 0.01 else None
+            job.updated = now()
+            state["cancel"] = bool(job.cancel_requested)
+        if elapsed > settings.max_wall_clock_s:
+            state["limit"] = True
+        return state["cancel"] or state["limit"]
+
+    try:
+        outcome = run_spec(spec, output=output, progress=progress, checkpoint=checkpoint)
+    except (TimeStepError, ValueError) as err:
+        _finish(catalog, job_id, "failed", f"{type(err).__name__}: {err}")
+        return "failed"
+    except Exception as err:    # a bug must not leave the job 'running' forever
+        _finish(catalog, job_id, "failed", f"internal error: {err!r}\n{traceback.format_exc(limit=5)}")
+        raise
+    summary = outcome.summary
+    if summary["status"] == "completed":
+        status, message = "successful", "completed"
+    elif state["limit"]:
+        status, message = "failed", f"wall-clock limit of {settings.max_wall_clock_s:g} s reached"
+    elif summary["status"] == "cancelled":
+        status, message = "dismissed", "cancelled: the results computed so far are kept"
+    else:
+        status, message = "failed", summary["reason"]
+    _finish(catalog, job_id, status, message, output, summary)
+    if os.path.exists(checkpoint) and status in ("successful", "dismissed"):
+        os.unlink(checkpoint)
+    return status
+
+
+def _finish(catalog, job_id, status, message, output=None, summary=None):
+    with catalog.session() as s, s.begin():
+        job = s.get(Job, job_id)
+        job.status = status
+        job.message = message
+        job.finished = job.updated = now()
+        if status == "successful":
+            job.progress = 100.0
+            job.eta_s = 0.0
+        if output is not None and os.path.exists(output):
+            job.result_path = output
+            job.result_sha256 = _sha256(output)
+            job.result_bytes = os.path.getsize(output)
+        if summary is not None:
+            job.summary = _jsonable(summary)
+            for name in METRICS:
+                value = summary.get(name)
+                setattr(job, name, float(value) if isinstance(value, (int, float)) else None)
+
+
+def _jsonable(value):
+    import json
+    import math
+
+    def clean(x):
+        if isinstance(x, float) and not math.isfinite(x):
+            return None
+        if isinstance(x, dict):
+            return {k: clean(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [clean(v) for v in x]
+        return x
+    return clean(json.loads(json.dumps(value, default=lambda x: x.item() if hasattr(x, "item") else str(x))))
+
+
+def pending_jobs(catalog):
+    """Ids of accepted jobs, oldest first, and running jobs whose worker went quiet (stale updates)."""
+    stale = now() - dt.timedelta(minutes=10)
+    with catalog.session() as s:
+        accepted = s.scalars(select(Job.id).where(Job.status == "accepted").order_by(Job.created)).all()
+        lost = s.scalars(select(Job.id).where(Job.status == "running", Job.updated < stale)).all()
+    return list(accepted) + list(lost)
