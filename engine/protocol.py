@@ -117,6 +117,13 @@ class ProtocolRunner:
         self.stage_fraction = 0.0
         self.stage_results = []
         self.on_stage_end = on_stage_end     # called with the runner after each completed stage
+        #: Mid-stage checkpoints: ``on_checkpoint(runner)`` after an increment when ``checkpoint_every_s``
+        #: has passed since the last one; ``stage_state`` holds what the stage's loop needs to go on.
+        self.on_checkpoint = None
+        self.checkpoint_every_s = None
+        self.stage_state = None
+        self._resume_state = None
+        self._last_checkpoint = time.monotonic()
 
     # -- plumbing ----------------------------------------------------------------------------------
     def tick(self, fraction, message=""):
@@ -146,6 +153,20 @@ class ProtocolRunner:
     def weight_pressure(self):
         g = -self.sim.body.gz
         return float(np.sum(self.sim.particles.mass) * g / self.geometry.area)
+
+    def _resumed(self):
+        """The loop state saved by a mid-stage checkpoint of this stage (once), or None."""
+        state, self._resume_state = self._resume_state, None
+        return state
+
+    def _increment_done(self, **loop):
+        """Record the loop state after an increment; checkpoint if one is due."""
+        first, started = self._stage_first
+        self.stage_state = {"first_row": first, "first_step": started, "increment": self.increment, **loop}
+        if (self.on_checkpoint is not None and self.checkpoint_every_s is not None
+                and time.monotonic() - self._last_checkpoint >= self.checkpoint_every_s):
+            self.on_checkpoint(self)
+            self._last_checkpoint = time.monotonic()
 
     # -- measurements ------------------------------------------------------------------------------
     def wall_gap(self):
@@ -305,6 +326,10 @@ class ProtocolRunner:
             stage = self.spec.protocol[index]
             first = len(self.recorder)
             started = self.sim.step
+            if self._resume_state is not None:        # resuming inside this stage
+                first, started = self._resume_state["first_row"], self._resume_state["first_step"]
+                self.increment = self._resume_state["increment"]
+            self._stage_first = (first, started)
             outcome = {"interrupted": True}
             try:
                 self.tick(0.0, f"{stage.kind} started")
@@ -316,6 +341,8 @@ class ProtocolRunner:
                                            "rows": len(self.recorder) - first,
                                            "steps": self.sim.step - started, **outcome})
             self.stage_index = index + 1          # what a checkpoint taken now resumes from
+            self.stage_state = None
+            self._last_checkpoint = time.monotonic()
             if self.on_stage_end is not None:
                 self.on_stage_end(self)
             self.stage_index = index
@@ -452,9 +479,11 @@ class ProtocolRunner:
     def _compress(self, stage):
         self.geometry.require_walls("compress")
         geo = self.geometry
-        self._place_top_wall_on_mat()
+        resumed = self._resumed()
+        if resumed is None:
+            self._place_top_wall_on_mat()
         self._quasi_static_body()
-        gap0 = self.wall_gap()
+        gap0 = self.wall_gap() if resumed is None else resumed["gap0"]
         target_gap = 0.0
         if stage.target_svf is not None:
             target_gap = geo.fibre_volume / (geo.area * stage.target_svf)
@@ -469,7 +498,11 @@ class ProtocolRunner:
         jammed = None
         min_step = stage.strain_increment * gap0 / 256.0
         limit = BRAKE_OVERLAP * float(self.sim.guard_limits[0])
-        for _ in range(stage.max_increments):
+        done = 0
+        if resumed is not None:
+            step, done = resumed["step"], resumed["done"]
+        while done < stage.max_increments:
+            done += 1
             gap = self.wall_gap()
             if step <= min_step and self._largest_overlap_ratio() > limit:
                 # Even the smallest step overloads a contact: the stack is jammed; stop here rather
@@ -497,6 +530,7 @@ class ProtocolRunner:
             # Jammed load paths take wall travel as overlap: smaller steps while overlaps are large.
             if not whole or self._largest_overlap_ratio() > 0.4 * self.sim.guard_limits[0]:
                 step = max(0.5 * step, stage.strain_increment * gap0 / 256.0)
+            self._increment_done(gap0=gap0, step=step, done=done)
             if stage.target_pressure is not None:
                 if row["pressure_pa"] >= stage.target_pressure:
                     reached = True
@@ -511,14 +545,17 @@ class ProtocolRunner:
     def _unload(self, stage):
         self.geometry.require_walls("unload")
         geo = self.geometry
+        resumed = self._resumed()
         self._quasi_static_body()
-        gap0 = self.wall_gap()
+        gap0 = self.wall_gap() if resumed is None else resumed["gap0"]
         step = stage.strain_increment * gap0
         target_gap = math.inf
         if stage.target_svf is not None:
             target_gap = geo.fibre_volume / (geo.area * stage.target_svf)
         reached = False
-        for _ in range(stage.max_increments):
+        done = 0 if resumed is None else resumed["done"]
+        while done < stage.max_increments:
+            done += 1
             gap = self.wall_gap()
             new_gap = min(gap + step, target_gap)
             self.increment += 1
@@ -532,6 +569,7 @@ class ProtocolRunner:
             self.move_top_wall(new_gap - gap, stage.wall_speed, fraction, "unloading")
             steps, ok = self.relax()
             row = self.measure(steps, ok)
+            self._increment_done(gap0=gap0, done=done)
             if new_gap >= target_gap * (1.0 - 1e-12):
                 reached = True
                 break

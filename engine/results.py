@@ -255,12 +255,14 @@ def read_stages(path):
 
 
 def save_checkpoint(path, spec, runner):
-    """Everything a run needs to continue after its last completed stage, written atomically."""
+    """Everything a run needs to continue, written atomically: after a completed stage, or inside a
+    compress/unload stage after an increment (``runner.stage_state`` holds that stage's loop state)."""
     def write(tmp):
         with h5py.File(tmp, "w") as f:
             f.attrs["spec"] = spec.model_dump_json()
             f.attrs["stage_index"] = runner.stage_index
             f.attrs["stage_results"] = _json_attr(runner.stage_results)
+            f.attrs["stage_state"] = _json_attr(runner.stage_state)
             write_state(f.create_group(STATE_GROUP), runner.sim.state())
             rows = f.create_group("rows")
             for k, v in runner.recorder.columns().items():
@@ -281,6 +283,7 @@ def load_checkpoint(path, spec, runner):
         runner.sim.load_state(read_state(f[STATE_GROUP]))
         runner.stage_index = int(f.attrs["stage_index"])
         runner.stage_results = json.loads(f.attrs["stage_results"])
+        runner._resume_state = json.loads(f.attrs["stage_state"]) if "stage_state" in f.attrs else None
         for k in runner.recorder.rows:
             runner.recorder.rows[k] = list(f["rows"][k][()])
         runner.recorder.snapshots = [(int(d.attrs["step"]), float(d.attrs["time"]), d[()])

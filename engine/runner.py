@@ -42,12 +42,13 @@ class RunOutcome:
         self.paths = paths
 
 
-def run_spec(spec: Spec, output=None, progress=None, plots=None, checkpoint=None):
+def run_spec(spec: Spec, output=None, progress=None, plots=None, checkpoint=None, checkpoint_every_s=300.0):
     """Run ``spec``; with ``output`` write the HDF5 result (+ XDMF, + PNG plots unless disabled).
 
     With ``checkpoint`` (a path), the full state and everything recorded are saved there (atomically)
-    after every completed stage, and a run that finds the file resumes after the last saved stage: a
-    redelivered job gives the same result as an uninterrupted one (bitwise: chunked runs are exact).
+    after every completed stage and, inside compress/unload stages, after the first increment that ends
+    ``checkpoint_every_s`` after the last save; a run that finds the file resumes from it: a redelivered
+    job gives the same result as an uninterrupted one (bitwise: chunked runs are exact).
     """
     scene, sim = make_simulation(spec)
     runner = ProtocolRunner(spec, scene, sim, progress=progress)
@@ -56,6 +57,8 @@ def run_spec(spec: Spec, output=None, progress=None, plots=None, checkpoint=None
         if os.path.exists(checkpoint):
             load_checkpoint(checkpoint, spec, runner)
         runner.on_stage_end = lambda r: save_checkpoint(checkpoint, spec, r)
+        runner.on_checkpoint = runner.on_stage_end
+        runner.checkpoint_every_s = checkpoint_every_s
     started = time.perf_counter()
     status, reason = "completed", None
     try:

@@ -171,3 +171,27 @@ def test_a_run_resumed_from_its_stage_checkpoint_matches_an_uninterrupted_run(ti
     assert np.array_equal(resumed.sim.particles.position, whole.sim.particles.position)
     a, b = resumed.runner.recorder.columns(), whole.runner.recorder.columns()
     assert np.array_equal(a["pressure_top_pa"], b["pressure_top_pa"])
+
+
+def test_a_run_resumed_from_a_mid_stage_checkpoint_matches_an_uninterrupted_run(tiny_run, tmp_path):
+    """Checkpoints after every increment (period 0 s); the run is stopped inside the compression once
+    a mid-stage checkpoint exists, then resumed: it ends bitwise where the uninterrupted run ended."""
+    spec, whole, _ = tiny_run
+    checkpoint = tmp_path / "mid.ckpt.h5"
+
+    def counting(stage, fraction, message):
+        if stage != 1 or message != "relaxing" or not checkpoint.exists():
+            return False
+        with h5py.File(checkpoint) as f:
+            return json.loads(f.attrs["stage_state"]) is not None
+
+    first = run_spec(spec, progress=counting, checkpoint=str(checkpoint), checkpoint_every_s=0.0)
+    assert first.summary["status"] == "cancelled"
+    with h5py.File(checkpoint) as f:
+        assert json.loads(f.attrs["stage_state"]) is not None      # a mid-stage checkpoint
+    resumed = run_spec(spec, checkpoint=str(checkpoint), plots=False)
+    assert resumed.summary["status"] == "completed"
+    assert np.array_equal(resumed.sim.particles.position, whole.sim.particles.position)
+    a, b = resumed.runner.recorder.columns(), whole.runner.recorder.columns()
+    assert np.array_equal(a["pressure_top_pa"], b["pressure_top_pa"])
+    assert [s["rows"] for s in resumed.runner.stage_results] == [s["rows"] for s in whole.runner.stage_results]
