@@ -26,6 +26,16 @@ def _save(fig, path):
     atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"), suffix=".png")
 
 
+def _finish(plt, fig, ax, ylabel, path):
+    ax.set_xlabel("solid volume fraction")
+    ax.set_ylabel(ylabel)
+    ax.legend(fontsize=8)
+    ax.grid(True, alpha=0.3)
+    _save(fig, path)
+    plt.close(fig)
+    return path
+
+
 def write_plots(h5_path, columns, summary, stages):
     """Write the three plots; returns their paths."""
     plt = _figure()
@@ -58,13 +68,7 @@ def write_plots(h5_path, columns, summary, stages):
     fig, ax = plt.subplots(figsize=(6, 4.5))
     ax.plot(columns["svf"], columns["contacts_per_fibre"], "o", ms=3, label="simulated")
     ax.plot(columns["svf"], columns["toll_contacts_per_fibre"], "-", label="Toll (measured f, g)")
-    ax.set_xlabel("solid volume fraction")
-    ax.set_ylabel("contacts per fibre")
-    ax.legend(fontsize=8)
-    ax.grid(True, alpha=0.3)
-    paths.append(base + "_contacts.png")
-    _save(fig, paths[-1])
-    plt.close(fig)
+    paths.append(_finish(plt, fig, ax, "contacts per fibre", base + "_contacts.png"))
 
     fig, ax = plt.subplots(figsize=(6, 4.5))
     total = sum(columns[k] for k, _ in ENERGY_MODES)
@@ -72,11 +76,5 @@ def write_plots(h5_path, columns, summary, stages):
     order = np.arange(columns["svf"].shape[0])
     for k, label in ENERGY_MODES:
         ax.plot(columns["svf"][order], columns[k][order] / total[order], ".", ms=4, label=label)
-    ax.set_xlabel("solid volume fraction")
-    ax.set_ylabel("share of elastic energy")
-    ax.legend(fontsize=8)
-    ax.grid(True, alpha=0.3)
-    paths.append(base + "_energy.png")
-    _save(fig, paths[-1])
-    plt.close(fig)
+    paths.append(_finish(plt, fig, ax, "share of elastic energy", base + "_energy.png"))
     return paths

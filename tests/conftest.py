@@ -8,6 +8,18 @@ import engine
 D = 18e-6          # sphere diameter (thesis), m
 R = D / 2
 
+#: A tiny generated mat (24 fibres of 6 spheres, 144 spheres) that deposits in seconds; tests add the
+#: protocol. Gravity x20 so that it settles in ~1e5 steps (weight 5 Pa, far below 0.1 kPa).
+TINY_MAT = {
+    "box": {"length": [0.13e-3, 0.13e-3, 1e-3]},
+    "material": {"restitution": 0.5},
+    "body": {"gravity": [0.0, 0.0, -200.0]},
+    "network": {"kind": "generated", "spawn_svf": 0.05,
+                "fibres": {"count": 24, "length": {"kind": "fixed", "value": 0.108e-3},
+                           "orientation": {"kind": "planar", "tilt": 0.3}, "shape": {"curl": 0.15}}},
+    "seed": 3,
+}
+
 
 def straight_fibre(n_spheres, start=(0.0, 0.0, 0.0), direction=(1.0, 0.0, 0.0), spacing=D):
     d = np.asarray(direction, dtype=float)

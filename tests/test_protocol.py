@@ -12,23 +12,18 @@ from pydantic import ValidationError
 
 from engine.results import read_state, read_summary, write_state
 from engine.runner import make_simulation, run_spec
+from conftest import TINY_MAT
 from engine.spec import Spec
 
 ROOT = Path(__file__).resolve().parents[1]
 
 TINY = {
-    "box": {"length": [0.13e-3, 0.13e-3, 1e-3]},
-    "material": {"restitution": 0.5},
-    "body": {"gravity": [0.0, 0.0, -200.0]},
-    "network": {"kind": "generated", "spawn_svf": 0.05,
-                "fibres": {"count": 24, "length": {"kind": "fixed", "value": 0.108e-3},
-                           "orientation": {"kind": "planar", "tilt": 0.3}, "shape": {"curl": 0.15}}},
+    **TINY_MAT,
     "protocol": [{"kind": "deposit"},
                  {"kind": "compress", "target_pressure": 3e4, "strain_increment": 0.02},
                  {"kind": "unload", "strain_increment": 0.02}],
     "numerics": {"quasi_static": {"max_relax_steps": 20000}},
     "outputs": {"snapshot_every": 2},
-    "seed": 3,
 }
 
 

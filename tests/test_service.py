@@ -15,6 +15,7 @@ import httpx
 import pytest
 from fastapi.testclient import TestClient
 
+from conftest import TINY_MAT
 from service.app import create_app
 from service.catalog import Catalog
 from service.client import Client
@@ -25,17 +26,7 @@ POSTGRES = os.environ.get("FIBREDEM_TEST_POSTGRES", "postgresql+psycopg2://postg
 REDIS = os.environ.get("FIBREDEM_TEST_REDIS", "redis://127.0.0.1:6379/9")
 
 #: A job of a few seconds: 24 fibres of 6 spheres deposited.
-FAST = {
-    "box": {"length": [0.13e-3, 0.13e-3, 1e-3]},
-    "material": {"restitution": 0.5},
-    "body": {"gravity": [0.0, 0.0, -200.0]},
-    "network": {"kind": "generated", "spawn_svf": 0.05,
-                "fibres": {"count": 24, "length": {"kind": "fixed", "value": 0.108e-3},
-                           "orientation": {"kind": "planar", "tilt": 0.3}, "shape": {"curl": 0.15}}},
-    "protocol": [{"kind": "deposit"}],
-    "outputs": {"plots": True},
-    "seed": 3,
-}
+FAST = {**TINY_MAT, "protocol": [{"kind": "deposit"}], "outputs": {"plots": True}}
 #: A job that runs until cancelled: a 20-sphere fibre under gravity for 1 s of simulated time.
 LONG = {
     "box": {"length": [1e-3, 1e-3, 1e-3], "periodic": [False, False, False]},
