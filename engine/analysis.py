@@ -26,7 +26,9 @@ from .contact_hertz_mindlin import pair_overlaps
 
 
 def van_wyk_fit(svf, pressure, p_min=1.0):
-    """Fit ``P = k (phi^n - phi0^n)``; returns dict(k, n, phi0, r2, points) or None with < 4 points.
+    """Fit ``P = k (phi^n - phi0^n)``; returns dict(k_pa, n, phi0, r2, points, at_bound) or None with
+    fewer than 4 points. ``at_bound``: the optimum sits on a bound of n in [0.5, 20] or phi0 < min(phi),
+    so the numbers describe no power law and must not be quoted as one.
 
     R^2 is that of log P (the quantity fitted). Uses scipy's bounded least squares (trust region), which
     handles the phi0 < min(phi) bound that a hand-rolled Gauss-Newton would need to enforce itself.
@@ -61,8 +63,11 @@ def van_wyk_fit(svf, pressure, p_min=1.0):
     k = float(np.exp(np.mean(log_p - np.log(inner))))
     ss_res = float(np.sum(best.fun**2))
     ss_tot = float(np.sum((log_p - log_p.mean()) ** 2))
+    # A solution on a bound is not a fit of the model (too few points, or a curve of another shape).
+    at_bound = bool(n <= 0.5 + 1e-6 or n >= 20.0 - 1e-6 or ratio >= 0.9999 - 1e-6)
     return {"k_pa": k, "n": float(n), "phi0": float(phi0),
-            "r2": 1.0 - ss_res / ss_tot if ss_tot > 0 else 1.0, "points": int(phi.size)}
+            "r2": 1.0 - ss_res / ss_tot if ss_tot > 0 else 1.0, "points": int(phi.size),
+            "at_bound": at_bound}
 
 
 def van_wyk_pressure(fit, svf):

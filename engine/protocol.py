@@ -401,7 +401,7 @@ class ProtocolRunner:
         (tau = fall_damping_time) gives the terminal speed fall_speed. Every ``check_every`` steps a
         fibre that touches the bottom wall, or a chain of fibres that does, loses its carrier force; one
         that bounces off gets it back. So the mat is never loaded by the amplified force that sped up
-        the fall, only by true gravity. The fall ends when every fibre has landed.
+        the fall, only by true gravity. The fall ends when every fibre has landed at least once.
         Settling: true gravity g with a drag of time constant sqrt(D / g) (about critical for a sphere
         sinking by one diameter), until the bottom wall carries the weight within 5 % and the kinetic
         energy is below a tenth of the work of lowering the network by one diameter.
@@ -428,15 +428,19 @@ class ProtocolRunner:
         height = float(ps.position[:, 2].max() - sim.walls.origin[geo.bottom, 2])
         expected = max(int(height / stage.fall_speed / sim.dt), 1)
         landed = np.zeros(geo.n_fibres, dtype=bool)
+        ever = np.zeros(geo.n_fibres, dtype=bool)
         done = 0
         while done < stage.max_steps:
             k = min(self.qs.check_every, stage.max_steps - done)
             self._advance(k)
             done += k
             landed = self._landed_fibres()
+            ever |= landed
             carrier[:, 2] = np.where(landed[fid], base_force[:, 2], base_force[:, 2] - ps.mass * g_fall)
-            self.tick(0.5 * min(done / expected, 1.0), f"falling: {int(landed.sum())}/{geo.n_fibres} landed")
-            if landed.all():
+            self.tick(0.5 * min(done / expected, 1.0), f"falling: {int(ever.sum())}/{geo.n_fibres} landed")
+            # Every fibre has reached the mat once: the fall is over. (Waiting for all to touch at the
+            # same check can take forever: a few fibres on top chatter in and out of contact.)
+            if ever.all():
                 break
         fall_steps = done
         carrier[:] = base_force
@@ -466,7 +470,7 @@ class ProtocolRunner:
         settle_steps = done
         row = self.measure(settle_steps, ok, confined=False)
         return {"fall_steps": fall_steps, "settle_steps": settle_steps, "converged": ok,
-                "fibres_landed": int(landed.sum()), "settled_svf": row["svf"], "mat_height_m": row["wall_gap_m"]}
+                "fibres_landed": int(ever.sum()), "settled_svf": row["svf"], "mat_height_m": row["wall_gap_m"]}
 
     def _place_top_wall_on_mat(self):
         """Bring a top wall that does not touch the network down onto its highest sphere."""
