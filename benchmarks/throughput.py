@@ -30,15 +30,11 @@ D = 18e-6
 
 
 def build(case, friction=0.3, top_wall=None):
-    import numpy as np
-
     import engine
-    from engine.network import random_fibres
 
     n_fibres = 1000 if case == "dilute-56000" else 200
     box = 1.512e-3 * math.sqrt(n_fibres / 200)
-    rng = np.random.default_rng(2024)
-    fibres = random_fibres(n_fibres, 56, box, D, 22 * D, D, rng)
+    fibres = _dilute_fibres(n_fibres, box)
     walls = [engine.Wall()]
     if case == "dense-11200":
         walls.append(engine.Wall(origin=(0.0, 0.0, top_wall or 24 * D), normal=(0.0, 0.0, -1.0)))
@@ -52,38 +48,60 @@ def build(case, friction=0.3, top_wall=None):
     return sim
 
 
-def densified(box, target_svf=0.25, speed=1.0):
-    """The dilute-11200 mat compressed to the target SVF by a top wall moving in increments, frictionless
-    while it is compressed (so the fibres can slide past each other), then held and relaxed; friction is
-    on again in the returned simulation. The state is cached in benchmarks/.cache/."""
+def densified(box, target_svf=0.25):
+    """The dilute-11200 layer compressed by a top wall to the target SVF with the quasi-static protocol
+    (engine.protocol: 2 % wall steps at 0.5 m/s, each relaxed to KE/elastic < 0.1 and balanced wall
+    pressures; the wall brakes where stacks jam), thesis dt 2e-9 s. The final state is cached in
+    benchmarks/.cache/ (a first preparation takes tens of minutes on 2 cores)."""
     import numpy as np
+
+    from engine.runner import run_spec
+    from engine.spec import Spec
 
     cache = os.path.join(HERE, ".cache", "dense-11200.npz")
     if not os.path.exists(cache):
-        sim = build("dense-11200", friction=0.0, top_wall=24 * D)
-        height = sim.scene.fibre_volume() / (target_svf * box * box)
-        # Increments of D/4 at ``speed``, each followed by a hold of 10,000 steps to relax.
-        while sim.walls.origin[1, 2] > height:
-            step = min(0.25 * D, sim.walls.origin[1, 2] - height)
-            sim.walls.velocity[1, 2] = -speed
-            sim.run(max(int(round(step / (speed * sim.dt))), 1))
-            sim.walls.velocity[1, 2] = 0.0
-            sim.run(10000)
-        sim.run(20000)
-        ps = sim.particles
+        fibres = _dilute_fibres(200, box)
+        spec = Spec.model_validate({
+            "box": {"length": [box, box, 1.0], "periodic": [True, True, False]},
+            "material": {"restitution": 0.5, "friction": 0.3},
+            "walls": [{"origin": [0, 0, 0], "normal": [0, 0, 1]},
+                      {"origin": [0, 0, 24 * D], "normal": [0, 0, -1]}],
+            "network": {"kind": "explicit", "fibres": [{"centres": f.tolist()} for f in fibres]},
+            "protocol": [{"kind": "compress", "target_svf": target_svf, "strain_increment": 0.02,
+                          "wall_speed": 0.5}],
+            "numerics": {"dt": 2e-9},
+        })
+        started = time.perf_counter()
+        last = [0.0]
+
+        def report(stage, fraction, message):
+            if time.perf_counter() - last[0] > 30:
+                last[0] = time.perf_counter()
+                print(f"  preparing dense-11200: {100 * fraction:5.1f} % {message} "
+                      f"({last[0] - started:.0f} s)", file=sys.stderr, flush=True)
+            return False
+        outcome = run_spec(spec, progress=report)
+        final = outcome.summary["stages"][0]
+        print(f"  dense-11200 prepared: SVF {final['final']['svf']:.4f}, {final['final']['pressure_pa']:.4g} Pa, "
+              f"reached {final.get('reached')}, jammed {final.get('jammed')}, "
+              f"{outcome.sim.step} steps, {time.perf_counter() - started:.0f} s", file=sys.stderr)
         os.makedirs(os.path.dirname(cache), exist_ok=True)
         tmp = cache + ".tmp.npz"
-        np.savez(tmp, position=ps.position, velocity=ps.velocity, orientation=ps.orientation,
-                 angular_velocity=ps.angular_velocity, top=sim.walls.origin[1, 2])
+        np.savez(tmp, **{k.replace("/", "__"): v for k, v in outcome.sim.state().items()})
         os.replace(tmp, cache)
     data = np.load(cache)
-    sim = build("dense-11200", friction=0.3, top_wall=float(data["top"]))
-    ps = sim.particles
-    for name in ("position", "velocity", "orientation", "angular_velocity"):
-        getattr(ps, name)[:] = data[name]
-    sim._rebuild()
-    sim._loads_known = False
+    state = {k.replace("__", "/"): data[k] for k in data.files}
+    sim = build("dense-11200", top_wall=float(state["walls/origin"][1, 2]))
+    sim.load_state(state)
     return sim
+
+
+def _dilute_fibres(n_fibres, box):
+    import numpy as np
+
+    from engine.network import random_fibres
+    rng = np.random.default_rng(2024)
+    return random_fibres(n_fibres, 56, box, D, 22 * D, D, rng)
 
 
 def measure(case, threads, steps, repeats):
@@ -99,7 +117,7 @@ def measure(case, threads, steps, repeats):
     windows = []
     rebuild_seconds = []
     for _ in range(repeats):
-        r0, t_rebuild0 = sim.rebuilds, sim.rebuild_seconds
+        t_rebuild0 = sim.rebuild_seconds
         t0 = time.perf_counter()
         sim.run(steps, chunk=steps)
         windows.append(time.perf_counter() - t0)

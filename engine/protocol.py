@@ -533,7 +533,7 @@ class ProtocolRunner:
             row = self.measure(steps, ok)
             # Jammed load paths take wall travel as overlap: smaller steps while overlaps are large.
             if not whole or self._largest_overlap_ratio() > 0.4 * self.sim.guard_limits[0]:
-                step = max(0.5 * step, stage.strain_increment * gap0 / 256.0)
+                step = max(0.5 * step, min_step)
             self._increment_done(gap0=gap0, step=step, done=done)
             if stage.target_pressure is not None:
                 if row["pressure_pa"] >= stage.target_pressure:
@@ -544,7 +544,7 @@ class ProtocolRunner:
             elif new_gap <= target_gap * (1.0 + 1e-12):
                 reached = True
                 break
-        return {"reached": reached, "increments": self.increment}
+        return {"reached": reached, "increments": self.increment, "jammed": jammed}
 
     def _unload(self, stage):
         self.geometry.require_walls("unload")

@@ -5,12 +5,8 @@ is called between chunks and may return True to stop. A stop, a stability failur
 keeps everything recorded so far: the result file is still written (``completed = false`` and the
 reason in its summary), atomically.
 """
-import json
 import os
-import tempfile
 import time
-
-import numpy as np
 
 from . import __version__
 from .analysis import summarize
@@ -102,17 +98,3 @@ def summary_of(spec, scene, sim, runner, status, reason, wall_clock_s):
         "stages_total": len(spec.protocol),
     })
     return summary
-
-
-def write_json_atomically(path, payload):
-    """Write to a temporary file beside ``path`` and rename: no half-written file under the final name."""
-    directory = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=directory)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=1, default=lambda x: x.item() if isinstance(x, np.generic) else str(x))
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise

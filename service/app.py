@@ -5,6 +5,7 @@ limits, read or write the catalog, hand job ids to the dispatcher. Results are s
 (source of truth) with a sha256 ETag and Range support.
 """
 import csv
+import datetime as dt
 import io
 import itertools
 import json
@@ -201,7 +202,6 @@ def create_app(settings: Settings | None = None, dispatcher=None):
                 raise HTTPException(422, [{"loc": ["query", "status"], "input": st, "msg": f"one of {STATUSES}"}])
         if status:
             q = q.where(Job.status.in_(status))
-        import datetime as dt
         for name, value, op in (("created_after", created_after, "ge"), ("created_before", created_before, "le")):
             if value is not None:
                 try:
