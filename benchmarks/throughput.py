@@ -6,12 +6,10 @@ Cases (each in its own process, so that peak memory and the thread count are cle
                 friction 0.3, restitution 0.5, wall, gravity 2e5 m/s^2, damping 3e-6 N s/m), dt 2e-9 s.
   dilute-56000  the same with 1000 fibres; the box side grows by sqrt(5) so the layer stays as dilute.
   dense-11200   the dilute-11200 network compressed by a top wall to SVF ~0.25 (prepared once and cached
-                in benchmarks/.cache/). Not in the default list yet: the preparation jams. A top wall at a
-                constant 0.5 m/s with friction stopped on the overlap guard at SVF ~0.14 (step
-                267,950); at 0.3 m/s frictionless, at SVF ~0.146 (step 462,500); in D/4 increments
-                at 1 m/s with 10,000-step holds, frictionless, at SVF ~0.11 (step 737,250). It needs
-                the quasi-static compression protocol of the networks issue (increments relaxed to
-                KE / strain energy < 0.1) and a look at why the overlaps grow.
+                in benchmarks/.cache/) with the quasi-static compression protocol of engine.protocol:
+                2 % wall steps at 0.5 m/s, each relaxed to quasi-static, the wall braking where stacks
+                of crossings jam. Not in the default list: the first preparation is long (on 2 cores,
+                5 of ~40 increments in the first 3 minutes; not yet run to the end).
 Prints a table, then one JSON line per case. Medians of ``--repeats`` timed windows.
 """
 import argparse
