@@ -327,7 +327,8 @@ class Spec(_Strict):
         return self
 
     def sphere_count(self):
-        """Spheres of the network, or an upper estimate for distributions; None for a result file."""
+        """Spheres of the network; for a length distribution an estimate from its mean length (the drawn
+        network is checked against numerics.max_spheres again when it is built); None for a result file."""
         net = self.network
         if net.kind == "explicit":
             return sum(len(f.centres) for f in net.fibres)
