@@ -47,13 +47,15 @@ def _rebound_speed(c):
 
     With delta = delta0 x, t = (delta0/v) tau and delta0 = (m* v^2 / k)^(2/5), k = 4/3 E* sqrt(R*), the
     damping term becomes a = c sqrt(3/2) whatever E*, R*, m* and v: restitution depends on c alone.
-    Integrated with RK4 at 1e-4 of the collision time.
+    Integrated with RK4 at 1e-4 of the collision time. A dashpot so strong that the spheres have not
+    separated after 50 dimensionless times (an elastic collision takes 3.2) counts as no rebound:
+    the separation then creeps towards zero, and without the cap the loop would never end.
     """
     a = c * math.sqrt(1.5)
     h = 1e-4
     x = 0.0
     u = 1.0
-    while True:
+    for _ in range(500_000):
         k1x = u
         k1u = -max(x, 0.0) ** 1.5 - a * max(x, 0.0) ** 0.25 * u
         x2 = x + 0.5 * h * k1x
@@ -75,6 +77,7 @@ def _rebound_speed(c):
             frac = x / (x - xn)
             return -(u + frac * (un - u))
         x, u = xn, un
+    return 0.0
 
 
 @functools.lru_cache(maxsize=64)

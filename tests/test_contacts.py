@@ -121,3 +121,13 @@ def test_contact_history_survives_pair_list_rebuilds():
     sim._rebuild()
     sim.run(1)
     assert sim.pairs.force_j[0, 0] == pytest.approx(before[0], rel=1e-9)
+
+
+@pytest.mark.parametrize("restitution", [0.1, 0.05, 0.01])
+def test_low_restitutions_calibrate_in_finite_time(restitution):
+    """Strong dashpots: the dimensionless collision used to creep back without ever separating, and the
+    calibration never returned (a spec with restitution 0.1 hung). The calibrated dashpot reproduces the
+    target rebound of the dimensionless Tsuji collision to 1e-9."""
+    from engine.contact_hertz_mindlin import _rebound_speed, restitution_damping_coefficient
+    c = restitution_damping_coefficient(restitution)
+    assert _rebound_speed(c) == pytest.approx(restitution, abs=1e-9)
