@@ -31,7 +31,7 @@ from ._jit import BLOCK
 from ._quaternion import qexp_rotvec, qmul
 from .bonds import _bond_forces_block, compute_bond_forces, gather_bond_load, max_bond_strain
 from .contact_hertz_mindlin import _pair_forces_block, compute_pair_forces, gather_pair_load, max_overlap_ratio
-from .walls import wall_load
+from .walls import max_wall_overlap_ratio, wall_load
 
 Particles = namedtuple(
     "Particles",
@@ -67,6 +67,7 @@ GUARD_NONFINITE = 1
 GUARD_OVERLAP = 2
 GUARD_SPEED = 3
 GUARD_BOND = 4
+GUARD_WALL_OVERLAP = 5
 
 
 @njit(cache=True, _nrt=False, inline="always")
@@ -226,7 +227,7 @@ def _move_walls(walls, dt):
 
 
 @njit(cache=True)
-def check_guards(ps, bonds, pairs, box_length, dt, max_overlap, max_step_fraction, max_bond_stretch):
+def check_guards(ps, bonds, pairs, walls, box_length, dt, max_overlap, max_step_fraction, max_bond_stretch):
     """(code, sphere, value) of the first failed stability guard, or (0, -1, 0.0)."""
     n = ps.position.shape[0]
     fastest = 0.0
@@ -250,6 +251,10 @@ def check_guards(ps, bonds, pairs, box_length, dt, max_overlap, max_step_fractio
         worst, where = max_overlap_ratio(ps.position, ps.radius, pairs, box_length)
         if worst > max_overlap:
             return GUARD_OVERLAP, where, worst
+    if walls is not None:
+        worst, where = max_wall_overlap_ratio(ps.position, ps.radius, walls)
+        if worst > max_overlap:
+            return GUARD_WALL_OVERLAP, where, worst
     if bonds is not None:
         worst, where = max_bond_strain(ps.position, ps.orientation, bonds, box_length)
         if worst > max_bond_stretch:
@@ -278,7 +283,7 @@ def run_chunk(ps, bonds, bond_damping, pairs, law, history, walls, wall_history,
                 worst = max(worst, ps.block_displacement2[blk])
             if worst > limit2:
                 # A blown-up state must stop here, not reach the pair-list build.
-                code, sphere, value = check_guards(ps, bonds, pairs, box_length, dt, guard_limits[0],
+                code, sphere, value = check_guards(ps, bonds, pairs, walls, box_length, dt, guard_limits[0],
                                                    guard_limits[1], guard_limits[2])
                 if code != 0:
                     return GUARD, s, code, sphere, value
@@ -294,7 +299,7 @@ def run_chunk(ps, bonds, bond_damping, pairs, law, history, walls, wall_history,
             kick_drift(ps, constraints, 0.5 * dt, dt)
             _move_walls(walls, dt)
         if last or (s + 1) % guard_every == 0:
-            code, sphere, value = check_guards(ps, bonds, pairs, box_length, dt, guard_limits[0],
+            code, sphere, value = check_guards(ps, bonds, pairs, walls, box_length, dt, guard_limits[0],
                                                guard_limits[1], guard_limits[2])
             if code != 0:
                 return GUARD, s + 1, code, sphere, value

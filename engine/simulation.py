@@ -32,6 +32,8 @@ _GUARD_CAUSES = {
                        "large for the impact speed, or contacts far too soft)",
     itg.GUARD_SPEED: "sphere moves {value:.3g} x its radius per step, above {limit:.3g}: kinetic energy is "
                      "blowing up (time step above the stable limit, or an unbounded load)",
+    itg.GUARD_WALL_OVERLAP: "wall overlap {value:.3g} x radius exceeds the limit {limit:.3g} (time step "
+                            "too large for the impact speed, or contacts far too soft)",
     itg.GUARD_BOND: "bond stretch {value:.3g} x rest length exceeds {limit:.3g} (bond blow-up: time step "
                     "too large or loads far beyond the elastic range)",
 }
@@ -121,7 +123,7 @@ class Simulation:
                              float(scene.angular_damping))
 
         # Time step.
-        self.critical_dt, self.critical_dt_limit = self._critical_time_step(max_overlap_ratio)
+        self.critical_dt, self.critical_dt_limit = self._critical_time_step(max_overlap_ratio, max_step_fraction)
         if dt is None:
             self.dt = safety_factor * self.critical_dt
         else:
@@ -141,7 +143,7 @@ class Simulation:
         self._loads_known = False
 
     # -- time step ---------------------------------------------------------------------------------
-    def _critical_time_step(self, max_overlap_ratio):
+    def _critical_time_step(self, max_overlap_ratio, max_step_fraction=0.1):
         ps = self.particles
         mat = self.scene.material
         candidates = {}
@@ -169,6 +171,13 @@ class Simulation:
             r_min, mat.density, g_mod, mat.poisson_ratio)
         candidates["Hertz contact stiffness at the overlap limit"] = contact_factor * hertz_time_step(
             r_min, float(ps.mass.min()), self.law.e_eff, max_overlap_ratio)
+        # Resolution, not stability: a sphere launched fast must not cross more than the guard's
+        # fraction of its radius per step, or a collision is over in a few steps (found by the
+        # property test: a soft contact's Rayleigh step is 0.14 R per step at 10 m/s).
+        speed = float(np.sqrt((ps.velocity**2).sum(axis=1)).max())
+        if speed > 0.0:
+            candidates["initial speed (the guard's step fraction of a radius per step)"] = (
+                max_step_fraction * r_min / speed)
         if self.walls is not None:
             # Sphere on a wall: R* = R and m* = m, twice the pair values.
             e_w = float(self.walls.e_eff.max())
@@ -234,7 +243,8 @@ class Simulation:
             self.time += progressed * self.dt
             done += progressed
             if outcome == itg.GUARD:
-                limit = {itg.GUARD_OVERLAP: self.guard_limits[0], itg.GUARD_SPEED: self.guard_limits[1],
+                limit = {itg.GUARD_OVERLAP: self.guard_limits[0], itg.GUARD_WALL_OVERLAP: self.guard_limits[0],
+                         itg.GUARD_SPEED: self.guard_limits[1],
                          itg.GUARD_BOND: self.guard_limits[2]}.get(code, 0.0)
                 cause = _GUARD_CAUSES[code].format(value=value, limit=limit)
                 raise StabilityError(self.step, int(sphere), cause, float(value))
@@ -345,7 +355,12 @@ class Simulation:
         from .bonds import Bonds
         from .neighbors import Pairs
         from .walls import Walls
+        material = self.particles
         self.particles = rebuild(itg.Particles, "particles")
+        if not same_dt:
+            # Motion from the state; what the material sets (density, mass scaling) from this scene.
+            for k in ("radius", "mass", "inertia", "inv_mass", "inv_inertia"):
+                getattr(self.particles, k)[:] = getattr(material, k)
         if self.bonds is not None:
             stiffness = self.bonds.stiffness
             self.bonds = rebuild(Bonds, "bonds")
@@ -354,7 +369,11 @@ class Simulation:
         if "pairs/i" in state:
             self.pairs = rebuild(Pairs, "pairs")
         if self.walls is not None:
+            laws = self.walls
             self.walls = rebuild(Walls, "walls")
+            if not same_dt:
+                for k in ("e_eff", "g_eff", "friction", "damping_coefficient"):
+                    getattr(self.walls, k)[:] = getattr(laws, k)
         for name in ("history", "wall_history"):
             if getattr(self, name) is not None:
                 setattr(self, name, np.array(state[name]))

@@ -21,6 +21,10 @@ zeta the limit is ``(2 / omega) (sqrt(1 + zeta^2) - zeta)`` (Belytschko, Liu & M
 Elements for Continua and Structures, eq. 6.3.29). For bonds the damped chain's amplification matrix is
 checked per Bloch wave number directly; contacts use the factor with the damping ratio of their dashpot.
 
+``Simulation`` adds one bound of resolution rather than stability: at its initial speed no sphere may
+cross more than the speed guard's fraction of its radius (0.1) in one step, or a fast impact on a soft
+contact would be over in a handful of steps.
+
 ``critical_time_step`` is the minimum of these; the automatic step is ``safety_factor`` times it.
 """
 import math

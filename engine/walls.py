@@ -98,6 +98,23 @@ def wall_load(i, position, velocity, angular_velocity, radius, mass, walls, wall
 
 
 @njit(cache=True)
+def max_wall_overlap_ratio(position, radius, walls):
+    """(largest sphere-wall overlap / radius, its sphere) for the stability guard."""
+    worst = 0.0
+    where = -1
+    for w in range(walls.origin.shape[0]):
+        for i in range(position.shape[0]):
+            height = ((position[i, 0] - walls.origin[w, 0]) * walls.normal[w, 0]
+                      + (position[i, 1] - walls.origin[w, 1]) * walls.normal[w, 1]
+                      + (position[i, 2] - walls.origin[w, 2]) * walls.normal[w, 2])
+            ratio = (radius[i] - height) / radius[i]
+            if ratio > worst:
+                worst = ratio
+                where = i
+    return worst, where
+
+
+@njit(cache=True)
 def wall_totals(walls):
     """Total force [nw, 3] of the spheres on each wall, summed in sphere order."""
     nw = walls.origin.shape[0]

@@ -98,6 +98,23 @@ def test_a_result_network_starts_from_the_final_state(tiny_run, tmp_path):
     assert sim.energies()["bond_bending"] == pytest.approx(outcome.sim.energies()["bond_bending"], rel=1e-12)
 
 
+def test_a_result_network_takes_this_specs_material_and_mass_scaling(tiny_run):
+    """Motion comes from the file, material from the new spec: with mass_scaling 100 the masses (and
+    the automatic dt, as sqrt(100)) follow the new spec, and the run stays stable (it used to keep the
+    old masses under the new, larger dt and blow up within a few steps)."""
+    spec, outcome, out = tiny_run
+    follow = Spec.model_validate({**TINY, "network": {"kind": "result", "path": str(out)},
+                                  "numerics": {"mass_scaling": 100.0},
+                                  "material": {**TINY["material"], "friction": 0.0},
+                                  "protocol": [{"kind": "run", "steps": 3000}]})
+    scene, sim = make_simulation(follow)
+    assert np.allclose(sim.particles.mass, 100.0 * outcome.sim.particles.mass, rtol=1e-12)
+    assert sim.dt == pytest.approx(10.0 * outcome.sim.dt, rel=1e-9)
+    assert sim.law.friction == 0.0
+    again = run_spec(follow)
+    assert again.summary["status"] == "completed", again.summary["reason"]
+
+
 def test_a_checkpoint_resumes_bitwise(tmp_path):
     spec = Spec.model_validate({**TINY, "protocol": [{"kind": "run", "steps": 10}]})
     _, a = make_simulation(spec)
