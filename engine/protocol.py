@@ -46,6 +46,13 @@ ROW_FIELDS = (
     "energy_bond_bending_j", "energy_contact_j", "energy_wall_contact_j", "energy_kinetic_j",
     "ke_ratio", "relax_steps", "converged",
 )
+#: Columns that are not defined for every scene or row and hold NaN there ("not applicable", never a
+#: value of the dynamics): pressures without that wall, SVF without a wall gap, bulk SVF of a mat
+#: thinner than its margins, Toll's terms without fibre directions, the KE ratio without elastic energy.
+MAY_BE_UNDEFINED = (
+    "wall_gap_m", "svf", "bulk_svf", "pressure_top_pa", "pressure_bottom_pa", "pressure_pa",
+    "toll_contacts_per_fibre", "toll_f", "toll_g", "ke_ratio",
+)
 
 
 class Geometry:
@@ -239,7 +246,7 @@ class ProtocolRunner:
             "energy_bond_normal_j": e["bond_normal"], "energy_bond_shear_j": e["bond_shear"],
             "energy_bond_twist_j": e["bond_twist"], "energy_bond_bending_j": e["bond_bending"],
             "energy_contact_j": e["contact"], "energy_wall_contact_j": e["wall_contact"],
-            "energy_kinetic_j": kinetic, "ke_ratio": kinetic / elastic if elastic > 0 else math.inf,
+            "energy_kinetic_j": kinetic, "ke_ratio": kinetic / elastic if elastic > 0 else math.nan,
             "relax_steps": relax_steps, "converged": 1.0 if converged else 0.0,
         }
         self.recorder.add(row)
@@ -252,6 +259,8 @@ class ProtocolRunner:
         s = self.recorder.snapshots
         if s and s[-1][0] == self.sim.step:
             return
+        if not np.isfinite(self.sim.particles.position).all():
+            return          # a blown-up state (the guard stopped the run) is not a snapshot
         s.append((self.sim.step, self.sim.time, self.sim.particles.position.astype(np.float32)))
 
     # -- quasi-static relaxation -------------------------------------------------------------------

@@ -18,6 +18,7 @@ Writes go to a temporary file beside the target, which is renamed when complete:
 half-written file under the final name.
 """
 import json
+import math
 import os
 import platform
 import subprocess
@@ -72,7 +73,21 @@ def atomic_write(path, write, suffix=""):
 
 
 def _json_attr(value):
-    return json.dumps(value, default=_jsonable)
+    """JSON text of ``value``; a non-finite number becomes null (JSON has no NaN, and a results file
+    never holds one from the dynamics)."""
+    return json.dumps(_finite_json(value), default=_jsonable, allow_nan=False)
+
+
+def _finite_json(x):
+    if isinstance(x, dict):
+        return {k: _finite_json(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite_json(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _finite_json(x.tolist())
+    if isinstance(x, (float, np.floating)) and not math.isfinite(x):
+        return None
+    return x
 
 
 def _jsonable(x):
@@ -150,10 +165,20 @@ def write_result(path, *, spec, scene, sim, recorder, stages, summary, extra_par
             summ = f.create_group("summary")
             summ.attrs["json"] = _json_attr(summary)
             for k, v in _flatten(summary).items():
+                if isinstance(v, (float, np.floating)) and not math.isfinite(v):
+                    continue
                 if isinstance(v, (bool, int, float, str, np.floating, np.integer)):
                     summ.attrs[k] = v
 
-            write_state(f.create_group(STATE_GROUP), sim.state())
+            state = sim.state()
+            group = f.create_group(STATE_GROUP)
+            broken = sorted(k for k, v in state.items() if v.dtype.kind == "f" and not np.isfinite(v).all())
+            if broken:
+                # A blown-up state is of no use to resume from and must not pass for data.
+                group.attrs["omitted"] = ("the state was not finite when the run stopped "
+                                          f"({', '.join(broken)}); see summary.reason")
+            else:
+                write_state(group, state)
     atomic_write(path, write, suffix=".h5")
     xdmf = os.path.splitext(path)[0] + ".xdmf"
     atomic_write(xdmf, lambda tmp: _write_xdmf(tmp, os.path.basename(path), scene.n_spheres,
@@ -237,6 +262,8 @@ def read_final_state(path):
     with h5py.File(path, "r") as f:
         if STATE_GROUP not in f:
             raise ValueError(f"{path}: no /{STATE_GROUP} group (not a complete fibredem result)")
+        if "omitted" in f[STATE_GROUP].attrs:
+            raise ValueError(f"{path}: no final state to start from: {f[STATE_GROUP].attrs['omitted']}")
         state = read_state(f[STATE_GROUP])
         part = f["particles/fibres"]
         scene = {"radius": part["radius"][()], "fibre_id": part["species"][()],
