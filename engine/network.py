@@ -17,6 +17,7 @@ the periodic x and y). A hash grid of cell D keeps each try local, so placing N 
 import math
 
 import numpy as np
+from numba import njit
 
 
 def spheres_per_fibre(lengths, diameter):
@@ -80,48 +81,88 @@ def fibre_shape(k, diameter, direction, shape, rng):
 
 
 class _HashGrid:
-    """Sphere centres binned in cubic cells of edge >= D, periodic in x and y."""
+    """Placed sphere centres binned in cells of edge >= D (periodic in x and y, a slab in z), as linked
+    lists in arrays so that the overlap test of a candidate fibre runs compiled (``_grid_clear``)."""
 
-    def __init__(self, box_xy, diameter):
+    def __init__(self, box_xy, diameter, z_min, z_max, capacity):
         self.box = np.asarray(box_xy, dtype=float)
-        self.n = np.maximum((self.box // diameter).astype(int), 1)
+        self.n = np.maximum((self.box // diameter).astype(np.int64), 1)
         self.cell = self.box / self.n
-        self.dz = diameter
-        self.cells = {}
-
-    def key(self, p):
-        return (int(p[0] // self.cell[0]) % self.n[0], int(p[1] // self.cell[1]) % self.n[1],
-                int(math.floor(p[2] / self.dz)))
+        self.dz = float(diameter)
+        # Cells from one below the lowest possible centre to one above the highest.
+        self.z0 = math.floor(z_min / self.dz) - 1
+        nz = math.floor(z_max / self.dz) + 2 - self.z0
+        self.head = np.full((int(self.n[0]), int(self.n[1]), nz), -1, dtype=np.int64)
+        self.next = np.full(capacity, -1, dtype=np.int64)
+        self.points = np.zeros((capacity, 3))
+        self.count = 0
 
     def clear(self, spheres, limit2):
-        for p in spheres:
-            kx, ky, kz = self.key(p)
-            for dx in (-1, 0, 1):
-                for dy in (-1, 0, 1):
-                    for dz in (-1, 0, 1):
-                        found = self.cells.get(((kx + dx) % self.n[0], (ky + dy) % self.n[1], kz + dz))
-                        if not found:
-                            continue
-                        d = np.asarray(found) - p
-                        d[:, :2] -= self.box * np.round(d[:, :2] / self.box)
-                        if np.min(np.einsum("ij,ij->i", d, d)) < limit2:
-                            return False
-        return True
+        return _grid_clear(spheres, limit2, self.points, self.head, self.next, self.box, self.cell,
+                           self.n, self.dz, self.z0)
 
     def add(self, spheres):
-        for p in spheres:
-            self.cells.setdefault(self.key(p), []).append(p.copy())
+        self.count = _grid_add(spheres, self.points, self.head, self.next, self.cell, self.n, self.dz,
+                               self.z0, self.count)
 
 
+@njit(cache=True)
+def _cell_of(p, cell, n, dz, z0):
+    return (int(math.floor(p[0] / cell[0])) % n[0], int(math.floor(p[1] / cell[1])) % n[1],
+            int(math.floor(p[2] / dz)) - z0)
+
+
+@njit(cache=True)
+def _grid_clear(spheres, limit2, points, head, nxt, box, cell, n, dz, z0):
+    """True when no placed centre is closer than sqrt(limit2) to any of ``spheres`` (minimum image in x
+    and y)."""
+    nz = head.shape[2]
+    for s in range(spheres.shape[0]):
+        kx, ky, kz = _cell_of(spheres[s], cell, n, dz, z0)
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                for dzz in (-1, 0, 1):
+                    cz = kz + dzz
+                    if cz < 0 or cz >= nz:
+                        continue
+                    j = head[(kx + dx) % n[0], (ky + dy) % n[1], cz]
+                    while j >= 0:
+                        ex = points[j, 0] - spheres[s, 0]
+                        ey = points[j, 1] - spheres[s, 1]
+                        ez = points[j, 2] - spheres[s, 2]
+                        ex -= box[0] * np.round(ex / box[0])
+                        ey -= box[1] * np.round(ey / box[1])
+                        if ex * ex + ey * ey + ez * ez < limit2:
+                            return False
+                        j = nxt[j]
+    return True
+
+
+@njit(cache=True)
+def _grid_add(spheres, points, head, nxt, cell, n, dz, z0, count):
+    for s in range(spheres.shape[0]):
+        kx, ky, kz = _cell_of(spheres[s], cell, n, dz, z0)
+        points[count] = spheres[s]
+        nxt[count] = head[kx, ky, kz]
+        head[kx, ky, kz] = count
+        count += 1
+    return count
+
+
+@njit(cache=True)
 def _self_clear(centres, limit2, box_xy):
+    """No two spheres of one fibre, other than neighbours, closer than sqrt(limit2) (minimum image)."""
     k = centres.shape[0]
-    if k < 3:
-        return True
-    d = centres[:, None, :] - centres[None, :, :]
-    d[..., :2] -= box_xy * np.round(d[..., :2] / box_xy)
-    r2 = np.einsum("ijk,ijk->ij", d, d)
-    far = np.abs(np.arange(k)[:, None] - np.arange(k)[None, :]) >= 2
-    return bool(np.all(r2[far] >= limit2))
+    for i in range(k):
+        for j in range(i + 2, k):
+            ex = centres[i, 0] - centres[j, 0]
+            ey = centres[i, 1] - centres[j, 1]
+            ez = centres[i, 2] - centres[j, 2]
+            ex -= box_xy[0] * np.round(ex / box_xy[0])
+            ey -= box_xy[1] * np.round(ey / box_xy[1])
+            if ex * ex + ey * ey + ez * ez < limit2:
+                return False
+    return True
 
 
 def place_fibres(sphere_counts, diameter, box_xy, z_min, z_max, orientation, shape, rng,
@@ -132,7 +173,7 @@ def place_fibres(sphere_counts, diameter, box_xy, z_min, z_max, orientation, sha
     too dense for the requested fibres: make it taller).
     """
     box_xy = np.asarray(box_xy, dtype=float)
-    grid = _HashGrid(box_xy, diameter)
+    grid = _HashGrid(box_xy, diameter, z_min, z_max, int(np.sum(sphere_counts)))
     limit2 = (clearance * diameter) ** 2
     fibres = []
     for f, k in enumerate(sphere_counts):
@@ -144,7 +185,7 @@ def place_fibres(sphere_counts, diameter, box_xy, z_min, z_max, orientation, sha
             offset = np.array([rng.uniform(0.0, box_xy[0]), rng.uniform(0.0, box_xy[1]),
                                rng.uniform(z_min - lo, z_max - hi)])
             spheres = centres + offset
-            if not _self_clear(spheres, limit2, box_xy) or not grid.clear(spheres, limit2):
+            if not grid.clear(spheres, limit2) or not _self_clear(spheres, limit2, box_xy):
                 continue
             grid.add(spheres)
             fibres.append(spheres)
