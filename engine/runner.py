@@ -11,6 +11,7 @@ import time
 from . import __version__
 from .analysis import summarize
 from .errors import StabilityError
+from .presets import PRESETS
 from .protocol import Cancelled, ProtocolRunner
 from .simulation import Simulation
 from .spec import Spec, build_scene
@@ -94,6 +95,9 @@ def summary_of(spec, scene, sim, runner, status, reason, wall_clock_s):
         "critical_dt_limited_by": sim.critical_dt_limit,
         "wall_clock_s": wall_clock_s,
         "sphere_steps_per_s": scene.n_spheres * sim.step / wall_clock_s if wall_clock_s > 0 else None,
+        "numerics_preset": spec.numerics.preset,
+        "numerics_preset_measured": PRESETS[spec.numerics.preset]["measured"] if spec.numerics.preset else None,
+        "mass_scaling": spec.numerics.mass_scaling,
         "stages_completed": sum(1 for _ in runner.stage_results),
         "stages_total": len(spec.protocol),
     })

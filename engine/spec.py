@@ -13,6 +13,7 @@ from typing import Annotated, Literal, Union
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from .presets import PRESETS, apply_preset
 from .scene import Box, FibreMaterial, Scene, Wall
 
 Vector = Annotated[list[float], Field(min_length=3, max_length=3)]
@@ -268,6 +269,9 @@ class QuasiStaticSpec(_Strict):
 
 
 class NumericsSpec(_Strict):
+    preset: Literal[tuple(PRESETS)] | None = Field(
+        None, description="accurate, balanced or fast (engine.presets, docs/performance.md): fills the "
+                          "numerics fields and stage wall speeds this spec does not set; null: none")
     dt: float | Literal["auto"] = Field("auto", description="time step, s, or 'auto' (safety x critical)")
     safety_factor: float = Field(0.5, gt=0, le=1, description="auto dt as a fraction of the critical step")
     mass_scaling: float = Field(1.0, ge=1, le=1e6, description="density x this (dt grows as its square "
@@ -305,6 +309,11 @@ class Spec(_Strict):
     numerics: NumericsSpec = NumericsSpec()
     outputs: OutputsSpec = OutputsSpec()
     seed: int = Field(0, ge=0, le=2**63 - 1, description="random seed")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _preset(cls, data):
+        return apply_preset(data)
 
     @model_validator(mode="after")
     def _size(self):

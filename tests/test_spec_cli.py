@@ -77,3 +77,47 @@ def test_too_many_spheres_is_refused():
     spec["numerics"] = {"max_spheres": 5}
     with pytest.raises(ValidationError, match="max_spheres = 5"):
         Spec.model_validate(spec)
+
+
+def test_a_preset_fills_what_the_spec_leaves_unset_and_is_recorded(tmp_path):
+    from engine.presets import PRESETS
+    from engine.runner import run_spec
+
+    doc = json.loads((ROOT / "examples" / "cantilever.json").read_text())
+    doc["numerics"] = {"preset": "fast", "safety_factor": 0.3}
+    doc["protocol"] = [{"kind": "run", "steps": 50}]
+    spec = Spec.model_validate(doc)
+    fast = PRESETS["fast"]["numerics"]
+    assert spec.numerics.mass_scaling == fast["mass_scaling"]
+    assert spec.numerics.safety_factor == 0.3            # what the spec sets wins
+    # Idempotent: the spec after defaults validates to itself.
+    assert Spec.model_validate_json(spec.model_dump_json()) == spec
+    out = tmp_path / "preset.h5"
+    run_spec(spec, output=str(out))
+    with h5py.File(out) as f:
+        recorded = json.loads(f["parameters"].attrs["spec"])
+        summary = json.loads(f["summary"].attrs["json"])
+    assert recorded["numerics"]["preset"] == "fast"
+    assert recorded["numerics"]["mass_scaling"] == fast["mass_scaling"]
+    assert summary["numerics_preset"] == "fast" and summary["numerics_preset_measured"]
+
+
+def test_a_preset_sets_the_wall_speed_of_stages_that_do_not_give_one():
+    from engine.presets import PRESETS
+
+    doc = json.loads((ROOT / "examples" / "thesis_compression.json").read_text())
+    doc["numerics"] = {"preset": "balanced"}
+    doc["protocol"] = [{"kind": "deposit"}, {"kind": "compress", "target_svf": 0.2},
+                       {"kind": "unload", "wall_speed": 0.1}]
+    spec = Spec.model_validate(doc)
+    assert spec.protocol[1].wall_speed == PRESETS["balanced"]["wall_speed"]
+    assert spec.protocol[2].wall_speed == 0.1
+
+
+def test_an_unknown_preset_is_refused_with_the_names_allowed():
+    doc = json.loads((ROOT / "examples" / "cantilever.json").read_text())
+    doc["numerics"] = {"preset": "quick"}
+    with pytest.raises(ValidationError) as err:
+        Spec.model_validate(doc)
+    text = str(err.value)
+    assert "numerics.preset" in text and "'accurate', 'balanced' or 'fast'" in text

@@ -1,0 +1,68 @@
+"""Numerics presets: settings of the run-time-vs-error study, with the error each was measured at.
+
+``numerics.preset`` in a spec fills the numerics fields (and the ``wall_speed`` of compress and unload
+stages) that the spec does not set itself; what the spec sets wins. The result file's ``parameters``
+hold the spec after defaults, so the preset's name and every value it filled are recorded.
+
+The numbers come from ``benchmarks/accuracy.py`` (docs/performance.md): one deposited network of 1,200
+spheres (aspect ratio 20) compressed to 10 kPa and unloaded, each setting against a reference with real
+density, dt = 0.1 x critical, a 0.1 m/s wall and KE/elastic < 0.01. "error" is the largest of the
+pressure error at matched SVF over the loading curve (max over rows above 100 Pa) and the error of the
+unloaded SVF (at 0.1 kPa); "speedup" is the reference's sphere-steps over the setting's.
+
+Read the pressure errors with the curve's steepness in mind: that network's loading curve rises from
+0.4 to 11 kPa within 5 % of SVF (d ln P / d ln SVF ~ 70), so a 0.1 % shift in SVF is a 7 % change in
+pressure, and no setting came within 25 % of the reference at matched SVF, while the SVF at a given
+pressure agrees within 0.2-1.1 %. Mass scaling x1000 and wall speeds of 2 m/s with mass scaling stop
+on the overlap guard (the wall drives the heavier spheres into one another), so no preset uses them.
+"""
+
+PRESETS = {
+    "accurate": {
+        "numerics": {"safety_factor": 0.25, "mass_scaling": 1.0},
+        "wall_speed": 0.5,
+        "measured": "11x fewer steps than the reference; loading pressure at matched SVF: max 32 %, RMS 25 %; "
+                    "SVF at 0.3-3 kPa: 0.17 %; unloaded SVF: 1.4 %; contacts per fibre RMS 12 % "
+                    "(benchmarks/accuracy.py, 2026-12-12)",
+    },
+    "balanced": {
+        "numerics": {"safety_factor": 0.5, "mass_scaling": 100.0},
+        "wall_speed": 0.5,
+        "measured": "177x fewer steps than the reference; loading pressure at matched SVF: max 45 %, RMS 40 %; "
+                    "SVF at 0.3-3 kPa: 1.1 %; unloaded SVF: 0.64 %; contacts per fibre RMS 17 % "
+                    "(benchmarks/accuracy.py, 2026-12-12)",
+    },
+    "fast": {
+        "numerics": {"safety_factor": 0.5, "mass_scaling": 100.0, "quasi_static": {"ke_ratio": 0.3}},
+        "wall_speed": 0.5,
+        "measured": "175x fewer steps than the reference (no fewer than balanced on that network, whose "
+                    "relaxations end on the pressure balance, not the KE ratio); loading pressure at matched "
+                    "SVF: max 49 %, RMS 43 %; SVF at 0.3-3 kPa: 1.1 %; unloaded SVF: 0.63 %; contacts per "
+                    "fibre RMS 14 % (benchmarks/accuracy.py, 2026-12-12)",
+    },
+}
+
+PRESET_NAMES = tuple(PRESETS)
+
+
+def apply_preset(data):
+    """A raw spec document with its preset's values filled in where the document is silent."""
+    if not isinstance(data, dict):
+        return data
+    numerics = data.get("numerics")
+    if not isinstance(numerics, dict) or numerics.get("preset") not in PRESETS:
+        return data       # no preset, or an unknown name: the field's own validation reports it
+    preset = PRESETS[numerics["preset"]]
+    filled = {k: v for k, v in preset["numerics"].items() if k != "quasi_static"}
+    filled.update({k: v for k, v in numerics.items() if k != "quasi_static"})
+    quasi_static = dict(preset["numerics"].get("quasi_static", {}))
+    given = numerics.get("quasi_static")
+    if isinstance(given, dict):
+        quasi_static.update(given)
+    filled["quasi_static"] = quasi_static
+    protocol = data.get("protocol")
+    if isinstance(protocol, list):
+        protocol = [dict(s, wall_speed=preset["wall_speed"])
+                    if isinstance(s, dict) and s.get("kind") in ("compress", "unload") and "wall_speed" not in s
+                    else s for s in protocol]
+    return {**data, "numerics": filled, **({"protocol": protocol} if protocol is not None else {})}
