@@ -10,7 +10,13 @@ Cases (each in its own process, so that peak memory and the thread count are cle
                 2 % wall steps at 0.5 m/s, each relaxed to quasi-static, the wall braking where stacks
                 of crossings jam. Not in the default list: the first preparation is long (on 2 cores,
                 5 of ~40 increments in the first 3 minutes; not yet run to the end).
-Prints a table, then one JSON line per case. Medians of ``--repeats`` timed windows.
+  scale-N       N / 56 fibres of 56 spheres (scale-10080, scale-50400, scale-201600), box grown to keep
+                the layer as dilute: how time and memory grow with size.
+  thesis-330000 the thesis' network size, 3000 fibres x 110 spheres (1.98 mm), same areal density.
+A case name may carry feature toggles after "+" (OPTIONS), e.g. ``dilute-11200+nofriction``: the cost of
+a feature is the difference to the plain case measured in the same invocation.
+Prints a table, then one JSON line per case. Medians of ``--repeats`` timed windows; larger cases run
+fewer steps per window (about the same work per window).
 """
 import argparse
 import json
@@ -27,22 +33,50 @@ sys.path.insert(0, os.path.dirname(HERE))
 D = 18e-6
 
 
+#: Feature toggles, appended to a case name with "+" (e.g. dilute-11200+nofriction): what each costs.
+OPTIONS = {
+    "nofriction": "friction 0 (no tangential history)",
+    "nowalls": "no bottom wall",
+    "noperiodic": "box not periodic in x and y",
+    "energies": "all energies evaluated every 100 steps (as at output steps)",
+    "snapshots": "positions copied to float32 every 100 steps (as for snapshots)",
+}
+
+
+def layout(case):
+    """(fibres, spheres per fibre, box side m) of a case: dilute-11200 and dilute-56000 as in the issue,
+    scale-N with N / 56 fibres of 56 spheres, thesis-330000 with 3000 fibres of 110 spheres; the box
+    side grows with the square root of the sphere count so the layer stays as dilute."""
+    if case.startswith("thesis-"):
+        n_fibres, per = 3000, 110
+    elif case.startswith("scale-"):
+        n_fibres, per = int(case.split("-")[1]) // 56, 56
+    else:
+        n_fibres, per = (1000 if case == "dilute-56000" else 200), 56
+    return n_fibres, per, 1.512e-3 * math.sqrt(n_fibres * per / 11200)
+
+
 def build(case, friction=0.3, top_wall=None):
     import engine
 
-    n_fibres = 1000 if case == "dilute-56000" else 200
-    box = 1.512e-3 * math.sqrt(n_fibres / 200)
-    fibres = _dilute_fibres(n_fibres, box)
-    walls = [engine.Wall()]
+    case, *options = case.split("+")
+    for o in options:
+        if o not in OPTIONS:
+            raise SystemExit(f"unknown option {o!r}; known: {', '.join(OPTIONS)}")
+    n_fibres, per, box = layout(case)
+    fibres = _dilute_fibres(n_fibres, box, per)
+    walls = [] if "nowalls" in options else [engine.Wall()]
     if case == "dense-11200":
         walls.append(engine.Wall(origin=(0.0, 0.0, top_wall or 24 * D), normal=(0.0, 0.0, -1.0)))
+    periodic = "noperiodic" not in options
     scene = engine.Scene.from_fibres(
-        fibres, material=engine.FibreMaterial(restitution=0.5, friction=friction),
-        box=engine.Box(length=(box, box, 1.0), periodic=(True, True, False)),
+        fibres, material=engine.FibreMaterial(restitution=0.5, friction=0.0 if "nofriction" in options else friction),
+        box=engine.Box(length=(box, box, 1.0), periodic=(periodic, periodic, False)),
         walls=walls, gravity=(0.0, 0.0, -2e5), damping=3e-6)
     sim = engine.Simulation(scene, dt=2e-9)
     if case == "dense-11200" and top_wall is None:
         sim = densified(box)
+    sim.options = options
     return sim
 
 
@@ -94,12 +128,28 @@ def densified(box, target_svf=0.25):
     return sim
 
 
-def _dilute_fibres(n_fibres, box):
+def _dilute_fibres(n_fibres, box, per=56):
     import numpy as np
 
     from engine.network import random_fibres
     rng = np.random.default_rng(2024)
-    return random_fibres(n_fibres, 56, box, D, 22 * D, D, rng)
+    return random_fibres(n_fibres, per, box, D, 22 * D, D, rng)
+
+
+def _advance(sim, steps):
+    """``steps`` steps, with the output work the case's options ask for every 100 steps."""
+    if not ({"energies", "snapshots"} & set(sim.options)):
+        sim.run(steps, chunk=steps)
+        return
+    done = 0
+    while done < steps:
+        k = min(100, steps - done)
+        sim.run(k, chunk=k)
+        done += k
+        if "energies" in sim.options:
+            sim.energies()
+        if "snapshots" in sim.options:
+            sim.particles.position.astype("float32")
 
 
 def measure(case, threads, steps, repeats):
@@ -117,7 +167,7 @@ def measure(case, threads, steps, repeats):
     for _ in range(repeats):
         t_rebuild0 = sim.rebuild_seconds
         t0 = time.perf_counter()
-        sim.run(steps, chunk=steps)
+        _advance(sim, steps)
         windows.append(time.perf_counter() - t0)
         rebuild_seconds.append(sim.rebuild_seconds - t_rebuild0)
     seconds = float(np.median(windows))
@@ -136,7 +186,8 @@ def measure(case, threads, steps, repeats):
                                                     ps.angular_velocity, sim.bonds, sim.bond_damping,
                                                     sim.box_length))
     t_pairs = timed(lambda: itg.compute_pair_forces(ps.position, ps.velocity, ps.angular_velocity, ps.radius,
-                                                    ps.mass, sim.pairs, sim.law, sim.history.copy(),
+                                                    ps.mass, sim.pairs, sim.law,
+                                                    None if sim.history is None else sim.history.copy(),
                                                     sim.box_length, 0.0))
     t_neigh = float(np.median(rebuild_seconds)) / steps
     rest = max(per_step - t_bonds - t_pairs - t_neigh, 0.0)
@@ -167,7 +218,9 @@ def main():
         return
     results = []
     for case in args.cases.split(","):
-        steps = args.steps if case != "dilute-56000" else max(args.steps // 4, 100)
+        # About the same work per window whatever the size.
+        spheres = math.prod(layout(case.split("+")[0])[:2])
+        steps = max(int(args.steps * 11200 / spheres), 50) if spheres > 11200 else args.steps
         for threads in (int(t) for t in args.threads.split(",")):
             env = dict(os.environ, NUMBA_NUM_THREADS=str(threads))
             out = subprocess.run([sys.executable, __file__, "--child", case, str(threads), "--steps", str(steps),
@@ -176,12 +229,12 @@ def main():
                 sys.stderr.write(out.stderr)
                 raise SystemExit(f"case {case} on {threads} threads failed")
             results.append(json.loads(out.stdout.strip().splitlines()[-1]))
-    header = (f"{'scene':<14}{'spheres':>9}{'thr':>5}{'steps':>7}{'seconds':>9}{'Msph-st/s':>11}"
+    header = (f"{'scene':<26}{'spheres':>9}{'thr':>5}{'steps':>7}{'seconds':>9}{'Msph-st/s':>11}"
               f"{'B/sphere':>10}{'neigh':>7}{'cont':>7}{'bonds':>7}{'integ':>7}{'contacts':>9}")
     print(header)
     print("-" * len(header))
     for r in results:
-        print(f"{r['scene']:<14}{r['spheres']:>9}{r['threads']:>5}{r['steps']:>7}{r['seconds']:>9.3f}"
+        print(f"{r['scene']:<26}{r['spheres']:>9}{r['threads']:>5}{r['steps']:>7}{r['seconds']:>9.3f}"
               f"{r['sphere_steps_per_s'] / 1e6:>11.2f}{r['bytes_per_sphere']:>10.0f}"
               f"{r['share_neighbour_search']:>7.1%}{r['share_contacts']:>7.1%}{r['share_bonds']:>7.1%}"
               f"{r['share_integration']:>7.1%}{r['contacts']:>9}")

@@ -1,0 +1,270 @@
+"""Run time against error: one deposited network compressed and unloaded under many numerics.
+
+    python benchmarks/accuracy.py                  # every grid point (cached runs are reused)
+    python benchmarks/accuracy.py --only default,mass-100   # run these; the table shows every cached one
+    python benchmarks/accuracy.py --plot docs/img/accuracy.png --json benchmarks/accuracy.json
+
+The network (``NETWORK``: 60 fibres of 20 spheres, aspect ratio 20, 1,200 spheres, thesis materials,
+gravity x20) is deposited once with the default numerics; every grid point starts from that same
+deposited state (a ``result`` network) and runs the same protocol: compress to 10 kPa in 2 % wall steps,
+unload in 1 % steps until the wall loses contact.
+
+The **reference** is the conservative end of every knob: real density, dt = 0.1 x critical, wall at
+0.1 m/s, KE/elastic < 0.01 with top/bottom pressures within 2 % on three checks in a row. Every other
+point changes one or more knobs (``GRID``). For each: wall-clock, sphere-steps, and its error against
+the reference:
+
+* pressure at matched SVF on the loading curve: both curves interpolated in log P on the SVF range
+  they share above ``P_FLOOR`` (below it the pressure is the mat's own weight and contact noise), max
+  and RMS of |P / P_ref - 1| at the candidate's rows;
+* unloaded SVF: SVF at 0.1 kPa on the unloading curve (thesis, Paper III), relative error;
+* contacts per fibre at the same matched SVFs on loading, RMS relative error.
+
+Runs are cached in ``benchmarks/.cache/accuracy/NAME.h5`` (the result files themselves), so the grid can
+be run in parts; ``--fresh`` reruns. Wall-clock comes from each file's summary: compare only runs made on
+the same machine under the same load.
+"""
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.dirname(HERE))
+
+CACHE = os.path.join(HERE, ".cache", "accuracy")
+P_FLOOR = 100.0      # Pa: matched-SVF comparison only where both curves are above this
+READ_AT = 100.0      # Pa: unloaded SVF read here (thesis)
+PRESSURES_READ = (300.0, 1000.0, 3000.0)   # Pa: SVF at these pressures on loading, compared too
+
+NETWORK = {
+    "box": {"length": [0.45e-3, 0.45e-3, 3e-3]},
+    "material": {"restitution": 0.5},
+    "body": {"gravity": [0.0, 0.0, -200.0]},
+    "network": {"kind": "generated", "spawn_svf": 0.08, "fibres": {
+        "count": 60, "length": {"kind": "fixed", "value": 0.36e-3},
+        "orientation": {"kind": "planar", "tilt": 0.2}, "shape": {"curl": 0.1}}},
+    "protocol": [{"kind": "deposit"}],
+    "outputs": {"snapshot_every": 0, "plots": False},
+    "seed": 5,
+}
+
+#: name -> (numerics overrides, quasi-static overrides, wall speed m/s)
+REFERENCE = ({"safety_factor": 0.1}, {"ke_ratio": 0.01, "pressure_tolerance": 0.02, "checks_in_a_row": 3,
+                                      "rest_speed": 1e-4, "max_relax_steps": 2_000_000}, 0.1)
+GRID = {
+    "reference": REFERENCE,
+    "default": ({}, {}, 0.5),
+    "safety-0.25": ({"safety_factor": 0.25}, {}, 0.5),
+    "safety-0.9": ({"safety_factor": 0.9}, {}, 0.5),
+    "mass-10": ({"mass_scaling": 10.0}, {}, 0.5),
+    "mass-100": ({"mass_scaling": 100.0}, {}, 0.5),
+    "mass-1000": ({"mass_scaling": 1000.0}, {}, 0.5),
+    "speed-0.25": ({}, {}, 0.25),
+    "speed-2": ({}, {}, 2.0),
+    "speed-5": ({}, {}, 5.0),
+    "ke-0.01": ({}, {"ke_ratio": 0.01}, 0.5),
+    "ke-0.3": ({}, {"ke_ratio": 0.3}, 0.5),
+    "fixed-relax-20k": ({}, {"ke_ratio": 1e-9, "rest_speed": 0.0, "max_relax_steps": 20_000}, 0.5),
+    "mass-100-speed-2": ({"mass_scaling": 100.0}, {}, 2.0),
+    "mass-100-ke-0.3": ({"mass_scaling": 100.0}, {"ke_ratio": 0.3}, 0.5),
+    "mass-1000-speed-2": ({"mass_scaling": 1000.0}, {}, 2.0),
+    "mass-1000-speed-5-safety-0.9": ({"mass_scaling": 1000.0, "safety_factor": 0.9}, {}, 5.0),
+}
+
+
+def deposit_path():
+    return os.path.join(CACHE, "deposit.h5")
+
+
+def ensure_deposit(fresh=False):
+    from engine.runner import run_spec
+    from engine.spec import Spec
+
+    path = deposit_path()
+    if fresh or not os.path.exists(path):
+        os.makedirs(CACHE, exist_ok=True)
+        started = time.perf_counter()
+        out = run_spec(Spec.model_validate(NETWORK), output=path, plots=False)
+        print(f"deposited: SVF {out.summary.get('settled_svf'):.4f}, {out.sim.step} steps, "
+              f"{time.perf_counter() - started:.0f} s", file=sys.stderr)
+    return path
+
+
+def spec_of(name):
+    from engine.spec import Spec
+
+    numerics, quasi_static, speed = GRID[name]
+    doc = {k: NETWORK[k] for k in ("box", "material", "body", "outputs", "seed")}
+    doc["network"] = {"kind": "result", "path": deposit_path()}
+    doc["protocol"] = [
+        {"kind": "compress", "target_pressure": 10_000.0, "strain_increment": 0.02, "wall_speed": speed},
+        {"kind": "unload", "strain_increment": 0.01, "wall_speed": speed},
+    ]
+    doc["numerics"] = dict(numerics, quasi_static=quasi_static)
+    return Spec.model_validate(doc)
+
+
+def run_point(name, fresh=False):
+    from engine.runner import run_spec
+
+    path = os.path.join(CACHE, f"{name}.h5")
+    if fresh or not os.path.exists(path):
+        started = time.perf_counter()
+        out = run_spec(spec_of(name), output=path, plots=False)
+        print(f"{name}: {out.summary['status']}, {out.sim.step} steps, {time.perf_counter() - started:.0f} s",
+              file=sys.stderr, flush=True)
+    return path
+
+
+def curves(path):
+    """Loading and unloading rows (svf, pressure, contacts per fibre) and the run's summary."""
+    from engine.results import read_summary
+
+    summary, _, cols = read_summary(path)
+    load = cols["stage"] == 0
+    unload = cols["stage"] == 1
+    return {
+        "load": (cols["svf"][load], cols["pressure_pa"][load], cols["contacts_per_fibre"][load]),
+        "unload": (cols["svf"][unload], cols["pressure_top_pa"][unload]),
+    }, summary
+
+
+def errors(candidate, reference):
+    """Error measures of one run's curves against the reference's (see the module docstring)."""
+    from engine.analysis import svf_at_pressure
+
+    phi, p, c = candidate["load"]
+    phi_r, p_r, c_r = reference["load"]
+    keep_r = p_r > P_FLOOR
+    order = np.argsort(phi_r[keep_r])
+    x_r, logp_r, c_rr = phi_r[keep_r][order], np.log(p_r[keep_r][order]), c_r[keep_r][order]
+    at = (p > P_FLOOR) & (phi >= x_r[0]) & (phi <= x_r[-1])
+    out = {"matched_rows": int(at.sum())}
+    if at.sum():
+        p_ref = np.exp(np.interp(phi[at], x_r, logp_r))
+        rel = p[at] / p_ref - 1.0
+        out["pressure_max_rel_error"] = float(np.max(np.abs(rel)))
+        out["pressure_rms_rel_error"] = float(np.sqrt(np.mean(rel**2)))
+        c_ref = np.interp(phi[at], x_r, c_rr)
+        out["contacts_rms_rel_error"] = float(np.sqrt(np.mean((c[at] / c_ref - 1.0) ** 2)))
+    # The same curves read the other way: SVF at given pressures (what a designer reads off), which
+    # stays meaningful where the loading curve is so steep that a tiny SVF shift is a large P error.
+    svf_errors = []
+    for target in PRESSURES_READ:
+        a, b = svf_at_pressure(phi, p, target), svf_at_pressure(phi_r, p_r, target)
+        if math.isfinite(a) and math.isfinite(b):
+            svf_errors.append(abs(a / b - 1.0))
+    out["svf_at_pressure_max_rel_error"] = max(svf_errors) if svf_errors else float("nan")
+    unloaded = [svf_at_pressure(u[0][::-1], u[1][::-1], READ_AT) for u in (candidate["unload"], reference["unload"])]
+    out["unloaded_svf"] = unloaded[0]
+    out["unloaded_svf_rel_error"] = abs(unloaded[0] / unloaded[1] - 1.0) if all(map(math.isfinite, unloaded)) \
+        else float("nan")
+    return out
+
+
+def ref_curves_spheres(summary):
+    return summary["spheres"]
+
+
+def pareto(rows):
+    """Names on the front: completed runs that no other completed run beats on both cost (sphere-steps)
+    and worst error."""
+    done = [r for r in rows if r["status"] == "completed"]
+    front = []
+    for r in done:
+        e = r["worst_error"]
+        if not any(o["sphere_steps"] < r["sphere_steps"] and o["worst_error"] <= e for o in done if o is not r):
+            front.append(r["name"])
+    return front
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--only", help="comma-separated grid points (default: all)")
+    parser.add_argument("--fresh", action="store_true", help="rerun the named points even if cached")
+    parser.add_argument("--json", help="write the table as JSON here")
+    parser.add_argument("--plot", help="write the run-time-vs-error plot here")
+    args = parser.parse_args()
+    names = args.only.split(",") if args.only else list(GRID)
+    for name in names:
+        if name not in GRID:
+            raise SystemExit(f"unknown grid point {name!r}; known: {', '.join(GRID)}")
+    ensure_deposit()
+    for name in names:
+        run_point(name, args.fresh)
+    if not os.path.exists(os.path.join(CACHE, "reference.h5")):
+        raise SystemExit("no reference run yet: run --only reference (the longest point) to get the errors")
+    ref_curves, ref_summary = curves(os.path.join(CACHE, "reference.h5"))
+    deposit_steps = curves(deposit_path())[1]["steps"]      # step counts go on from the deposit's
+    ref_steps = ref_summary["steps"] - deposit_steps
+    rows = []
+    # The table covers every cached point, also those run in earlier parts.
+    for name in (n for n in GRID if os.path.exists(os.path.join(CACHE, f"{n}.h5"))):
+        cur, summary = curves(os.path.join(CACHE, f"{name}.h5"))
+        numerics, quasi_static, speed = GRID[name]
+        row = {"name": name, "numerics": numerics, "quasi_static": quasi_static, "wall_speed_m_s": speed,
+               "status": summary["status"], "reason": summary["reason"], "wall_clock_s": summary["wall_clock_s"],
+               "steps": summary["steps"] - deposit_steps,
+               "sphere_steps": (summary["steps"] - deposit_steps) * summary["spheres"], "dt_s": summary["dt_s"],
+               "speedup_steps": ref_steps / max(summary["steps"] - deposit_steps, 1),
+               "speedup_wall_clock": ref_summary["wall_clock_s"] / summary["wall_clock_s"]}
+        row.update(errors(cur, ref_curves))
+        errs = [row.get("pressure_max_rel_error", math.inf), row["unloaded_svf_rel_error"]]
+        row["worst_error"] = max(e if math.isfinite(e) else math.inf for e in errs)
+        rows.append(row)
+    front = pareto(rows)
+    header = (f"{'run':<30}{'status':>10}{'wall s':>8}{'Msteps':>8}{'speedup':>9}{'P max':>9}{'P rms':>9}"
+              f"{'SVF@P':>9}{'unl SVF':>9}{'Nc rms':>9}  front")
+    print(header)
+    print("-" * len(header))
+    pct = lambda x: f"{100 * x:8.2f}%" if x is not None and math.isfinite(x) else "      n/a"  # noqa: E731
+    for r in rows:
+        print(f"{r['name']:<30}{r['status']:>10}{r['wall_clock_s']:>8.1f}{r['steps'] / 1e6:>8.3f}"
+              f"{r['speedup_steps']:>8.1f}x{pct(r.get('pressure_max_rel_error'))}"
+              f"{pct(r.get('pressure_rms_rel_error'))}{pct(r.get('svf_at_pressure_max_rel_error'))}"
+              f"{pct(r['unloaded_svf_rel_error'])}{pct(r.get('contacts_rms_rel_error'))}  "
+              f"{'*' if r['name'] in front else ''}")
+    print("speedup: the reference's steps over the run's (same network, so the same cost per step within "
+          "the contact count's effect); wall-clock depends on the machine's load when each ran")
+    if args.plot:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        fig, ax = plt.subplots(figsize=(6.5, 4.5))
+        for r in rows:
+            if r["name"] == "reference" or r["status"] != "completed":
+                continue
+            e = max(r["worst_error"], 1e-4)
+            ax.scatter(r["sphere_steps"], 100 * e, color="C1" if r["name"] in front else "C0")
+            ax.annotate(r["name"], (r["sphere_steps"], 100 * e), fontsize=7, xytext=(3, 3),
+                        textcoords="offset points")
+        on_front = sorted((r for r in rows if r["name"] in front and r["name"] != "reference"),
+                          key=lambda r: r["sphere_steps"])
+        ax.plot([r["sphere_steps"] for r in on_front], [100 * max(r["worst_error"], 1e-4) for r in on_front],
+                color="C1", lw=1, label="Pareto front")
+        ax.axvline(ref_steps * ref_curves_spheres(ref_summary) / 20, color="grey", ls=":",
+                   label="20x cheaper than the reference")
+        ax.axhline(2.0, color="grey", ls="--", label="2 % error")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("sphere-steps (cost)")
+        ax.set_ylabel("worst error (max P at matched SVF, unloaded SVF), %")
+        ax.set_title(f"reference: {ref_steps * ref_curves_spheres(ref_summary):.3g} sphere-steps; failed runs left out",
+                     fontsize=9)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(args.plot, dpi=120)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"rows": rows, "pareto_front": front}, fh, indent=1)
+    for r in rows:
+        print(json.dumps(r))
+
+
+if __name__ == "__main__":
+    main()
