@@ -167,10 +167,6 @@ def errors(candidate, reference):
     return out
 
 
-def ref_curves_spheres(summary):
-    return summary["spheres"]
-
-
 def pareto(rows):
     """Names on the front: completed runs that no other completed run beats on both cost (sphere-steps)
     and worst error."""
@@ -247,14 +243,14 @@ def main():
                           key=lambda r: r["sphere_steps"])
         ax.plot([r["sphere_steps"] for r in on_front], [100 * max(r["worst_error"], 1e-4) for r in on_front],
                 color="C1", lw=1, label="Pareto front")
-        ax.axvline(ref_steps * ref_curves_spheres(ref_summary) / 20, color="grey", ls=":",
+        ax.axvline(ref_steps * ref_summary['spheres'] / 20, color="grey", ls=":",
                    label="20x cheaper than the reference")
         ax.axhline(2.0, color="grey", ls="--", label="2 % error")
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("sphere-steps (cost)")
         ax.set_ylabel("worst error (max P at matched SVF, unloaded SVF), %")
-        ax.set_title(f"reference: {ref_steps * ref_curves_spheres(ref_summary):.3g} sphere-steps; failed runs left out",
+        ax.set_title(f"reference: {ref_steps * ref_summary['spheres']:.3g} sphere-steps; failed runs left out",
                      fontsize=9)
         ax.legend(fontsize=7)
         fig.tight_layout()
