@@ -106,6 +106,17 @@ class _HashGrid:
                                self.z0, self.count)
 
 
+@njit(cache=True, inline="always")
+def _distance2_xy_periodic(p, q, box):
+    """Squared distance of two points by minimum image in x and y."""
+    ex = p[0] - q[0]
+    ey = p[1] - q[1]
+    ez = p[2] - q[2]
+    ex -= box[0] * np.round(ex / box[0])
+    ey -= box[1] * np.round(ey / box[1])
+    return ex * ex + ey * ey + ez * ez
+
+
 @njit(cache=True)
 def _cell_of(p, cell, n, dz, z0):
     return (int(math.floor(p[0] / cell[0])) % n[0], int(math.floor(p[1] / cell[1])) % n[1],
@@ -127,12 +138,7 @@ def _grid_clear(spheres, limit2, points, head, nxt, box, cell, n, dz, z0):
                         continue
                     j = head[(kx + dx) % n[0], (ky + dy) % n[1], cz]
                     while j >= 0:
-                        ex = points[j, 0] - spheres[s, 0]
-                        ey = points[j, 1] - spheres[s, 1]
-                        ez = points[j, 2] - spheres[s, 2]
-                        ex -= box[0] * np.round(ex / box[0])
-                        ey -= box[1] * np.round(ey / box[1])
-                        if ex * ex + ey * ey + ez * ez < limit2:
+                        if _distance2_xy_periodic(points[j], spheres[s], box) < limit2:
                             return False
                         j = nxt[j]
     return True
@@ -155,12 +161,7 @@ def _self_clear(centres, limit2, box_xy):
     k = centres.shape[0]
     for i in range(k):
         for j in range(i + 2, k):
-            ex = centres[i, 0] - centres[j, 0]
-            ey = centres[i, 1] - centres[j, 1]
-            ez = centres[i, 2] - centres[j, 2]
-            ex -= box_xy[0] * np.round(ex / box_xy[0])
-            ey -= box_xy[1] * np.round(ey / box_xy[1])
-            if ex * ex + ey * ey + ez * ez < limit2:
+            if _distance2_xy_periodic(centres[i], centres[j], box_xy) < limit2:
                 return False
     return True
 
