@@ -42,8 +42,6 @@ PRESETS = {
     },
 }
 
-PRESET_NAMES = tuple(PRESETS)
-
 
 def apply_preset(data):
     """A raw spec document with its preset's values filled in where the document is silent."""
