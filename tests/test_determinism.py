@@ -49,6 +49,22 @@ def test_results_are_bitwise_identical_on_1_and_2_threads_and_across_runs():
     assert np.array_equal(one.wall_forces(), two.wall_forces())
 
 
+def test_a_run_split_into_chunks_is_bitwise_the_same_as_one_chunk():
+    """Inside a chunk the closing half kick, the next opening half kick and the drift share one pass;
+    a chunk opens with its own kick-drift pass. Both round the same, so checkpoints at any chunk
+    boundary resume exactly: 8000 steps in one chunk against chunks of 1, 7 and 993 steps."""
+    whole = _settling_mat()
+    whole.run(8000, chunk=8000)
+    split = _settling_mat()
+    split.run(1, chunk=1)
+    split.run(7 * 143, chunk=7)
+    split.run(8000 - 1 - 7 * 143, chunk=993)
+    assert whole.contacts() > 0 and whole.rebuilds > 0
+    for field in ("position", "velocity", "orientation", "angular_velocity", "force", "torque"):
+        assert np.array_equal(getattr(whole.particles, field), getattr(split.particles, field)), field
+    assert np.array_equal(whole.history, split.history)
+
+
 def test_parallel_kernels_keep_their_writes():
     """numba 0.68 drops writes made through a namedtuple attribute inside a parfor body (see
     engine/_jit.py); our kernels write from serial block workers. Every sphere of a falling mat must
