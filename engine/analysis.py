@@ -197,6 +197,10 @@ def summarize(columns, stages, aspect_ratio, read_at=100.0):
             entry["van_wyk"] = fit
             entry["svf_at_read_pressure"] = _finite(svf_at_pressure(phi, p, read_at))
             entry["max_pressure_pa"] = _finite(np.max(p))
+            # The fastest move that counts: where the network carries load (read_at and above).
+            inertial = rows["inertial_number"][(p >= read_at) & np.isfinite(rows["inertial_number"])] \
+                if "inertial_number" in rows else np.zeros(0)
+            entry["max_inertial_number"] = _finite(np.max(inertial)) if inertial.size else None
             entry["max_svf"] = _finite(np.max(phi))
             crossover = np.nonzero(rows["energy_contact_j"] > rows["energy_bond_bending_j"])[0]
             entry["svf_contact_energy_exceeds_bending"] = _finite(phi[crossover[0]]) if crossover.size else None

@@ -44,14 +44,15 @@ ROW_FIELDS = (
     "pressure_bottom_pa", "pressure_pa", "contacts_per_fibre", "sphere_contacts", "toll_contacts_per_fibre",
     "toll_f", "toll_g", "energy_bond_normal_j", "energy_bond_shear_j", "energy_bond_twist_j",
     "energy_bond_bending_j", "energy_contact_j", "energy_wall_contact_j", "energy_kinetic_j",
-    "ke_ratio", "relax_steps", "converged",
+    "ke_ratio", "inertial_number", "relax_steps", "converged",
 )
 #: Columns that are not defined for every scene or row and hold NaN there ("not applicable", never a
 #: value of the dynamics): pressures without that wall, SVF without a wall gap, bulk SVF of a mat
-#: thinner than its margins, Toll's terms without fibre directions, the KE ratio without elastic energy.
+#: thinner than its margins, Toll's terms without fibre directions, the KE ratio without elastic energy,
+#: the inertial number outside wall moves or without pressure on the top wall.
 MAY_BE_UNDEFINED = (
     "wall_gap_m", "svf", "bulk_svf", "pressure_top_pa", "pressure_bottom_pa", "pressure_pa",
-    "toll_contacts_per_fibre", "toll_f", "toll_g", "ke_ratio",
+    "toll_contacts_per_fibre", "toll_f", "toll_g", "ke_ratio", "inertial_number",
 )
 
 
@@ -214,7 +215,19 @@ class ProtocolRunner:
         return (e["bond_normal"] + e["bond_shear"] + e["bond_twist"] + e["bond_bending"] + e["contact"]
                 + e["wall_contact"])
 
-    def measure(self, relax_steps=0, converged=True, confined=True):
+    def inertial_number(self, wall_speed, gap, pressure):
+        """I = (v / gap) D sqrt(rho / P) of the wall's move into this row (GDR MiDi 2004, Eur. Phys. J.
+        E 14:341; da Cruz et al. 2005, Phys. Rev. E 72:021309): strain rate times the time a sphere
+        of density rho (mass scaling included: that is the inertia the dynamics has) takes to move
+        by its diameter under the pressure P. Quasi-static loading needs I << 1 (dense flow starts
+        near 1e-2); docs/performance.md measures what it costs in pressure error."""
+        if not (wall_speed and gap > 0 and pressure > 0):
+            return math.nan
+        density = self.spec.material.density * self.spec.numerics.mass_scaling
+        diameter = 2.0 * float(self.sim.particles.radius.max())
+        return wall_speed / gap * diameter * math.sqrt(density / pressure)
+
+    def measure(self, relax_steps=0, converged=True, confined=True, wall_speed=None):
         sim = self.sim
         geo = self.geometry
         ps = sim.particles
@@ -247,6 +260,7 @@ class ProtocolRunner:
             "energy_bond_twist_j": e["bond_twist"], "energy_bond_bending_j": e["bond_bending"],
             "energy_contact_j": e["contact"], "energy_wall_contact_j": e["wall_contact"],
             "energy_kinetic_j": kinetic, "ke_ratio": kinetic / elastic if elastic > 0 else math.nan,
+            "inertial_number": self.inertial_number(wall_speed, gap, p_top) if confined else math.nan,
             "relax_steps": relax_steps, "converged": 1.0 if converged else 0.0,
         }
         self.recorder.add(row)
@@ -539,7 +553,7 @@ class ProtocolRunner:
             new_gap = self.wall_gap()
             # A wall still approaching the mat has nothing to relax.
             steps, ok = self.relax() if self.top_wall_touched() else (0, True)
-            row = self.measure(steps, ok)
+            row = self.measure(steps, ok, wall_speed=stage.wall_speed)
             # Jammed load paths take wall travel as overlap: smaller steps while overlaps are large.
             if not whole or self._largest_overlap_ratio() > 0.4 * self.sim.guard_limits[0]:
                 step = max(0.5 * step, min_step)
@@ -581,7 +595,7 @@ class ProtocolRunner:
                 fraction = 1.0 - math.log(max(p, 1.0)) / math.log(max(p_start, 1.0 + 1e-9))
             self.move_top_wall(new_gap - gap, stage.wall_speed, fraction, "unloading")
             steps, ok = self.relax()
-            row = self.measure(steps, ok)
+            row = self.measure(steps, ok, wall_speed=stage.wall_speed)
             self._increment_done(gap0=gap0, done=done)
             if new_gap >= target_gap * (1.0 - 1e-12):
                 reached = True

@@ -71,6 +71,25 @@ def test_recorded_svf_is_fibre_volume_over_box_volume(tiny_run):
     assert np.all(np.abs(top - bottom) <= 0.1 * np.maximum(top, bottom) + 5.0 + 1.0)
 
 
+def test_inertial_number_of_each_wall_move(tiny_run):
+    """I = (v / gap) D sqrt(rho / P_top) on compression and unloading rows (GDR MiDi 2004, Eur. Phys. J.
+    E 14:341), rho with mass scaling; NaN (not applicable) on the deposit row and where the top wall
+    carries nothing; the summary's largest value on the loading curve at or above 0.1 kPa."""
+    spec, outcome, out = tiny_run
+    summary, _, curves = read_summary(out)
+    loaded = (curves["stage"] > 0) & (curves["pressure_top_pa"] > 0)
+    speed = np.where(curves["stage"] == 1, spec.protocol[1].wall_speed, spec.protocol[2].wall_speed)
+    rho = spec.material.density * spec.numerics.mass_scaling
+    expected = (speed / curves["wall_gap_m"] * spec.material.diameter
+                * np.sqrt(rho / np.where(loaded, curves["pressure_top_pa"], 1.0)))
+    assert loaded.any()       # this jammed little mat carries the top wall on few rows
+    assert np.allclose(curves["inertial_number"][loaded], expected[loaded], rtol=1e-9)
+    assert np.isnan(curves["inertial_number"][~loaded]).all()
+    on_curve = (curves["stage"] == 1) & (curves["pressure_pa"] >= 100.0) & loaded
+    assert summary["stages"][1]["max_inertial_number"] == pytest.approx(
+        curves["inertial_number"][on_curve].max(), rel=1e-12)
+
+
 def test_a_cancelled_run_keeps_what_it_computed(tmp_path):
     spec = Spec.model_validate(TINY)
     calls = {"rows": 0}
