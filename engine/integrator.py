@@ -96,18 +96,13 @@ def _drift_sphere(i, ps, constraints, dt):
     return d2
 
 
-@njit(cache=True, _nrt=False, inline="always")
-def _kick_sphere(i, ps, kick):
-    for k in range(3):
-        ps.velocity[i, k] += ps.force[i, k] * ps.inv_mass[i] * kick
-        ps.angular_velocity[i, k] += ps.torque[i, k] * ps.inv_inertia[i] * kick
-
-
 @njit(cache=True, _nrt=False, fastmath={"contract"})
 def _kick_drift_block(blk, lo, hi, ps, constraints, kick, dt):
     worst = 0.0
     for i in range(lo, hi):
-        _kick_sphere(i, ps, kick)
+        for k in range(3):
+            ps.velocity[i, k] += ps.force[i, k] * ps.inv_mass[i] * kick
+            ps.angular_velocity[i, k] += ps.torque[i, k] * ps.inv_inertia[i] * kick
         worst = max(worst, _drift_sphere(i, ps, constraints, dt))
     ps.block_displacement2[blk] = worst
 
@@ -189,9 +184,6 @@ def _gather_block(blk, lo, hi, ps, bonds, pairs, walls, wall_history, constraint
                 for k in range(3):
                     angular_velocity[i, k] = constraints.prescribed_angular_velocity[i, k]
         if drift:
-            # The next step's opening half kick, as its own addition (the expression of
-            # _kick_drift_block, so a chunk that opens with kick_drift rounds the same), then its drift.
-            _kick_sphere(i, ps, kick)
             worst = max(worst, _drift_sphere(i, ps, constraints, dt))
     if drift:
         ps.block_displacement2[blk] = worst
@@ -298,12 +290,13 @@ def run_chunk(ps, bonds, bond_damping, pairs, law, history, walls, wall_history,
                 return REBUILD, s, 0, -1, 0.0
         compute_interactions(ps, bonds, bond_damping, pairs, law, history, box_length, dt)
         last = s == nsteps - 1
-        # Closing half kick, then (unless last) the next step's opening half kick and drift in the same
-        # pass, each kick its own addition with the expression of the kernel that opens a chunk: a run
-        # split into chunks is bitwise the same as one chunk, so a checkpoint at any chunk boundary
-        # resumes exactly. (One fused full kick would save an addition but round differently.)
-        gather_kick_drift(ps, bonds, pairs, walls, wall_history, constraints, body, 0.5 * dt, not last, dt)
+        # Closing half kick, then (unless last) the next step's opening half kick and drift, by the
+        # same kernel that opens a chunk: a run split into chunks is bitwise the same as one chunk,
+        # so a checkpoint at any chunk boundary resumes exactly. (Fusing the two half kicks into one
+        # saves a pass but rounds differently.)
+        gather_kick_drift(ps, bonds, pairs, walls, wall_history, constraints, body, 0.5 * dt, False, dt)
         if not last:
+            kick_drift(ps, constraints, 0.5 * dt, dt)
             _move_walls(walls, dt)
         if last or (s + 1) % guard_every == 0:
             code, sphere, value = check_guards(ps, bonds, pairs, walls, box_length, dt, guard_limits[0],

@@ -50,9 +50,9 @@ def test_results_are_bitwise_identical_on_1_and_2_threads_and_across_runs():
 
 
 def test_a_run_split_into_chunks_is_bitwise_the_same_as_one_chunk():
-    """Inside a chunk the closing half kick, the next opening half kick and the drift share one pass;
-    a chunk opens with its own kick-drift pass. Both round the same, so checkpoints at any chunk
-    boundary resume exactly: 8000 steps in one chunk against chunks of 1, 7 and 993 steps."""
+    """A chunk opens with the same kick-drift kernel that continues a step inside a chunk, so
+    checkpoints at any chunk boundary resume exactly: 8000 steps in one chunk against chunks of 1, 7
+    and 993 steps. (A fused full kick inside chunks would round differently: tried, this test fails.)"""
     whole = _settling_mat()
     whole.run(8000, chunk=8000)
     split = _settling_mat()
