@@ -14,11 +14,19 @@ The **reference** is the conservative end of every knob: real density, dt = 0.1 
 point changes one or more knobs (``GRID``). For each: wall-clock, sphere-steps, and its error against
 the reference:
 
-* pressure at matched SVF on the loading curve: both curves interpolated in log P on the SVF range
-  they share above ``P_FLOOR`` (below it the pressure is the mat's own weight and contact noise), max
-  and RMS of |P / P_ref - 1| at the candidate's rows;
+* pressure at matched SVF on the loading curve: rows at the same wall gap (so the same SVF: every run
+  steps the wall by the same increments from the same state, unless a brake shortened a step), both
+  above ``P_FLOOR`` (below it the pressure is the mat's own weight and contact noise), max and RMS of
+  |P / P_ref - 1|; no interpolation, which on a steep curve sampled 2 % of strain apart is worth more
+  than the error it would measure;
 * unloaded SVF: SVF at 0.1 kPa on the unloading curve (thesis, Paper III), relative error;
-* contacts per fibre at the same matched SVFs on loading, RMS relative error.
+* contacts per fibre at the same matched rows, RMS relative error.
+
+**Noise floor**: a name with a ``~K`` suffix (``mass-100~1``) runs that point's numerics from the deposit
+with every sphere moved by a random 1e-12 m (seed K), far below anything a numerical setting changes.
+Its errors against the unperturbed twin are the chaotic spread of the observable itself: how far two
+runs of the *same* numerics drift apart once contacts open and close in a different order. An error
+against the reference below that floor cannot be told from chance on this network.
 
 Runs are cached in ``benchmarks/.cache/accuracy/NAME.h5`` (the result files themselves), so the grid can
 be run in parts; ``--fresh`` reruns. Wall-clock comes from each file's summary: compare only runs made on
@@ -40,6 +48,9 @@ CACHE = os.path.join(HERE, ".cache", "accuracy")
 P_FLOOR = 100.0      # Pa: matched-SVF comparison only where both curves are above this
 READ_AT = 100.0      # Pa: unloaded SVF read here (thesis)
 PRESSURES_READ = (300.0, 1000.0, 3000.0)   # Pa: SVF at these pressures on loading, compared too
+#: Rows count as the same wall gap within this relative difference: far below the smallest wall step
+#: (a braked increment, 2 % / 256 = 8e-5), above what a 1e-12 m move of the start does to the gap.
+MATCH_SVF = 1e-6
 
 NETWORK = {
     "box": {"length": [0.45e-3, 0.45e-3, 3e-3]},
@@ -56,6 +67,7 @@ NETWORK = {
 #: name -> (numerics overrides, quasi-static overrides, wall speed m/s)
 REFERENCE = ({"safety_factor": 0.1}, {"ke_ratio": 0.01, "pressure_tolerance": 0.02, "checks_in_a_row": 3,
                                       "rest_speed": 1e-4, "max_relax_steps": 2_000_000}, 0.1)
+STRICT = REFERENCE[1]      # the reference's relaxation criteria, alone
 GRID = {
     "reference": REFERENCE,
     "default": ({}, {}, 0.5),
@@ -65,20 +77,68 @@ GRID = {
     "mass-100": ({"mass_scaling": 100.0}, {}, 0.5),
     "mass-1000": ({"mass_scaling": 1000.0}, {}, 0.5),
     "speed-0.25": ({}, {}, 0.25),
+    "speed-0.1": ({}, {}, 0.1),
     "speed-2": ({}, {}, 2.0),
     "speed-5": ({}, {}, 5.0),
     "ke-0.01": ({}, {"ke_ratio": 0.01}, 0.5),
     "ke-0.3": ({}, {"ke_ratio": 0.3}, 0.5),
     "fixed-relax-20k": ({}, {"ke_ratio": 1e-9, "rest_speed": 0.0, "max_relax_steps": 20_000}, 0.5),
     "mass-100-speed-2": ({"mass_scaling": 100.0}, {}, 2.0),
+    "mass-100-speed-0.25": ({"mass_scaling": 100.0}, {}, 0.25),
+    "mass-100-speed-0.1": ({"mass_scaling": 100.0}, {}, 0.1),
+    "mass-100-speed-0.05": ({"mass_scaling": 100.0}, {}, 0.05),
+    "mass-100-speed-0.025": ({"mass_scaling": 100.0}, {}, 0.025),
+    "mass-100-speed-0.01": ({"mass_scaling": 100.0}, {}, 0.01),
+    # Every time scale of the protocol stretched by sqrt(100) with the masses (wall speed, background
+    # damping time, rest speed): close to `default`'s dynamics in stretched time (not exactly: the
+    # relaxation checks come every 500 steps, which is 10x longer at x100), so close in states and steps.
+    "mass-100-self-similar": ({"mass_scaling": 100.0}, {"damping_time": 2e-4, "rest_speed": 1e-4}, 0.05),
+    "mass-100-tau-2e-4": ({"mass_scaling": 100.0}, {"damping_time": 2e-4}, 0.5),
+    "mass-100-strict": ({"mass_scaling": 100.0}, STRICT, 0.5),
+    "mass-100-strict-speed-0.05": ({"mass_scaling": 100.0}, STRICT, 0.05),
+    "mass-100-strict-speed-0.01": ({"mass_scaling": 100.0}, STRICT, 0.01),
+    "mass-10-speed-0.03": ({"mass_scaling": 10.0}, {}, 0.03),
+    "mass-1000-speed-0.1": ({"mass_scaling": 1000.0}, {}, 0.1),
+    "mass-1000-speed-0.025": ({"mass_scaling": 1000.0}, {}, 0.025),
     "mass-100-ke-0.3": ({"mass_scaling": 100.0}, {"ke_ratio": 0.3}, 0.5),
     "mass-1000-speed-2": ({"mass_scaling": 1000.0}, {}, 2.0),
     "mass-1000-speed-5-safety-0.9": ({"mass_scaling": 1000.0, "safety_factor": 0.9}, {}, 5.0),
 }
+#: Perturbed twins run by default (see "Noise floor" above); any GRID name takes a "~K" suffix.
+PERTURBED = ("mass-100~1", "mass-100~2", "mass-100~3", "mass-100-speed-0.25~1", "mass-100-speed-0.25~2",
+             "mass-100-speed-0.025~1", "mass-100-speed-0.01~1", "safety-0.25~1")
+PERTURBATION_M = 1e-12
 
 
-def deposit_path():
-    return os.path.join(CACHE, "deposit.h5")
+def split_name(name):
+    """(grid point, perturbation seed or None) of a run name such as ``mass-100~2``."""
+    base, _, seed = name.partition("~")
+    if base not in GRID or (seed and not seed.isdigit()):
+        raise SystemExit(f"unknown run {name!r}; known: {', '.join(GRID)}, each optionally with ~K")
+    return base, (int(seed) if seed else None)
+
+
+def deposit_path(perturbation=None):
+    return os.path.join(CACHE, "deposit.h5" if perturbation is None else f"deposit~{perturbation}.h5")
+
+
+def ensure_perturbed_deposit(seed):
+    """A copy of the deposit with every sphere centre moved by a random PERTURBATION_M (seed ``seed``),
+    written under a temporary name and renamed."""
+    import shutil
+
+    import h5py
+
+    path = deposit_path(seed)
+    if not os.path.exists(path):
+        tmp = path + ".tmp"
+        shutil.copyfile(deposit_path(), tmp)
+        with h5py.File(tmp, "r+") as f:
+            position = f["state/particles/position"]
+            rng = np.random.default_rng(seed)
+            position[...] = position[...] + PERTURBATION_M * rng.uniform(-1.0, 1.0, position.shape)
+        os.replace(tmp, path)
+    return path
 
 
 def ensure_deposit(fresh=False):
@@ -98,9 +158,11 @@ def ensure_deposit(fresh=False):
 def spec_of(name):
     from engine.spec import Spec
 
-    numerics, quasi_static, speed = GRID[name]
+    base, perturbation = split_name(name)
+    numerics, quasi_static, speed = GRID[base]
     doc = {k: NETWORK[k] for k in ("box", "material", "body", "outputs", "seed")}
-    doc["network"] = {"kind": "result", "path": deposit_path()}
+    doc["network"] = {"kind": "result", "path": deposit_path() if perturbation is None
+                      else ensure_perturbed_deposit(perturbation)}
     doc["protocol"] = [
         {"kind": "compress", "target_pressure": 10_000.0, "strain_increment": 0.02, "wall_speed": speed},
         {"kind": "unload", "strain_increment": 0.01, "wall_speed": speed},
@@ -140,18 +202,18 @@ def errors(candidate, reference):
 
     phi, p, c = candidate["load"]
     phi_r, p_r, c_r = reference["load"]
-    keep_r = p_r > P_FLOOR
-    order = np.argsort(phi_r[keep_r])
-    x_r, logp_r, c_rr = phi_r[keep_r][order], np.log(p_r[keep_r][order]), c_r[keep_r][order]
-    at = (p > P_FLOOR) & (phi >= x_r[0]) & (phi <= x_r[-1])
-    out = {"matched_rows": int(at.sum())}
-    if at.sum():
-        p_ref = np.exp(np.interp(phi[at], x_r, logp_r))
-        rel = p[at] / p_ref - 1.0
+    # Rows at the same wall gap: every run steps the wall by the same increments from the same
+    # deposited state, so their rows share SVF exactly (to rounding) unless a brake shortened a step.
+    # No interpolation: between two rows a steep loading curve changes pressure many-fold.
+    pairs = [(k, m) for k in range(phi.shape[0]) for m in range(phi_r.shape[0])
+             if abs(phi[k] / phi_r[m] - 1.0) < MATCH_SVF and p[k] > P_FLOOR and p_r[m] > P_FLOOR]
+    out = {"matched_rows": len(pairs)}
+    if pairs:
+        k, m = (np.array(x) for x in zip(*pairs))
+        rel = p[k] / p_r[m] - 1.0
         out["pressure_max_rel_error"] = float(np.max(np.abs(rel)))
         out["pressure_rms_rel_error"] = float(np.sqrt(np.mean(rel**2)))
-        c_ref = np.interp(phi[at], x_r, c_rr)
-        out["contacts_rms_rel_error"] = float(np.sqrt(np.mean((c[at] / c_ref - 1.0) ** 2)))
+        out["contacts_rms_rel_error"] = float(np.sqrt(np.mean((c[k] / c_r[m] - 1.0) ** 2)))
     # The same curves read the other way: SVF at given pressures (what a designer reads off), which
     # stays meaningful where the loading curve is so steep that a tiny SVF shift is a large P error.
     svf_errors = []
@@ -167,10 +229,40 @@ def errors(candidate, reference):
     return out
 
 
+def cached_perturbed():
+    return sorted(n[:-3] for n in os.listdir(CACHE) if "~" in n and n.endswith(".h5") and not n.startswith("deposit"))
+
+
+def noise_floor():
+    """Each cached perturbed run against its unperturbed twin (same numerics): printed as a table,
+    returned as JSON rows."""
+    rows = []
+    for name in cached_perturbed():
+        base, seed = split_name(name)
+        twin = os.path.join(CACHE, f"{base}.h5")
+        if not os.path.exists(twin):
+            continue
+        (cur, summary), (ref, _) = curves(os.path.join(CACHE, f"{name}.h5")), curves(twin)
+        if summary["status"] != "completed":
+            continue
+        rows.append(dict(name=name, twin=base, perturbation_m=PERTURBATION_M, **errors(cur, ref)))
+    if rows:
+        pct = lambda x: f"{100 * x:8.2f}%" if x is not None and math.isfinite(x) else "      n/a"  # noqa: E731
+        header = f"{'noise floor: run vs twin':<44}{'rows':>6}{'P max':>9}{'P rms':>9}{'SVF@P':>9}{'unl SVF':>9}{'Nc rms':>9}"
+        print(header)
+        print("-" * len(header))
+        for r in rows:
+            print(f"{r['name'] + ' vs ' + r['twin']:<44}{r['matched_rows']:>6}{pct(r.get('pressure_max_rel_error'))}"
+                  f"{pct(r.get('pressure_rms_rel_error'))}{pct(r['svf_at_pressure_max_rel_error'])}"
+                  f"{pct(r['unloaded_svf_rel_error'])}{pct(r.get('contacts_rms_rel_error'))}")
+        print(f"(each twin pair differs only by a random {PERTURBATION_M:g} m move of every sphere before loading)\n")
+    return rows
+
+
 def pareto(rows):
     """Names on the front: completed runs that no other completed run beats on both cost (sphere-steps)
-    and worst error."""
-    done = [r for r in rows if r["status"] == "completed"]
+    and worst error (of the SVF readings)."""
+    done = [r for r in rows if r["status"] == "completed" and "~" not in r["name"]]
     front = []
     for r in done:
         e = r["worst_error"]
@@ -186,13 +278,13 @@ def main():
     parser.add_argument("--json", help="write the table as JSON here")
     parser.add_argument("--plot", help="write the run-time-vs-error plot here")
     args = parser.parse_args()
-    names = args.only.split(",") if args.only else list(GRID)
+    names = args.only.split(",") if args.only else list(GRID) + list(PERTURBED)
     for name in names:
-        if name not in GRID:
-            raise SystemExit(f"unknown grid point {name!r}; known: {', '.join(GRID)}")
+        split_name(name)
     ensure_deposit()
     for name in names:
         run_point(name, args.fresh)
+    noise = noise_floor()
     if not os.path.exists(os.path.join(CACHE, "reference.h5")):
         raise SystemExit("no reference run yet: run --only reference (the longest point) to get the errors")
     ref_curves, ref_summary = curves(os.path.join(CACHE, "reference.h5"))
@@ -200,9 +292,9 @@ def main():
     ref_steps = ref_summary["steps"] - deposit_steps
     rows = []
     # The table covers every cached point, also those run in earlier parts.
-    for name in (n for n in GRID if os.path.exists(os.path.join(CACHE, f"{n}.h5"))):
+    for name in (n for n in list(GRID) + cached_perturbed() if os.path.exists(os.path.join(CACHE, f"{n}.h5"))):
         cur, summary = curves(os.path.join(CACHE, f"{name}.h5"))
-        numerics, quasi_static, speed = GRID[name]
+        numerics, quasi_static, speed = GRID[split_name(name)[0]]
         row = {"name": name, "numerics": numerics, "quasi_static": quasi_static, "wall_speed_m_s": speed,
                "status": summary["status"], "reason": summary["reason"], "wall_clock_s": summary["wall_clock_s"],
                "steps": summary["steps"] - deposit_steps,
@@ -210,8 +302,12 @@ def main():
                "speedup_steps": ref_steps / max(summary["steps"] - deposit_steps, 1),
                "speedup_wall_clock": ref_summary["wall_clock_s"] / summary["wall_clock_s"]}
         row.update(errors(cur, ref_curves))
-        errs = [row.get("pressure_max_rel_error", math.inf), row["unloaded_svf_rel_error"]]
-        row["worst_error"] = max(e if math.isfinite(e) else math.inf for e in errs)
+        # The front and the plot rank by the SVF readings: pressure at matched SVF is not comparable
+        # for many settings on this network and at its noise floor for the rest (module docstring).
+        finite = lambda e: e if e is not None and math.isfinite(e) else math.inf  # noqa: E731
+        row["worst_error"] = max(finite(row["svf_at_pressure_max_rel_error"]), finite(row["unloaded_svf_rel_error"]))
+        row["worst_error_with_pressure"] = max(finite(row.get("pressure_max_rel_error")),
+                                               finite(row["unloaded_svf_rel_error"]))
         rows.append(row)
     front = pareto(rows)
     header = (f"{'run':<30}{'status':>10}{'wall s':>8}{'Msteps':>8}{'speedup':>9}{'P max':>9}{'P rms':>9}"
@@ -233,7 +329,7 @@ def main():
         import matplotlib.pyplot as plt
         fig, ax = plt.subplots(figsize=(6.5, 4.5))
         for r in rows:
-            if r["name"] == "reference" or r["status"] != "completed":
+            if r["name"] == "reference" or r["status"] != "completed" or "~" in r["name"]:
                 continue
             e = max(r["worst_error"], 1e-4)
             ax.scatter(r["sphere_steps"], 100 * e, color="C1" if r["name"] in front else "C0")
@@ -249,7 +345,7 @@ def main():
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("sphere-steps (cost)")
-        ax.set_ylabel("worst error (max P at matched SVF, unloaded SVF), %")
+        ax.set_ylabel("worst error (SVF at 0.3-3 kPa, unloaded SVF), %")
         ax.set_title(f"reference: {ref_steps * ref_summary['spheres']:.3g} sphere-steps; failed runs left out",
                      fontsize=9)
         ax.legend(fontsize=7)
@@ -257,7 +353,7 @@ def main():
         fig.savefig(args.plot, dpi=120)
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"rows": rows, "pareto_front": front}, fh, indent=1)
+            json.dump({"rows": rows, "pareto_front": front, "noise_floor": noise}, fh, indent=1)
     for r in rows:
         print(json.dumps(r))
 

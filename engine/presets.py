@@ -11,34 +11,38 @@ pressure error at matched SVF over the loading curve (max over rows above 100 Pa
 unloaded SVF (at 0.1 kPa); "speedup" is the reference's sphere-steps over the setting's.
 
 Read the pressure errors with the curve's steepness in mind: that network's loading curve rises from
-0.4 to 11 kPa within 5 % of SVF (d ln P / d ln SVF ~ 70), so a 0.1 % shift in SVF is a 7 % change in
-pressure, and no setting came within 25 % of the reference at matched SVF, while the SVF at a given
-pressure agrees within 0.2-1.1 %. Mass scaling x1000 and wall speeds of 2 m/s with mass scaling stop
-on the overlap guard (the wall drives the heavier spheres into one another), so no preset uses them.
+0.36 to 11 kPa within two wall steps (d ln P / d ln SVF ~ 70), so a 0.1 % shift in SVF is a 7 % change
+in pressure, the same numerics perturbed by 1e-12 m differ by 7-10 % in pressure at matched SVF (the
+noise floor at these wall speeds), and no setting came within 30 % of the reference there, while the
+SVF at a given pressure agrees within 0.2-1.1 %. Mass scaling x1000 and wall speeds of 2 m/s with mass
+scaling stop on the overlap guard (the wall drives the heavier spheres into one another), so no preset
+uses them; slower walls with mass scaling converge to a state 3.3-3.6 % in SVF from the reference
+(docs/performance.md), so the presets keep 0.5 m/s.
 """
 
 PRESETS = {
     "accurate": {
         "numerics": {"safety_factor": 0.25, "mass_scaling": 1.0},
         "wall_speed": 0.5,
-        "measured": "11x fewer steps than the reference; loading pressure at matched SVF: max 32 %, RMS 25 %; "
-                    "SVF at 0.3-3 kPa: 0.17 %; unloaded SVF: 1.4 %; contacts per fibre RMS 12 % "
-                    "(benchmarks/accuracy.py, 2026-12-12)",
+        "measured": "11x fewer steps than the reference; SVF at 0.3-3 kPa: 0.17 %; unloaded SVF: 1.4 %; "
+                    "loading pressure at matched SVF: max 32 %, RMS 23 % (noise floor of this setting: 8 %); "
+                    "contacts per fibre RMS 10 % (benchmarks/accuracy.py, 2026-12-12)",
     },
     "balanced": {
         "numerics": {"safety_factor": 0.5, "mass_scaling": 100.0},
         "wall_speed": 0.5,
-        "measured": "177x fewer steps than the reference; loading pressure at matched SVF: max 45 %, RMS 40 %; "
-                    "SVF at 0.3-3 kPa: 1.1 %; unloaded SVF: 0.64 %; contacts per fibre RMS 17 % "
+        "measured": "177x fewer steps than the reference; SVF at 0.3-3 kPa: 1.1 %; unloaded SVF: 0.64 %; "
+                    "loading pressure at matched SVF: not comparable (no row at one of the reference's three "
+                    "wall gaps above 100 Pa; noise floor of this setting: 7-10 %) "
                     "(benchmarks/accuracy.py, 2026-12-12)",
     },
     "fast": {
         "numerics": {"safety_factor": 0.5, "mass_scaling": 100.0, "quasi_static": {"ke_ratio": 0.3}},
         "wall_speed": 0.5,
         "measured": "175x fewer steps than the reference (no fewer than balanced on that network, whose "
-                    "relaxations end on the pressure balance, not the KE ratio); loading pressure at matched "
-                    "SVF: max 49 %, RMS 43 %; SVF at 0.3-3 kPa: 1.1 %; unloaded SVF: 0.63 %; contacts per "
-                    "fibre RMS 14 % (benchmarks/accuracy.py, 2026-12-12)",
+                    "relaxations end on the pressure balance, not the KE ratio); SVF at 0.3-3 kPa: 1.1 %; "
+                    "unloaded SVF: 0.63 %; loading pressure at matched SVF: not comparable, as for balanced "
+                    "(benchmarks/accuracy.py, 2026-12-12)",
     },
 }
 
