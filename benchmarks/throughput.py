@@ -5,11 +5,11 @@ Cases (each in its own process, so that peak memory and the thread count are cle
                 loosely ~22 D tall above a bottom wall; full physics (4-mode bonds, Hertz-Mindlin with
                 friction 0.3, restitution 0.5, wall, gravity 2e5 m/s^2, damping 3e-6 N s/m), dt 2e-9 s.
   dilute-56000  the same with 1000 fibres; the box side grows by sqrt(5) so the layer stays as dilute.
-  dense-11200   the dilute-11200 network compressed by a top wall to SVF ~0.25 (prepared once and cached
-                in benchmarks/.cache/) with the quasi-static compression protocol of engine.protocol:
-                2 % wall steps at 0.5 m/s, each relaxed to quasi-static, the wall braking where stacks
-                of crossings jam. Not in the default list: the first preparation is long (on 2 cores,
-                5 of ~40 increments in the first 3 minutes; not yet run to the end).
+  dense-11200   the dilute-11200 network squeezed by a top wall towards SVF 0.25 (prepared once, cached
+                in benchmarks/.cache/): the wall comes down at up to 2 m/s, braking while the largest
+                contact overlap is above 0.12 R, and stops at SVF 0.25 or where the overlap passes
+                0.2 R at its slowest (these short, stiff fibres reach that far below SVF 0.25); the
+                network relaxes 50,000 steps under the held wall. Timed like the others.
   scale-N       N / 56 fibres of 56 spheres (scale-10080, scale-50400, scale-201600), box grown to keep
                 the layer as dilute: how time and memory grow with size.
   thesis-330000 the thesis' network size, 3000 fibres x 110 spheres (1.98 mm), same areal density.
@@ -31,6 +31,13 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
 
 D = 18e-6
+#: Overlap guard of the dense scene (x radius): SVF 0.25 of aspect-56 fibres is far above their contact
+#: threshold, and the largest static overlaps there pass the default 0.1 (as in docs/validation.md's
+#: 10 kPa loading, which needed 0.3).
+DENSE_MAX_OVERLAP = 0.3
+#: ... and where its preparation stops short of the target SVF: overlaps grow as P^(2/3) and P steeply
+#: with SVF (n ~ 9 on these mats), so SVF 0.25 of these short stiff fibres lies beyond any sane overlap.
+DENSE_STOP_OVERLAP = 0.2
 
 
 #: Feature toggles, appended to a case name with "+" (e.g. dilute-11200+nofriction): what each costs.
@@ -63,6 +70,9 @@ def build(case, friction=0.3, top_wall=None):
     for o in options:
         if o not in OPTIONS:
             raise SystemExit(f"unknown option {o!r}; known: {', '.join(OPTIONS)}")
+    if case == "dense-11200" and {"nowalls", "noperiodic"} & set(options):
+        raise SystemExit("dense-11200 is a state squeezed between two walls in a periodic box: "
+                         "+nowalls and +noperiodic do not apply to it")
     n_fibres, per, box = layout(case)
     fibres = _dilute_fibres(n_fibres, box, per)
     walls = [] if "nowalls" in options else [engine.Wall()]
@@ -75,56 +85,63 @@ def build(case, friction=0.3, top_wall=None):
         walls=walls, gravity=(0.0, 0.0, -2e5), damping=3e-6)
     sim = engine.Simulation(scene, dt=2e-9)
     if case == "dense-11200" and top_wall is None:
-        sim = densified(box)
+        sim = densified(box, options)
     sim.options = options
     return sim
 
 
-def densified(box, target_svf=0.25):
-    """The dilute-11200 layer compressed by a top wall to the target SVF with the quasi-static protocol
-    (engine.protocol: 2 % wall steps at 0.5 m/s, each relaxed to KE/elastic < 0.1 and balanced wall
-    pressures; the wall brakes where stacks jam), thesis dt 2e-9 s. The final state is cached in
-    benchmarks/.cache/ (a first preparation takes tens of minutes on 2 cores)."""
+def densified(box, options=(), target_svf=0.25, relax_steps=50_000):
+    """The dilute-11200 layer squeezed by its top wall to ``target_svf`` (see the module docstring).
+
+    A benchmark scene needs many contacts at the right density, not a quasi-static loading path, so
+    the wall simply comes down (up to 2 m/s, halving its speed whenever the largest contact overlap
+    passes 0.4 x DENSE_MAX_OVERLAP) and the network then relaxes under the held wall. The state is cached in benchmarks/.cache/."""
     import numpy as np
 
-    from engine.runner import run_spec
-    from engine.spec import Spec
+    from engine.contact_hertz_mindlin import max_overlap_ratio
 
     cache = os.path.join(HERE, ".cache", "dense-11200.npz")
     if not os.path.exists(cache):
-        fibres = _dilute_fibres(200, box)
-        spec = Spec.model_validate({
-            "box": {"length": [box, box, 1.0], "periodic": [True, True, False]},
-            "material": {"restitution": 0.5, "friction": 0.3},
-            "walls": [{"origin": [0, 0, 0], "normal": [0, 0, 1]},
-                      {"origin": [0, 0, 24 * D], "normal": [0, 0, -1]}],
-            "network": {"kind": "explicit", "fibres": [{"centres": f.tolist()} for f in fibres]},
-            "protocol": [{"kind": "compress", "target_svf": target_svf, "strain_increment": 0.02,
-                          "wall_speed": 0.5}],
-            "numerics": {"dt": 2e-9},
-        })
         started = time.perf_counter()
-        last = [0.0]
-
-        def report(stage, fraction, message):
-            if time.perf_counter() - last[0] > 30:
-                last[0] = time.perf_counter()
-                print(f"  preparing dense-11200: {100 * fraction:5.1f} % {message} "
-                      f"({last[0] - started:.0f} s)", file=sys.stderr, flush=True)
-            return False
-        outcome = run_spec(spec, progress=report)
-        final = outcome.summary["stages"][0]
-        print(f"  dense-11200 prepared: SVF {final['final']['svf']:.4f}, {final['final']['pressure_pa']:.4g} Pa, "
-              f"reached {final.get('reached')}, jammed {final.get('jammed')}, "
-              f"{outcome.sim.step} steps, {time.perf_counter() - started:.0f} s", file=sys.stderr)
+        sim = build("dense-11200", top_wall=24 * D)
+        fibre_volume = sim.particles.position.shape[0] * math.pi / 4 * D**3   # segment = one diameter
+        target_gap = fibre_volume / (box * box * target_svf)
+        sim.guard_limits[0] = DENSE_MAX_OVERLAP
+        top = sim.walls.origin[1]
+        speed = 2.0
+        reported = 0
+        worst = 0.0
+        while top[2] > target_gap and not (speed <= 0.05 and worst > DENSE_STOP_OVERLAP):
+            steps = max(1, min(1000, int((top[2] - target_gap) / (speed * sim.dt))))
+            sim.walls.velocity[1, 2] = -speed
+            sim.run(steps)
+            # Brake where stacks of crossings jam, speed up again where the network gives way.
+            worst = float(max_overlap_ratio(sim.particles.position, sim.particles.radius, sim.pairs,
+                                            sim.box_length)[0])
+            if worst > 0.4 * DENSE_MAX_OVERLAP:
+                speed = max(speed / 2.0, 0.05)
+            elif worst < 0.2 * DENSE_MAX_OVERLAP:
+                speed = min(speed * 1.25, 2.0)
+            if sim.step - reported >= 50_000:
+                reported = sim.step
+                print(f"  preparing dense-11200: step {sim.step}, SVF {fibre_volume / (box * box * top[2]):.3f}, "
+                      f"wall {speed:.3g} m/s, largest overlap {worst:.3f} R ({time.perf_counter() - started:.0f} s)",
+                      file=sys.stderr, flush=True)
+        sim.walls.velocity[1, 2] = 0.0
+        sim.run(relax_steps)
+        gap = top[2] - sim.walls.origin[0, 2]
+        print(f"  dense-11200 prepared: SVF {fibre_volume / (box * box * gap):.4f}, {sim.contacts()} contacts, "
+              f"{sim.step} steps, {time.perf_counter() - started:.0f} s", file=sys.stderr)
         os.makedirs(os.path.dirname(cache), exist_ok=True)
         tmp = cache + ".tmp.npz"
-        np.savez(tmp, **{k.replace("/", "__"): v for k, v in outcome.sim.state().items()})
+        np.savez(tmp, **{k.replace("/", "__"): v for k, v in sim.state().items()})
         os.replace(tmp, cache)
     data = np.load(cache)
     state = {k.replace("__", "/"): data[k] for k in data.files}
-    sim = build("dense-11200", top_wall=float(state["walls/origin"][1, 2]))
+    # The feature toggles apply to the timed scene (the prepared state is the same for all).
+    sim = build("+".join(["dense-11200", *options]), top_wall=float(state["walls/origin"][1, 2]))
     sim.load_state(state)
+    sim.guard_limits[0] = DENSE_MAX_OVERLAP
     return sim
 
 
