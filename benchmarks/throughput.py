@@ -95,7 +95,8 @@ def densified(box, options=(), target_svf=0.25, relax_steps=50_000):
 
     A benchmark scene needs many contacts at the right density, not a quasi-static loading path, so
     the wall simply comes down (up to 2 m/s, halving its speed whenever the largest contact overlap
-    passes 0.4 x DENSE_MAX_OVERLAP) and the network then relaxes under the held wall. The state is cached in benchmarks/.cache/."""
+    passes 0.4 x DENSE_MAX_OVERLAP) and the network then relaxes under the held wall. The state is
+    cached in benchmarks/.cache/."""
     import numpy as np
 
     from engine.contact_hertz_mindlin import max_overlap_ratio
