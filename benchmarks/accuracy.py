@@ -233,6 +233,16 @@ def _pct(x):
     return f"{100 * x:8.2f}%" if x is not None and math.isfinite(x) else "      n/a"
 
 
+#: The error columns both tables print, and their cells for one row of ``errors``.
+ERROR_HEADER = f"{'P max':>9}{'P rms':>9}{'SVF@P':>9}{'unl SVF':>9}{'Nc rms':>9}"
+
+
+def _error_cells(r):
+    return (f"{_pct(r.get('pressure_max_rel_error'))}{_pct(r.get('pressure_rms_rel_error'))}"
+            f"{_pct(r.get('svf_at_pressure_max_rel_error'))}{_pct(r['unloaded_svf_rel_error'])}"
+            f"{_pct(r.get('contacts_rms_rel_error'))}")
+
+
 def cached_perturbed():
     return sorted(n[:-3] for n in os.listdir(CACHE) if "~" in n and n.endswith(".h5") and not n.startswith("deposit"))
 
@@ -251,14 +261,11 @@ def noise_floor():
             continue
         rows.append(dict(name=name, twin=base, perturbation_m=PERTURBATION_M, **errors(cur, ref)))
     if rows:
-        header = (f"{'noise floor: run vs twin':<44}{'rows':>6}{'P max':>9}{'P rms':>9}{'SVF@P':>9}"
-                  f"{'unl SVF':>9}{'Nc rms':>9}")
+        header = f"{'noise floor: run vs twin':<44}{'rows':>6}{ERROR_HEADER}"
         print(header)
         print("-" * len(header))
         for r in rows:
-            print(f"{r['name'] + ' vs ' + r['twin']:<44}{r['matched_rows']:>6}{_pct(r.get('pressure_max_rel_error'))}"
-                  f"{_pct(r.get('pressure_rms_rel_error'))}{_pct(r['svf_at_pressure_max_rel_error'])}"
-                  f"{_pct(r['unloaded_svf_rel_error'])}{_pct(r.get('contacts_rms_rel_error'))}")
+            print(f"{r['name'] + ' vs ' + r['twin']:<44}{r['matched_rows']:>6}{_error_cells(r)}")
         print(f"(each twin pair differs only by a random {PERTURBATION_M:g} m move of every sphere before loading)\n")
     return rows
 
@@ -314,16 +321,12 @@ def main():
                                                finite(row["unloaded_svf_rel_error"]))
         rows.append(row)
     front = pareto(rows)
-    header = (f"{'run':<30}{'status':>10}{'wall s':>8}{'Msteps':>8}{'speedup':>9}{'P max':>9}{'P rms':>9}"
-              f"{'SVF@P':>9}{'unl SVF':>9}{'Nc rms':>9}  front")
+    header = f"{'run':<30}{'status':>10}{'wall s':>8}{'Msteps':>8}{'speedup':>9}{ERROR_HEADER}  front"
     print(header)
     print("-" * len(header))
     for r in rows:
         print(f"{r['name']:<30}{r['status']:>10}{r['wall_clock_s']:>8.1f}{r['steps'] / 1e6:>8.3f}"
-              f"{r['speedup_steps']:>8.1f}x{_pct(r.get('pressure_max_rel_error'))}"
-              f"{_pct(r.get('pressure_rms_rel_error'))}{_pct(r.get('svf_at_pressure_max_rel_error'))}"
-              f"{_pct(r['unloaded_svf_rel_error'])}{_pct(r.get('contacts_rms_rel_error'))}  "
-              f"{'*' if r['name'] in front else ''}")
+              f"{r['speedup_steps']:>8.1f}x{_error_cells(r)}  {'*' if r['name'] in front else ''}")
     print("speedup: the reference's steps over the run's (same network, so the same cost per step within "
           "the contact count's effect); wall-clock depends on the machine's load when each ran")
     if args.plot:
