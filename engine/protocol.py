@@ -273,9 +273,13 @@ class ProtocolRunner:
         s = self.recorder.snapshots
         if s and s[-1][0] == self.sim.step:
             return
-        if not np.isfinite(self.sim.particles.position).all():
-            return          # a blown-up state (the guard stopped the run) is not a snapshot
-        s.append((self.sim.step, self.sim.time, self.sim.particles.position.astype(np.float32)))
+        with np.errstate(over="ignore"):
+            position = self.sim.particles.position.astype(np.float32)
+        # A blown-up state (the guard stopped the run) is not a snapshot; that includes positions still
+        # finite in float64 but beyond float32's 3.4e38, which the cast turns into infinity.
+        if not np.isfinite(position).all():
+            return
+        s.append((self.sim.step, self.sim.time, position))
 
     # -- quasi-static relaxation -------------------------------------------------------------------
     def is_quasi_static(self, check_pressure=True):
