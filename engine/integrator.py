@@ -11,8 +11,9 @@ Order of one step (Verlet, in kick-drift-kick form; Allen & Tildesley 2017, sec.
 Spheres have isotropic inertia I = 2/5 m R^2, so Euler's equations reduce to I dw/dt = T (no gyroscopic
 term) and the rotation over a step at constant half-step w is exactly exp(w dt): the scheme is second
 order and time-reversible for conservative torques (Omelyan 1998, Comput. Phys. 12:97, for the
-rotational leapfrog of this form). The closing half kick of one step and the opening half kick of the
-next are two passes, not one fused kick, so that chunked runs and checkpoints are bitwise exact.
+rotational leapfrog of this form). Within a chunk the closing half kick of one step, the opening half
+kick of the next and its drift are one pass over the spheres (``gather_kick_drift``), but two adds, not
+one fused full kick, so that chunked runs and checkpoints are bitwise exact.
 
 Body forces (thesis Appendix I): ``F = m g - gamma v`` and ``T = -gamma_rot w``.
 Constraints per sphere: translation fixed (it moves with its prescribed velocity, zero for a clamp),
@@ -71,7 +72,147 @@ GUARD_WALL_OVERLAP = 5
 
 
 @njit(cache=True, _nrt=False, inline="always")
-def _drift_sphere(i, ps, constraints, dt):
+def _kick_drift_sphere(i, ps, constraints, fx, fy, fz, tx, ty, tz, kick, dt):
+    """Kick sphere i by ``kick`` seconds of the loads (fx .. tz), then drift it; returns its squared
+    displacement since the last pair-list build.
+
+    The one place a step's opening half kick and drift are written: a chunk's first step and every
+    later step (``_gather_kick_drift_block``) run this same code, so a run split into chunks is
+    bitwise one chunk.
+    """
+    s = ps.inv_mass[i] * kick
+    r = ps.inv_inertia[i] * kick
+    vx = ps.velocity[i, 0] + fx * s
+    vy = ps.velocity[i, 1] + fy * s
+    vz = ps.velocity[i, 2] + fz * s
+    wx = ps.angular_velocity[i, 0] + tx * r
+    wy = ps.angular_velocity[i, 1] + ty * r
+    wz = ps.angular_velocity[i, 2] + tz * r
+    if constraints is not None:
+        if constraints.fixed_translation[i]:
+            vx = constraints.prescribed_velocity[i, 0]
+            vy = constraints.prescribed_velocity[i, 1]
+            vz = constraints.prescribed_velocity[i, 2]
+        if constraints.fixed_rotation[i]:
+            wx = constraints.prescribed_angular_velocity[i, 0]
+            wy = constraints.prescribed_angular_velocity[i, 1]
+            wz = constraints.prescribed_angular_velocity[i, 2]
+    ps.velocity[i, 0] = vx
+    ps.velocity[i, 1] = vy
+    ps.velocity[i, 2] = vz
+    ps.angular_velocity[i, 0] = wx
+    ps.angular_velocity[i, 1] = wy
+    ps.angular_velocity[i, 2] = wz
+    px = ps.position[i, 0] + vx * dt
+    py = ps.position[i, 1] + vy * dt
+    pz = ps.position[i, 2] + vz * dt
+    ps.position[i, 0] = px
+    ps.position[i, 1] = py
+    ps.position[i, 2] = pz
+    ex = px - ps.position_at_build[i, 0]
+    ey = py - ps.position_at_build[i, 1]
+    ez = pz - ps.position_at_build[i, 2]
+    rw, rx, ry, rz = qexp_rotvec(wx * dt, wy * dt, wz * dt)
+    q = ps.orientation
+    qw, qx, qy, qz = qmul(rw, rx, ry, rz, q[i, 0], q[i, 1], q[i, 2], q[i, 3])
+    # Renormalise against rounding drift. The product of two unit quaternions has |q|^2 = 1 + e with e
+    # of a few ulp, where 1/sqrt(1 + e) = 1 - e/2 + O(e^2) is exact to rounding (for |e| < 1e-8 the
+    # first term left out is below 4e-17): no square root and no division on every sphere and step.
+    n2 = qw * qw + qx * qx + qy * qy + qz * qz
+    if abs(n2 - 1.0) < 1e-8:
+        inv = 1.5 - 0.5 * n2
+    else:
+        inv = 1.0 / math.sqrt(n2)
+    q[i, 0] = qw * inv
+    q[i, 1] = qx * inv
+    q[i, 2] = qy * inv
+    q[i, 3] = qz * inv
+    return ex * ex + ey * ey + ez * ez
+
+
+@njit(cache=True, _nrt=False, fastmath={"contract"})
+def _kick_drift_block(blk, lo, hi, ps, constraints, kick, dt):
+    worst = 0.0
+    force = ps.force
+    torque = ps.torque
+    for i in range(lo, hi):
+        worst = max(worst, _kick_drift_sphere(i, ps, constraints, force[i, 0], force[i, 1], force[i, 2],
+                                              torque[i, 0], torque[i, 1], torque[i, 2], kick, dt))
+    ps.block_displacement2[blk] = worst
+
+
+@njit(cache=True, _nrt=False, parallel=True)
+def kick_drift(ps, constraints, kick, dt):
+    """Half kick with the stored loads, then drift: the first half of a chunk's first step."""
+    n = ps.position.shape[0]
+    for blk in prange((n + BLOCK - 1) // BLOCK):
+        _kick_drift_block(blk, blk * BLOCK, min(n, (blk + 1) * BLOCK), ps, constraints, kick, dt)
+
+
+@njit(cache=True, _nrt=False, inline="always")
+def _sphere_load(i, ps, bonds, pairs, walls, wall_history, constraints, body, dt):
+    """Force and torque on sphere i: body forces, bonds, contacts, walls, applied loads, in that order."""
+    velocity = ps.velocity
+    angular_velocity = ps.angular_velocity
+    m = ps.mass[i]
+    fx = m * body.gx - body.damping * velocity[i, 0]
+    fy = m * body.gy - body.damping * velocity[i, 1]
+    fz = m * body.gz - body.damping * velocity[i, 2]
+    tx = -body.angular_damping * angular_velocity[i, 0]
+    ty = -body.angular_damping * angular_velocity[i, 1]
+    tz = -body.angular_damping * angular_velocity[i, 2]
+    if bonds is not None:
+        a = gather_bond_load(i, bonds)
+        fx += a[0]
+        fy += a[1]
+        fz += a[2]
+        tx += a[3]
+        ty += a[4]
+        tz += a[5]
+    if pairs is not None:
+        a = gather_pair_load(i, pairs)
+        fx += a[0]
+        fy += a[1]
+        fz += a[2]
+        tx += a[3]
+        ty += a[4]
+        tz += a[5]
+    if walls is not None:
+        a = wall_load(i, ps.position, ps.velocity, ps.angular_velocity, ps.radius, ps.mass, walls,
+                      wall_history, dt)
+        fx += a[0]
+        fy += a[1]
+        fz += a[2]
+        tx += a[3]
+        ty += a[4]
+        tz += a[5]
+    if constraints is not None:
+        fx += constraints.applied_force[i, 0]
+        fy += constraints.applied_force[i, 1]
+        fz += constraints.applied_force[i, 2]
+        tx += constraints.applied_torque[i, 0]
+        ty += constraints.applied_torque[i, 1]
+        tz += constraints.applied_torque[i, 2]
+    ps.force[i, 0] = fx
+    ps.force[i, 1] = fy
+    ps.force[i, 2] = fz
+    ps.torque[i, 0] = tx
+    ps.torque[i, 1] = ty
+    ps.torque[i, 2] = tz
+    return fx, fy, fz, tx, ty, tz
+
+
+@njit(cache=True, _nrt=False, inline="always")
+def _kick_sphere(i, ps, constraints, fx, fy, fz, tx, ty, tz, kick):
+    """Kick sphere i by ``kick`` seconds of the loads; constrained velocities stay prescribed."""
+    s = ps.inv_mass[i] * kick
+    r = ps.inv_inertia[i] * kick
+    ps.velocity[i, 0] += fx * s
+    ps.velocity[i, 1] += fy * s
+    ps.velocity[i, 2] += fz * s
+    ps.angular_velocity[i, 0] += tx * r
+    ps.angular_velocity[i, 1] += ty * r
+    ps.angular_velocity[i, 2] += tz * r
     if constraints is not None:
         if constraints.fixed_translation[i]:
             for k in range(3):
@@ -79,123 +220,45 @@ def _drift_sphere(i, ps, constraints, dt):
         if constraints.fixed_rotation[i]:
             for k in range(3):
                 ps.angular_velocity[i, k] = constraints.prescribed_angular_velocity[i, k]
-    d2 = 0.0
-    for k in range(3):
-        ps.position[i, k] += ps.velocity[i, k] * dt
-        dk = ps.position[i, k] - ps.position_at_build[i, k]
-        d2 += dk * dk
-    rw, rx, ry, rz = qexp_rotvec(ps.angular_velocity[i, 0] * dt, ps.angular_velocity[i, 1] * dt,
-                                 ps.angular_velocity[i, 2] * dt)
-    q = ps.orientation[i]
-    qw, qx, qy, qz = qmul(rw, rx, ry, rz, q[0], q[1], q[2], q[3])
-    inv = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-    q[0] = qw * inv
-    q[1] = qx * inv
-    q[2] = qy * inv
-    q[3] = qz * inv
-    return d2
 
 
 @njit(cache=True, _nrt=False, fastmath={"contract"})
-def _kick_drift_block(blk, lo, hi, ps, constraints, kick, dt):
+def _gather_kick_block(lo, hi, ps, bonds, pairs, walls, wall_history, constraints, body, kick, dt):
+    for i in range(lo, hi):
+        fx, fy, fz, tx, ty, tz = _sphere_load(i, ps, bonds, pairs, walls, wall_history, constraints, body, dt)
+        _kick_sphere(i, ps, constraints, fx, fy, fz, tx, ty, tz, kick)
+
+
+@njit(cache=True, _nrt=False, parallel=True)
+def gather_kick(ps, bonds, pairs, walls, wall_history, constraints, body, kick, dt):
+    """Loads on each sphere into ``ps.force``/``ps.torque``, then a kick of ``kick`` seconds: the
+    second half of a chunk's last step (``kick`` 0: the loads of the current state only)."""
+    n = ps.position.shape[0]
+    for blk in prange((n + BLOCK - 1) // BLOCK):
+        _gather_kick_block(blk * BLOCK, min(n, (blk + 1) * BLOCK), ps, bonds, pairs, walls, wall_history,
+                           constraints, body, kick, dt)
+
+
+@njit(cache=True, _nrt=False, fastmath={"contract"})
+def _gather_kick_drift_block(blk, lo, hi, ps, bonds, pairs, walls, wall_history, constraints, body, kick,
+                             dt):
     worst = 0.0
     for i in range(lo, hi):
-        for k in range(3):
-            ps.velocity[i, k] += ps.force[i, k] * ps.inv_mass[i] * kick
-            ps.angular_velocity[i, k] += ps.torque[i, k] * ps.inv_inertia[i] * kick
-        worst = max(worst, _drift_sphere(i, ps, constraints, dt))
+        fx, fy, fz, tx, ty, tz = _sphere_load(i, ps, bonds, pairs, walls, wall_history, constraints, body, dt)
+        _kick_sphere(i, ps, constraints, fx, fy, fz, tx, ty, tz, kick)
+        worst = max(worst, _kick_drift_sphere(i, ps, constraints, fx, fy, fz, tx, ty, tz, kick, dt))
     ps.block_displacement2[blk] = worst
 
 
 @njit(cache=True, _nrt=False, parallel=True)
-def kick_drift(ps, constraints, kick, dt):
-    """Half kick with the stored loads, then drift: the first half of a step."""
+def gather_kick_drift(ps, bonds, pairs, walls, wall_history, constraints, body, kick, dt):
+    """Loads, the closing half kick of this step, the next step's opening half kick and its drift, in
+    one pass over the spheres: the same arithmetic, in the same order, as ``gather_kick`` followed by
+    ``kick_drift``, with one read of each sphere instead of two."""
     n = ps.position.shape[0]
     for blk in prange((n + BLOCK - 1) // BLOCK):
-        _kick_drift_block(blk, blk * BLOCK, min(n, (blk + 1) * BLOCK), ps, constraints, kick, dt)
-
-
-@njit(cache=True, _nrt=False, fastmath={"contract"})
-def _gather_block(blk, lo, hi, ps, bonds, pairs, walls, wall_history, constraints, body, kick, drift, dt):
-    worst = 0.0
-    velocity = ps.velocity
-    angular_velocity = ps.angular_velocity
-    force = ps.force
-    torque = ps.torque
-    for i in range(lo, hi):
-        m = ps.mass[i]
-        fx = m * body.gx - body.damping * velocity[i, 0]
-        fy = m * body.gy - body.damping * velocity[i, 1]
-        fz = m * body.gz - body.damping * velocity[i, 2]
-        tx = -body.angular_damping * angular_velocity[i, 0]
-        ty = -body.angular_damping * angular_velocity[i, 1]
-        tz = -body.angular_damping * angular_velocity[i, 2]
-        if bonds is not None:
-            a = gather_bond_load(i, bonds)
-            fx += a[0]
-            fy += a[1]
-            fz += a[2]
-            tx += a[3]
-            ty += a[4]
-            tz += a[5]
-        if pairs is not None:
-            a = gather_pair_load(i, pairs)
-            fx += a[0]
-            fy += a[1]
-            fz += a[2]
-            tx += a[3]
-            ty += a[4]
-            tz += a[5]
-        if walls is not None:
-            a = wall_load(i, ps.position, ps.velocity, ps.angular_velocity, ps.radius, ps.mass, walls,
-                          wall_history, dt)
-            fx += a[0]
-            fy += a[1]
-            fz += a[2]
-            tx += a[3]
-            ty += a[4]
-            tz += a[5]
-        if constraints is not None:
-            fx += constraints.applied_force[i, 0]
-            fy += constraints.applied_force[i, 1]
-            fz += constraints.applied_force[i, 2]
-            tx += constraints.applied_torque[i, 0]
-            ty += constraints.applied_torque[i, 1]
-            tz += constraints.applied_torque[i, 2]
-        force[i, 0] = fx
-        force[i, 1] = fy
-        force[i, 2] = fz
-        torque[i, 0] = tx
-        torque[i, 1] = ty
-        torque[i, 2] = tz
-        s = ps.inv_mass[i] * kick
-        r = ps.inv_inertia[i] * kick
-        velocity[i, 0] += fx * s
-        velocity[i, 1] += fy * s
-        velocity[i, 2] += fz * s
-        angular_velocity[i, 0] += tx * r
-        angular_velocity[i, 1] += ty * r
-        angular_velocity[i, 2] += tz * r
-        if constraints is not None:
-            if constraints.fixed_translation[i]:
-                for k in range(3):
-                    velocity[i, k] = constraints.prescribed_velocity[i, k]
-            if constraints.fixed_rotation[i]:
-                for k in range(3):
-                    angular_velocity[i, k] = constraints.prescribed_angular_velocity[i, k]
-        if drift:
-            worst = max(worst, _drift_sphere(i, ps, constraints, dt))
-    if drift:
-        ps.block_displacement2[blk] = worst
-
-
-@njit(cache=True, _nrt=False, parallel=True)
-def gather_kick_drift(ps, bonds, pairs, walls, wall_history, constraints, body, kick, drift, dt):
-    """Loads on each sphere, then a kick of ``kick`` seconds and, if ``drift``, the next drift."""
-    n = ps.position.shape[0]
-    for blk in prange((n + BLOCK - 1) // BLOCK):
-        _gather_block(blk, blk * BLOCK, min(n, (blk + 1) * BLOCK), ps, bonds, pairs, walls, wall_history,
-                      constraints, body, kick, drift, dt)
+        _gather_kick_drift_block(blk, blk * BLOCK, min(n, (blk + 1) * BLOCK), ps, bonds, pairs, walls,
+                                 wall_history, constraints, body, kick, dt)
 
 
 @njit(cache=True, _nrt=False, parallel=True)
@@ -290,13 +353,14 @@ def run_chunk(ps, bonds, bond_damping, pairs, law, history, walls, wall_history,
                 return REBUILD, s, 0, -1, 0.0
         compute_interactions(ps, bonds, bond_damping, pairs, law, history, box_length, dt)
         last = s == nsteps - 1
-        # Closing half kick, then (unless last) the next step's opening half kick and drift, by the
-        # same kernel that opens a chunk: a run split into chunks is bitwise the same as one chunk,
-        # so a checkpoint at any chunk boundary resumes exactly. (Fusing the two half kicks into one
-        # saves a pass but rounds differently.)
-        gather_kick_drift(ps, bonds, pairs, walls, wall_history, constraints, body, 0.5 * dt, False, dt)
-        if not last:
-            kick_drift(ps, constraints, 0.5 * dt, dt)
+        # Closing half kick, then (unless last) the next step's opening half kick and drift in the
+        # same pass, as two half kicks: a run split into chunks is bitwise the same as one chunk, so
+        # a checkpoint at any chunk boundary resumes exactly. (One fused full kick would save an add
+        # but round differently.)
+        if last:
+            gather_kick(ps, bonds, pairs, walls, wall_history, constraints, body, 0.5 * dt, dt)
+        else:
+            gather_kick_drift(ps, bonds, pairs, walls, wall_history, constraints, body, 0.5 * dt, dt)
             _move_walls(walls, dt)
         if last or (s + 1) % guard_every == 0:
             code, sphere, value = check_guards(ps, bonds, pairs, walls, box_length, dt, guard_limits[0],

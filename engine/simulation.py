@@ -210,8 +210,8 @@ class Simulation:
         if self.bonds is not None:
             itg.compute_bond_forces(ps.position, ps.velocity, ps.orientation, ps.angular_velocity,
                                     self.bonds, self.bond_damping, self.box_length)
-        itg.gather_kick_drift(ps, self.bonds, self.pairs, self.walls, self.wall_history, self.constraints,
-                              self.body, 0.0, False, 0.0)
+        itg.gather_kick(ps, self.bonds, self.pairs, self.walls, self.wall_history, self.constraints,
+                        self.body, 0.0, 0.0)
         self._loads_known = True
 
     def run(self, steps, chunk=1000, callback=None):
