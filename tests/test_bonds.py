@@ -233,3 +233,31 @@ def test_bond_damping_does_not_depend_on_dt():
     dt = 0.4 * probe.critical_dt
     assert decayed(dt) == pytest.approx(decayed(dt / 2), rel=0.01)
     assert decayed(dt) < 0.9
+
+
+@pytest.mark.parametrize("angle", [1e-7, 1e-3, 0.05, 0.1000, 0.10004, 0.1001, 0.3, 1.5])
+def test_bond_strain_of_a_rotated_end_is_exact_on_both_sides_of_the_small_angle_series(angle):
+    """One bond of length l along x, sphere j turned by ``angle`` about the bond axis (pure twist) or
+    about y (bending). Closed forms of the model (module docstring), as the amplitude sqrt(2 E / k) of
+    each mode's energy: twist a; bending a, with the chord tilted by a/2 in the mid frame, so shear
+    l sin(a/2) and stretch l - l cos(a/2). Relative rotations below 0.1 rad (|sin(a/2)| < 0.05) go
+    through the series of engine.bonds._bond_geometry, larger ones through atan2 and a square root:
+    both must agree with the closed forms to 1e-12 relative, also at the switch (a = 0.10004), or to
+    1e-15 rad (1e-15 l) absolute: a relative rotation is a difference of products of quaternion
+    components of order one, so that much is rounding whatever the formula."""
+    e, g, a_, i_, j_ = section()
+    stiffness = {"bond_normal": e * a_ / D, "bond_shear": g * a_ / D, "bond_twist": g * j_ / D,
+                 "bond_bending": e * i_ / D}
+    half = 0.5 * angle
+    for axis, expected, scale in (
+        ((1.0, 0.0, 0.0), {"bond_twist": angle, "bond_bending": 0.0}, 1.0),
+        ((0.0, 1.0, 0.0), {"bond_bending": angle, "bond_twist": 0.0}, 1.0),
+        ((0.0, 1.0, 0.0), {"bond_shear": D * math.sin(half), "bond_normal": D - D * math.cos(half)}, D),
+    ):
+        scene = engine.Scene.from_fibres([straight_fibre(2)], gravity=(0, 0, 0))
+        sim = engine.Simulation(scene)
+        sim.particles.orientation[1] = (math.cos(half), *(math.sin(half) * c for c in axis))
+        energies = sim.energies()
+        for mode, amplitude in expected.items():
+            measured = math.sqrt(2.0 * energies[mode] / stiffness[mode])
+            assert measured == pytest.approx(amplitude, rel=1e-12, abs=1e-15 * scale), (axis, mode)
