@@ -8,6 +8,12 @@
 * Hot kernels are compiled without numba's reference counting (``_nrt=False``): they allocate nothing,
   and with it numba emits atomic incref/decref pairs for every array handed to an inlined helper
   (measured: 60x slower wall loop).
+* numba's on-disk cache (``cache=True``) keys a kernel on its own source file only. A kernel that
+  calls or inlines a helper from another module (``integrator.run_chunk`` -> ``bonds``,
+  ``_quaternion``) keeps its cached machine code when only the helper's file changes: after editing
+  such a helper, delete ``engine/__pycache__/*.nbi`` and ``*.nbc`` before testing or timing (a fresh
+  checkout, as in CI, has no cache). Measured the hard way: a bond-kernel change timed in isolation
+  but not end to end, because ``run_chunk`` still ran the cached old one.
 * Arrays written in a parfor body must be bound to locals first: numba 0.68 drops writes made through
   a namedtuple attribute inside a parfor body (``tests/test_determinism.py`` checks our kernels keep
   their writes).
