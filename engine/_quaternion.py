@@ -46,6 +46,42 @@ def qrotate_inv(qw, qx, qy, qz, vx, vy, vz):
 
 
 @njit(cache=True, inline="always")
+def qmatrix(w, x, y, z):
+    """Rotation matrix (row-major 9-tuple) of the unit quaternion q: ``R v = q v q*``."""
+    x2 = 2.0 * x
+    y2 = 2.0 * y
+    z2 = 2.0 * z
+    xx = x * x2
+    yy = y * y2
+    zz = z * z2
+    xy = x * y2
+    xz = x * z2
+    yz = y * z2
+    wx = w * x2
+    wy = w * y2
+    wz = w * z2
+    return (1.0 - yy - zz, xy - wz, xz + wy,
+            xy + wz, 1.0 - xx - zz, yz - wx,
+            xz - wy, yz + wx, 1.0 - xx - yy)
+
+
+@njit(cache=True, inline="always")
+def mat_vec(r, vx, vy, vz):
+    """R v for a row-major 9-tuple R."""
+    return (r[0] * vx + r[1] * vy + r[2] * vz,
+            r[3] * vx + r[4] * vy + r[5] * vz,
+            r[6] * vx + r[7] * vy + r[8] * vz)
+
+
+@njit(cache=True, inline="always")
+def mat_t_vec(r, vx, vy, vz):
+    """R^T v for a row-major 9-tuple R."""
+    return (r[0] * vx + r[3] * vy + r[6] * vz,
+            r[1] * vx + r[4] * vy + r[7] * vz,
+            r[2] * vx + r[5] * vy + r[8] * vz)
+
+
+@njit(cache=True, inline="always")
 def qlog(w, x, y, z):
     """Rotation vector (axis * angle, angle in [0, pi]) of the unit quaternion (w, x, y, z)."""
     if w < 0.0:

@@ -39,7 +39,7 @@ import numpy as np
 from numba import njit, prange
 
 from ._jit import BLOCK
-from ._quaternion import cross, qconj_mul, qlog, qmul, qrotate, qrotate_inv
+from ._quaternion import cross, mat_t_vec, mat_vec, qconj_mul, qlog, qmatrix, qmul
 
 MODES = ("normal", "shear", "twist", "bending")
 
@@ -194,13 +194,10 @@ def _bond_geometry(b, position, orientation, bonds, box_length):
     else:
         tx, ty, tz = qlog(rw, rx, ry, rz)
         inv = 1.0 / math.sqrt(mw * mw + mx * mx + my * my + mz * mz)
-    mw *= inv
-    mx *= inv
-    my *= inv
-    mz *= inv
-    sx, sy, sz = qrotate_inv(mw, mx, my, mz, dx, dy, dz)
+    m = qmatrix(mw * inv, mx * inv, my * inv, mz * inv)
+    sx, sy, sz = mat_t_vec(m, dx, dy, dz)
     sz -= bonds.length0[b]
-    return (mw, mx, my, mz), (dx, dy, dz), (sx, sy, sz), (tx, ty, tz)
+    return m, (dx, dy, dz), (sx, sy, sz), (tx, ty, tz)
 
 
 @njit(cache=True, _nrt=False, fastmath={"contract"})
@@ -223,11 +220,11 @@ def _bond_forces_block(lo, hi, position, velocity, orientation, angular_velocity
             wy = 0.5 * (angular_velocity[i, 1] + angular_velocity[j, 1])
             wz = 0.5 * (angular_velocity[i, 2] + angular_velocity[j, 2])
             cx, cy, cz = cross(wx, wy, wz, d[0], d[1], d[2])
-            ux, uy, uz = qrotate_inv(m[0], m[1], m[2], m[3],
+            ux, uy, uz = mat_t_vec(m,
                                      velocity[j, 0] - velocity[i, 0] - cx,
                                      velocity[j, 1] - velocity[i, 1] - cy,
                                      velocity[j, 2] - velocity[i, 2] - cz)
-            ox, oy, oz = qrotate_inv(m[0], m[1], m[2], m[3],
+            ox, oy, oz = mat_t_vec(m,
                                      angular_velocity[j, 0] - angular_velocity[i, 0],
                                      angular_velocity[j, 1] - angular_velocity[i, 1],
                                      angular_velocity[j, 2] - angular_velocity[i, 2])
@@ -237,8 +234,8 @@ def _bond_forces_block(lo, hi, position, velocity, orientation, angular_velocity
             tlx -= c[3] * ox
             tly -= c[3] * oy
             tlz -= c[2] * oz
-        fx, fy, fz = qrotate(m[0], m[1], m[2], m[3], flx, fly, flz)
-        tx, ty, tz = qrotate(m[0], m[1], m[2], m[3], tlx, tly, tlz)
+        fx, fy, fz = mat_vec(m, flx, fly, flz)
+        tx, ty, tz = mat_vec(m, tlx, tly, tlz)
         # Couple of the force pair, split equally between the two ends.
         hx, hy, hz = cross(d[0], d[1], d[2], fx, fy, fz)
         bonds.force_j[b, 0] = fx
