@@ -154,7 +154,8 @@ def bond_damping(bonds, mass, inertia, damping_ratio):
 
 @njit(cache=True, _nrt=False, inline="always")
 def _bond_geometry(b, position, orientation, bonds, box_length):
-    """Mid frame, mid-frame bond vector and relative rotation vector of bond b."""
+    """Mid frame (row-major rotation matrix), lab bond vector, mid-frame bond vector and relative
+    rotation vector of bond b."""
     i = bonds.i[b]
     j = bonds.j[b]
     dx = position[j, 0] - position[i, 0] + bonds.image[b, 0] * box_length[0]
@@ -220,14 +221,12 @@ def _bond_forces_block(lo, hi, position, velocity, orientation, angular_velocity
             wy = 0.5 * (angular_velocity[i, 1] + angular_velocity[j, 1])
             wz = 0.5 * (angular_velocity[i, 2] + angular_velocity[j, 2])
             cx, cy, cz = cross(wx, wy, wz, d[0], d[1], d[2])
-            ux, uy, uz = mat_t_vec(m,
-                                     velocity[j, 0] - velocity[i, 0] - cx,
-                                     velocity[j, 1] - velocity[i, 1] - cy,
-                                     velocity[j, 2] - velocity[i, 2] - cz)
-            ox, oy, oz = mat_t_vec(m,
-                                     angular_velocity[j, 0] - angular_velocity[i, 0],
-                                     angular_velocity[j, 1] - angular_velocity[i, 1],
-                                     angular_velocity[j, 2] - angular_velocity[i, 2])
+            ux, uy, uz = mat_t_vec(m, velocity[j, 0] - velocity[i, 0] - cx,
+                                   velocity[j, 1] - velocity[i, 1] - cy,
+                                   velocity[j, 2] - velocity[i, 2] - cz)
+            ox, oy, oz = mat_t_vec(m, angular_velocity[j, 0] - angular_velocity[i, 0],
+                                   angular_velocity[j, 1] - angular_velocity[i, 1],
+                                   angular_velocity[j, 2] - angular_velocity[i, 2])
             flx -= c[1] * ux
             fly -= c[1] * uy
             flz -= c[0] * uz
