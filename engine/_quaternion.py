@@ -27,25 +27,6 @@ def qconj_mul(aw, ax, ay, az, bw, bx, by, bz):
 
 
 @njit(cache=True, inline="always")
-def qrotate(qw, qx, qy, qz, vx, vy, vz):
-    """Rotate v by the unit quaternion q: v + 2w (u x v) + 2 u x (u x v)."""
-    tx = 2.0 * (qy * vz - qz * vy)
-    ty = 2.0 * (qz * vx - qx * vz)
-    tz = 2.0 * (qx * vy - qy * vx)
-    return (
-        vx + qw * tx + (qy * tz - qz * ty),
-        vy + qw * ty + (qz * tx - qx * tz),
-        vz + qw * tz + (qx * ty - qy * tx),
-    )
-
-
-@njit(cache=True, inline="always")
-def qrotate_inv(qw, qx, qy, qz, vx, vy, vz):
-    """Rotate v by conj(q) (lab frame -> body frame of q)."""
-    return qrotate(qw, -qx, -qy, -qz, vx, vy, vz)
-
-
-@njit(cache=True, inline="always")
 def qmatrix(w, x, y, z):
     """Rotation matrix (row-major 9-tuple) of the unit quaternion q: ``R v = q v q*``."""
     x2 = 2.0 * x
@@ -83,17 +64,18 @@ def mat_t_vec(r, vx, vy, vz):
 
 @njit(cache=True, inline="always")
 def qlog(w, x, y, z):
-    """Rotation vector (axis * angle, angle in [0, pi]) of the unit quaternion (w, x, y, z)."""
+    """Rotation vector (axis * angle, angle in [0, pi]) of the unit quaternion (w, x, y, z).
+
+    Below 0.1 rad (|(x, y, z)| = sin(a/2) < 0.05: every bond at rest or under load) by the series of
+    (2 asin(s) / s), which needs no division and no square root; the first term left out is 1e-20
+    relative. Larger rotations by 2 atan2(s, w) / s.
+    """
     if w < 0.0:
         w, x, y, z = -w, -x, -y, -z
     s2 = x * x + y * y + z * z
-    inv_w = 1.0 / w if w > 0.0 else math.inf
-    t2 = s2 * inv_w * inv_w
-    if t2 < 2.5e-3:
-        # 2 atan(t)/s with t = s/w: (2/w)(1 - t^2/3 + t^4/5 - t^6/7 + t^8/9 - t^10/11 + t^12/13); the first
-        # term left out is t^14/15 < 1.1e-19 for t < 0.05 (rotations below 0.1 rad, every bond at rest).
-        f = (2.0 * inv_w) * (1.0 - t2 * (1.0 / 3.0 - t2 * (0.2 - t2 * (1.0 / 7.0 - t2 * (1.0 / 9.0 - t2 * (
-            1.0 / 11.0 - t2 / 13.0))))))
+    if s2 < 2.5e-3:
+        f = 2.0 + s2 * (1.0 / 3.0 + s2 * (3.0 / 20.0 + s2 * (5.0 / 56.0 + s2 * (35.0 / 576.0 + s2 * (
+            63.0 / 1408.0 + s2 * (231.0 / 6656.0))))))
     else:
         s = math.sqrt(s2)
         f = 2.0 * math.atan2(s, w) / s

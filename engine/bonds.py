@@ -178,22 +178,14 @@ def _bond_geometry(b, position, orientation, bonds, box_length):
     mx = fi[1] + sign * fj[1]
     my = fi[2] + sign * fj[2]
     mz = fi[3] + sign * fj[3]
-    s2 = rx * rx + ry * ry + rz * rz
-    if s2 < 2.5e-3:
-        # Every bond short of 0.1 rad of relative rotation: r = (cos a/2, sin a/2 u) is a unit
-        # quaternion to rounding, so log(r) = (2 asin(s) / s) (rx, ry, rz) with s = |(rx, ry, rz)|, and
-        # |f_i + f_j| = sqrt(2 (1 + r_w)); both by their series in s^2 and in d = 1 - r_w (exact to
-        # rounding for s < 0.05: first terms left out 1e-20 relative). No division, no square root.
-        f = 2.0 + s2 * (1.0 / 3.0 + s2 * (3.0 / 20.0 + s2 * (5.0 / 56.0 + s2 * (35.0 / 576.0 + s2 * (
-            63.0 / 1408.0 + s2 * (231.0 / 6656.0))))))
-        tx = f * rx
-        ty = f * ry
-        tz = f * rz
+    tx, ty, tz = qlog(rw, rx, ry, rz)
+    if rx * rx + ry * ry + rz * rz < 2.5e-3:
+        # Below 0.1 rad (as in qlog), |f_i + f_j| = sqrt(2 (1 + r_w)) for unit end frames, by its series
+        # in d = 1 - r_w (first term left out 1e-20 relative): no square root, no division.
         d = 1.0 - rw
         inv = 0.5 + d * (0.125 + d * (3.0 / 64.0 + d * (5.0 / 256.0 + d * (35.0 / 4096.0
                                                                  + d * (63.0 / 16384.0)))))
     else:
-        tx, ty, tz = qlog(rw, rx, ry, rz)
         inv = 1.0 / math.sqrt(mw * mw + mx * mx + my * my + mz * mz)
     m = qmatrix(mw * inv, mx * inv, my * inv, mz * inv)
     sx, sy, sz = mat_t_vec(m, dx, dy, dz)

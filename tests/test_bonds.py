@@ -241,8 +241,8 @@ def test_bond_strain_of_a_rotated_end_is_exact_on_both_sides_of_the_small_angle_
     about y (bending). Closed forms of the model (module docstring), as the amplitude sqrt(2 E / k) of
     each mode's energy: twist a; bending a, with the chord tilted by a/2 in the mid frame, so shear
     l sin(a/2) and stretch l - l cos(a/2). Relative rotations below 0.1 rad (|sin(a/2)| < 0.05) go
-    through the series of engine.bonds._bond_geometry, larger ones through atan2 and a square root:
-    both must agree with the closed forms to 1e-12 relative, also at the switch (a = 0.10004), or to
+    through the series of engine._quaternion.qlog and engine.bonds._bond_geometry, larger ones through
+    atan2 and a square root: both must agree with the closed forms to 1e-12 relative, also at the switch (a = 0.10004), or to
     1e-15 rad (1e-15 l) absolute: a relative rotation is a difference of products of quaternion
     components of order one, so that much is rounding whatever the formula."""
     e, g, a_, i_, j_ = section()
