@@ -16,6 +16,10 @@
 * Maximum unforced packing (thesis Eq. 4): phi_max = (pi/8) gamma / r with the caging number gamma.
 * Unloaded SVF: the SVF where a loading curve first reaches 0.1 kPa (thesis, Paper III), interpolated
   in log P.
+* Cycle checks (thesis Paper III, case i: with elastic contacts the second loading starts at the
+  first one's SVF and the contacts on unloading retrace those of loading): ``contacts_retrace``
+  compares each unloading row with the loading curve interpolated at the same SVF;
+  ``unloaded_svf_change`` is the relative change of the unloaded SVF from one loading to the next.
 """
 import math
 
@@ -166,6 +170,41 @@ def fibre_contacts(position, radius, pairs, box_length, fibre_id):
     return per_fibre, int(sphere_contacts)
 
 
+#: Unloading rows below this pressure (Pa) are left out of the retrace check: near zero load the
+#: mat is lifting off the wall and its SVF is the wall gap's, not the network's.
+RETRACE_MIN_PRESSURE = 10.0
+
+
+def contacts_retrace(load_svf, load_contacts, unload_svf, unload_contacts, unload_pressure,
+                     p_min=RETRACE_MIN_PRESSURE):
+    """Relative difference of contacts per fibre on unloading against loading at the same SVF.
+
+    The loading curve is interpolated linearly in SVF at each unloading row whose pressure is at least
+    ``p_min`` (Pa) and whose SVF lies inside the loading curve's range (no extrapolation). Returns the
+    per-row SVF, pressure and relative differences (unload / load - 1), their RMS and largest magnitude
+    (NaN when no row qualifies)."""
+    phi = np.asarray(load_svf, dtype=float)
+    order = np.argsort(phi, kind="stable")
+    phi, n_load = phi[order], np.asarray(load_contacts, dtype=float)[order]
+    u_phi = np.asarray(unload_svf, dtype=float)
+    u_n = np.asarray(unload_contacts, dtype=float)
+    u_p = np.asarray(unload_pressure, dtype=float)
+    keep = (u_p >= p_min) & (u_phi >= phi[0]) & (u_phi <= phi[-1]) if phi.size else np.zeros(u_phi.shape, bool)
+    reference = np.interp(u_phi[keep], phi, n_load) if phi.size else np.zeros(0)
+    rel = u_n[keep] / reference - 1.0
+    return {
+        "svf": u_phi[keep], "pressure_pa": u_p[keep], "relative_difference": rel,
+        "rms": float(np.sqrt(np.mean(rel**2))) if rel.size else math.nan,
+        "max_abs": float(np.max(np.abs(rel))) if rel.size else math.nan,
+    }
+
+
+def unloaded_svf_change(unloaded_svf_per_loading):
+    """Relative change of the unloaded SVF (read at 0.1 kPa) from each loading to the next."""
+    phi = [math.nan if v is None else float(v) for v in unloaded_svf_per_loading]
+    return [phi[k + 1] / phi[k] - 1.0 for k in range(len(phi) - 1)]
+
+
 def _finite(x):
     x = float(x)
     return x if math.isfinite(x) else None
@@ -174,7 +213,7 @@ def _finite(x):
 def summarize(columns, stages, aspect_ratio, read_at=100.0):
     """Summary metrics of a run from its recorded rows and stage outcomes (JSON-ready; NaN -> None)."""
     out = {"rows": int(columns["step"].shape[0]), "stages": []}
-    loadings = []
+    loadings, loading_rows = [], []
     for s in stages:
         a, b = s["first_row"], s["first_row"] + s["rows"]
         rows = {k: v[a:b] for k, v in columns.items()}
@@ -205,13 +244,22 @@ def summarize(columns, stages, aspect_ratio, read_at=100.0):
             crossover = np.nonzero(rows["energy_contact_j"] > rows["energy_bond_bending_j"])[0]
             entry["svf_contact_energy_exceeds_bending"] = _finite(phi[crossover[0]]) if crossover.size else None
             loadings.append(entry)
+            loading_rows.append(rows)
         if s["kind"] == "unload" and s["rows"]:
             phi, p = rows["svf"][::-1], rows["pressure_top_pa"][::-1]
             entry["svf_at_read_pressure"] = _finite(svf_at_pressure(phi, p, read_at))
             entry["final_svf"] = _finite(rows["svf"][-1])
+            if loadings:
+                last_loading = loading_rows[-1]
+                retrace = contacts_retrace(last_loading["svf"], last_loading["contacts_per_fibre"], rows["svf"],
+                                           rows["contacts_per_fibre"], rows["pressure_pa"], RETRACE_MIN_PRESSURE)
+                entry["contacts_retrace_rows"] = int(retrace["svf"].size)
+                entry["contacts_retrace_rms"] = _finite(retrace["rms"])
+                entry["contacts_retrace_max_abs"] = _finite(retrace["max_abs"])
         out["stages"].append(entry)
     out["read_pressure_pa"] = read_at
     out["unloaded_svf_per_loading"] = [e["svf_at_read_pressure"] for e in loadings]
+    out["unloaded_svf_change"] = [_finite(c) for c in unloaded_svf_change(out["unloaded_svf_per_loading"])]
     if loadings and loadings[0].get("van_wyk"):
         fit = loadings[0]["van_wyk"]
         out["van_wyk_n"] = fit["n"]

@@ -4,8 +4,8 @@ import math
 import numpy as np
 import pytest
 
-from engine.analysis import (fibre_contacts, max_unforced_packing, orientation_scalars, svf_at_pressure,
-                             toll_contacts, van_wyk_fit)
+from engine.analysis import (contacts_retrace, fibre_contacts, max_unforced_packing, orientation_scalars,
+                             svf_at_pressure, toll_contacts, unloaded_svf_change, van_wyk_fit)
 from engine.neighbors import build_pairs
 from engine.network import draw_lengths, fibre_directions, place_fibres, spheres_per_fibre
 from engine.spec import FibresSpec, LognormalLength, NormalLength, ShapeSpec, TableLength
@@ -79,6 +79,61 @@ def test_svf_at_pressure_interpolates_in_log_pressure():
     p = np.array([10.0, 1000.0, 1e5])
     assert svf_at_pressure(phi, p, 100.0) == pytest.approx(0.055, rel=1e-12)
     assert math.isnan(svf_at_pressure(phi, p, 1e6))
+
+
+def test_contacts_retrace_compares_unloading_with_loading_at_the_same_svf():
+    """Loading contacts linear in SVF, N = 100 phi; unloading rows at SVFs between loading rows, 10 %
+    fewer contacts: every kept row reads -0.1 to rounding. Rows below p_min, and an SVF outside the
+    loading curve (no extrapolation), are left out."""
+    load_phi = np.array([0.10, 0.11, 0.12, 0.13])
+    load_n = 100.0 * load_phi
+    unload_phi = np.array([0.125, 0.115, 0.105, 0.095, 0.101])
+    unload_n = 0.9 * 100.0 * unload_phi
+    unload_p = np.array([5e3, 1e3, 100.0, 50.0, 5.0])
+    out = contacts_retrace(load_phi, load_n, unload_phi, unload_n, unload_p, p_min=10.0)
+    np.testing.assert_allclose(out["svf"], [0.125, 0.115, 0.105])
+    np.testing.assert_allclose(out["relative_difference"], -0.1, rtol=1e-12)
+    assert out["rms"] == pytest.approx(0.1, rel=1e-12) and out["max_abs"] == pytest.approx(0.1, rel=1e-12)
+    same = contacts_retrace(load_phi, load_n, load_phi[::-1], load_n[::-1], np.full(4, 1e3))
+    assert same["rms"] == 0.0 and same["svf"].size == 4
+    assert math.isnan(contacts_retrace(load_phi, load_n, unload_phi, unload_n, unload_p, p_min=1e4)["rms"])
+
+
+def test_unloaded_svf_change_is_relative_to_the_previous_loading():
+    assert unloaded_svf_change([0.1, 0.103, 0.103]) == pytest.approx([0.03, 0.0], abs=1e-12)
+    assert math.isnan(unloaded_svf_change([0.1, None])[0]) and unloaded_svf_change([0.1]) == []
+
+
+def test_summary_carries_the_cycle_checks_of_each_unloading():
+    """summarize() on synthetic rows of deposit, loading (N = 100 phi, P = 10^(1 + 40 (phi - 0.1)) Pa),
+    unloading with 5 % fewer contacts, second loading shifted by +0.002 in SVF: the unload stage reads
+    -5 % on every row above 10 Pa, and the unloaded SVF (at 0.1 kPa, 0.125) changes by 0.002 / 0.125."""
+    from engine.analysis import summarize
+    from engine.protocol import ROW_FIELDS
+
+    load = np.linspace(0.1, 0.13, 7)
+    phi = np.concatenate([[0.09], load, load[::-1][1:], load + 0.002])
+    stage = np.concatenate([[0], np.full(7, 1), np.full(6, 2), np.full(7, 3)])
+    pressure = 10.0 ** (1.0 + 40.0 * (phi - 0.1))
+    pressure[stage == 3] = 10.0 ** (1.0 + 40.0 * (phi[stage == 3] - 0.102))
+    contacts = 100.0 * phi * np.where(stage == 2, 0.95, 1.0)
+    columns = {k: np.zeros(phi.size) for k in ROW_FIELDS}
+    columns.update(stage=stage.astype(float), step=np.arange(phi.size, dtype=float), svf=phi,
+                   pressure_pa=pressure, pressure_top_pa=pressure, pressure_bottom_pa=pressure,
+                   contacts_per_fibre=contacts)
+    kinds = ["deposit", "compress", "unload", "compress"]
+    stages, first = [], 0
+    for k, kind in enumerate(kinds):
+        rows = int(np.sum(stage == k))
+        stages.append({"index": k, "kind": kind, "rows": rows, "steps": rows, "first_row": first})
+        first += rows
+    out = summarize(columns, stages, aspect_ratio=40.0)
+    unload = out["stages"][2]
+    assert unload["contacts_retrace_rows"] == 6
+    assert unload["contacts_retrace_rms"] == pytest.approx(0.05, rel=1e-12)
+    assert unload["contacts_retrace_max_abs"] == pytest.approx(0.05, rel=1e-12)
+    assert out["unloaded_svf_per_loading"] == pytest.approx([0.125, 0.127], rel=1e-9)
+    assert out["unloaded_svf_change"] == pytest.approx([0.002 / 0.125], rel=1e-9)
 
 
 def test_toll_and_caging_formulas():
