@@ -76,10 +76,11 @@ def _run(args):
         return 2
     bar = _ProgressBar(spec, enabled=not args.quiet)
 
-    def on_sigint(signum, frame):
+    def on_stop_signal(signum, frame):
         bar.stop = True    # the run stops after the current chunk and writes what it has
 
-    previous = signal.signal(signal.SIGINT, on_sigint)
+    # Ctrl-C, and SIGTERM (kill, docker stop, a batch scheduler's time limit): both keep what was computed.
+    previous = {sig: signal.signal(sig, on_stop_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         outcome = run_spec(spec, output=args.output, progress=bar)
     except TimeStepError as err:
@@ -89,7 +90,8 @@ def _run(args):
         print(f"\n{args.spec}: {err}", file=sys.stderr)
         return 2
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         bar.close()
     _print_summary(outcome.summary, outcome.paths, as_json=args.json)
     return {"completed": 0, "cancelled": 130, "failed": 3}[outcome.summary["status"]]

@@ -169,6 +169,41 @@ def test_cli_run_show_plot(tmp_path):
     assert (tmp_path / "cli_pressure.png").exists()
 
 
+def test_cli_run_stopped_by_sigterm_keeps_what_it_computed(tmp_path):
+    """kill / docker stop send SIGTERM: the run stops after its current chunk, exits 130 (cancelled)
+    and writes its file with the rows recorded so far (here the deposit's), never a partial file."""
+    import signal
+    import threading
+
+    spec = {**TINY, "protocol": [{"kind": "deposit"}, {"kind": "run", "steps": 10**9}],
+            "outputs": {"plots": False}}
+    path = tmp_path / "spec.json"
+    path.write_text(json.dumps(spec))
+    out = tmp_path / "term.h5"
+    proc = subprocess.Popen([sys.executable, "-m", "engine.cli", "run", str(path), "-o", str(out)], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    in_second_stage = threading.Event()
+    seen = []
+
+    def watch():
+        for chunk in iter(lambda: proc.stderr.read(64), ""):
+            seen.append(chunk)
+            if "stage 2/2" in "".join(seen[-3:]):
+                in_second_stage.set()
+
+    threading.Thread(target=watch, daemon=True).start()
+    try:
+        assert in_second_stage.wait(timeout=300), "".join(seen)[-500:]
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=120) == 130
+    finally:
+        proc.kill()
+    summary, _, curves = read_summary(out)
+    assert summary["status"] == "cancelled" and summary["stages"][0]["kind"] == "deposit"
+    assert curves["stage"][0] == 0 and summary["settled_svf"] > 0
+    assert not list(tmp_path.glob(".tmp-*"))
+
+
 @pytest.mark.parametrize("change, message", [
     ({"protocol": [{"kind": "compress", "target_svf": 0.2, "target_pressure": 100}]},
      "exactly one of target_svf, target_strain, target_pressure"),
