@@ -430,8 +430,12 @@ class ProtocolRunner:
         that bounces off gets it back. So the mat is never loaded by the amplified force that sped up
         the fall, only by true gravity. The fall ends when every fibre has landed at least once.
         Settling: true gravity g with a drag of time constant sqrt(D / g) (about critical for a sphere
-        sinking by one diameter), until the bottom wall carries the weight within 5 % and the kinetic
-        energy is below a tenth of the work of lowering the network by one diameter.
+        sinking by one diameter), until the bottom wall carries the weight within 5 % and the network
+        is at rest by the relaxations' own kinetic-energy test (``is_quasi_static``: KE / elastic <
+        ke_ratio, or every sphere slower than rest_speed), at ``checks_in_a_row`` checks in a row. (A
+        looser test, KE below a tenth of the work of lowering the network by one diameter, stopped a mat
+        of long stiff fibres while it was still sinking at ~1 cm/s with a third of its fibres out of
+        contact at that instant; docs/validation.md.)
         """
         sim = self.sim
         ps = sim.particles
@@ -478,7 +482,6 @@ class ProtocolRunner:
         tau_settle = math.sqrt(diameter / g) if g > 0 else self.qs.damping_time
         self._quasi_static_body(tau_settle)
         weight = self.weight_pressure()
-        lowering = float(np.sum(ps.mass)) * g * diameter
         done = 0
         ok = False
         streak = 0
@@ -487,8 +490,8 @@ class ProtocolRunner:
             self._advance(k)
             done += k
             carried = self.pressures()[1]
-            calm = sum(sim.kinetic_energy()) <= 0.1 * lowering
-            streak = streak + 1 if calm and abs(carried - weight) <= 0.05 * weight else 0
+            held = abs(carried - weight) <= 0.05 * weight
+            streak = streak + 1 if held and self.is_quasi_static(check_pressure=False) else 0
             self.tick(0.5 + 0.5 * min(done / max(stage.max_steps, 1), 1.0),
                       f"settling: bottom wall carries {carried / weight if weight else 0:.2f} of the weight")
             if streak >= self.qs.checks_in_a_row:

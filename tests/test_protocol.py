@@ -90,6 +90,23 @@ def test_inertial_number_of_each_wall_move(tiny_run):
         curves["inertial_number"][on_curve].max(), rel=1e-12)
 
 
+def test_a_deposited_mat_is_at_rest(tmp_path):
+    """The deposit ends only when the mat is at rest: holding it under gravity for another 2e-4 s of
+    quasi-static damping (4 holds, ~8 x the settling drag time) moves its SVF by < 0.1 % and its
+    contacts per fibre by < 0.3 (one contact of 24 fibres is 0.08). A settle that stopped on a loose
+    kinetic-energy test (KE < 0.1 x the work of lowering the mat by one D) left this mat at SVF 0.373
+    with 0.75 contacts per fibre, which the holds then raised to 0.375 and 3.0."""
+    spec = {**TINY_MAT, "protocol": [{"kind": "deposit"}] + [{"kind": "hold", "time": 5e-5}] * 4,
+            "outputs": {"plots": False}}
+    out = tmp_path / "settle.h5"
+    assert run_spec(Spec.model_validate(spec), output=str(out)).summary["status"] == "completed"
+    _, _, curves = read_summary(out)
+    svf, contacts = curves["svf"], curves["contacts_per_fibre"]
+    assert svf.size == 5 and curves["converged"][0] == 1.0
+    assert np.max(np.abs(svf / svf[0] - 1.0)) < 1e-3, svf
+    assert np.max(np.abs(contacts - contacts[0])) < 0.3, contacts
+
+
 def test_a_cancelled_run_keeps_what_it_computed(tmp_path):
     spec = Spec.model_validate(TINY)
     calls = {"rows": 0}
