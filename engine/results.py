@@ -60,11 +60,31 @@ def _temporary_beside(path, suffix):
     return tmp
 
 
+def _umask():
+    """The process umask, read without changing it where Linux reports it (os.umask can only be read
+    by setting it, which would race with another thread creating a file)."""
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except OSError:
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write(path, write, suffix=""):
-    """Call ``write(temporary_path)``, then rename onto ``path``; the temporary goes on failure."""
+    """Call ``write(temporary_path)``, then rename onto ``path``; the temporary goes on failure.
+
+    The finished file gets the mode a plain ``open(path, "w")`` would give it (0666 less the umask):
+    mkstemp's 0600 is right while the file is incomplete, but would keep a result from the other
+    users and services (a web server, a shared volume) that read it."""
     tmp = _temporary_beside(path, suffix)
     try:
         write(tmp)
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -278,3 +278,23 @@ def test_a_run_resumed_from_a_mid_stage_checkpoint_matches_an_uninterrupted_run(
     a, b = resumed.runner.recorder.columns(), whole.runner.recorder.columns()
     assert np.array_equal(a["pressure_top_pa"], b["pressure_top_pa"])
     assert [s["rows"] for s in resumed.runner.stage_results] == [s["rows"] for s in whole.runner.stage_results]
+
+
+def test_result_files_get_the_mode_of_an_ordinary_file(tmp_path):
+    """A result is written under a temporary name (mkstemp, mode 0600) and renamed; the renamed file
+    must be readable as any file the user writes (0666 less the umask), not only by its owner."""
+    import os
+    import stat
+
+    from engine.results import atomic_write
+
+    previous = os.umask(0o022)
+    try:
+        out = tmp_path / "r.bin"
+        atomic_write(str(out), lambda tmp: open(tmp, "wb").write(b"x"))
+        assert stat.S_IMODE(out.stat().st_mode) == 0o644
+        os.umask(0o077)
+        atomic_write(str(out), lambda tmp: open(tmp, "wb").write(b"y"))
+        assert stat.S_IMODE(out.stat().st_mode) == 0o600
+    finally:
+        os.umask(previous)
