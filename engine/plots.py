@@ -59,7 +59,11 @@ def write_plots(h5_path, columns, summary, stages):
                       label=f"van Wyk n={fit['n']:.2f}, phi0={fit['phi0']:.3f}, R2={fit['r2']:.3f}")
     ax.set_xlabel("solid volume fraction")
     ax.set_ylabel("pressure (Pa)")
-    ax.legend(fontsize=7)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
+    else:   # a deposit-only run: say so rather than draw an empty frame
+        ax.text(0.5, 0.5, "no loaded compress or unload rows in this run", ha="center", va="center",
+                transform=ax.transAxes)
     ax.grid(True, which="both", alpha=0.3)
     paths.append(base + "_pressure.png")
     _save(fig, paths[-1])
