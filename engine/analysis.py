@@ -213,7 +213,8 @@ def _finite(x):
 def summarize(columns, stages, aspect_ratio, read_at=100.0):
     """Summary metrics of a run from its recorded rows and stage outcomes (JSON-ready; NaN -> None)."""
     out = {"rows": int(columns["step"].shape[0]), "stages": []}
-    loadings, loading_rows = [], []
+    loadings = []
+    last_loading_rows = None     # the rows of the latest compress stage, which an unloading retraces
     for s in stages:
         a, b = s["first_row"], s["first_row"] + s["rows"]
         rows = {k: v[a:b] for k, v in columns.items()}
@@ -244,14 +245,14 @@ def summarize(columns, stages, aspect_ratio, read_at=100.0):
             crossover = np.nonzero(rows["energy_contact_j"] > rows["energy_bond_bending_j"])[0]
             entry["svf_contact_energy_exceeds_bending"] = _finite(phi[crossover[0]]) if crossover.size else None
             loadings.append(entry)
-            loading_rows.append(rows)
+            last_loading_rows = rows
         if s["kind"] == "unload" and s["rows"]:
             phi, p = rows["svf"][::-1], rows["pressure_top_pa"][::-1]
             entry["svf_at_read_pressure"] = _finite(svf_at_pressure(phi, p, read_at))
             entry["final_svf"] = _finite(rows["svf"][-1])
-            if loadings:
-                last_loading = loading_rows[-1]
-                retrace = contacts_retrace(last_loading["svf"], last_loading["contacts_per_fibre"], rows["svf"],
+            if last_loading_rows is not None:
+                load = last_loading_rows
+                retrace = contacts_retrace(load["svf"], load["contacts_per_fibre"], rows["svf"],
                                            rows["contacts_per_fibre"], rows["pressure_pa"], RETRACE_MIN_PRESSURE)
                 entry["contacts_retrace_rows"] = int(retrace["svf"].size)
                 entry["contacts_retrace_rms"] = _finite(retrace["rms"])
