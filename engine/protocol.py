@@ -5,7 +5,8 @@ After every wall increment the network relaxes until it is quasi-static (thesis,
 
 * kinetic energy / elastic energy < ``ke_ratio`` (0.1, Abd El-Rahman & Tucker as cited by the thesis;
   elastic energy = bonds + contacts + wall contacts), or the kinetic energy is below that of every
-  sphere moving at ``rest_speed``;
+  sphere moving at ``rest_speed`` with its real-density mass (a motion's kinetic energy does not
+  change with mass scaling, so the test does not either);
 * the top and bottom wall pressures agree: ``|P_top - (P_bottom - w)| <= tol max(P_top, P_bottom) +
   p_floor``, with w the network's weight per area (the bottom wall also carries the weight);
 * both held at ``checks_in_a_row`` consecutive checks, ``check_every`` steps apart; capped at
@@ -114,6 +115,7 @@ class ProtocolRunner:
         self.qs = q
         self.geometry = Geometry(scene, sim, spec.outputs.bulk_margin * scene.radius.max() * 2.0)
         scale = spec.numerics.mass_scaling
+        self.mass_scaling = scale
         self.gravity = tuple(g / scale for g in spec.body.gravity)   # m g unchanged by mass scaling
         self.base_damping = spec.body.damping * scale
         self.base_angular_damping = spec.body.angular_damping * scale
@@ -287,7 +289,10 @@ class ProtocolRunner:
         sim = self.sim
         e = sim.energies()
         kinetic = e["kinetic_translational"] + e["kinetic_rotational"]
-        resting = 0.5 * float(np.sum(sim.particles.mass)) * q.rest_speed**2
+        # The kinetic energy of a motion is the same at every mass scaling (speeds fall as 1/sqrt(s)
+        # when masses grow by s), so the rest threshold uses the real-density mass: with the scaled
+        # mass a run at x100 would call a network at rest that moves 10 x rest_speed in real terms.
+        resting = 0.5 * float(np.sum(sim.particles.mass)) / self.mass_scaling * q.rest_speed**2
         calm = kinetic <= q.ke_ratio * self.elastic_energy(e) or kinetic <= resting
         if not calm or not check_pressure or self.geometry.top is None:
             return calm
@@ -436,6 +441,12 @@ class ProtocolRunner:
         looser test, KE below a tenth of the work of lowering the network by one diameter, stopped a mat
         of long stiff fibres while it was still sinking at ~1 cm/s with a third of its fibres out of
         contact at that instant; docs/validation.md.)
+        Under mass scaling s every force of the deposit keeps its value at the same real-time speed
+        (fall speed and drag time are mapped, see below; contact and bond damping scale with sqrt(m)),
+        so the deposit takes the same number of steps as at real density (dt grows by sqrt(s)) and
+        settles to the same mat: mass scaling buys nothing here but costs nothing either. (With the
+        fall at the unscaled fall_speed the fibres struck the mat with s x the real impact energy,
+        and the demo mat deposited at SVF 0.093 instead of 0.266 under the balanced preset.)
         """
         sim = self.sim
         ps = sim.particles
@@ -449,15 +460,20 @@ class ProtocolRunner:
                                               np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3)))
         carrier = sim.constraints.applied_force
         base_force = carrier.copy()
-        tau = stage.fall_damping_time
-        g_fall = stage.fall_speed / tau
+        # Under mass scaling s the deposit is the real-density deposit in slow motion (time x sqrt(s)):
+        # fall speed / sqrt(s) and drag time x sqrt(s) keep the carrier force and the drag force at a
+        # given real-time speed; the settle's drag time sqrt(D / g) already scales so (g / s).
+        stretch = math.sqrt(self.mass_scaling)
+        fall_speed = stage.fall_speed / stretch
+        tau = stage.fall_damping_time * stretch
+        g_fall = fall_speed / tau
         sim.set_body(gravity=self.gravity, damping=self.base_damping + self.mass / tau,
                      angular_damping=self.base_angular_damping + self.inertia / tau)
         ps.velocity[:, :] = 0.0
-        ps.velocity[:, 2] = -stage.fall_speed
+        ps.velocity[:, 2] = -fall_speed
         carrier[:, 2] = base_force[:, 2] - ps.mass * g_fall
         height = float(ps.position[:, 2].max() - sim.walls.origin[geo.bottom, 2])
-        expected = max(int(height / stage.fall_speed / sim.dt), 1)
+        expected = max(int(height / fall_speed / sim.dt), 1)
         landed = np.zeros(geo.n_fibres, dtype=bool)
         ever = np.zeros(geo.n_fibres, dtype=bool)
         done = 0

@@ -258,7 +258,8 @@ class QuasiStaticSpec(_Strict):
 
     ke_ratio: float = Field(0.1, gt=0, le=10, description="kinetic / elastic energy below this")
     rest_speed: float = Field(1e-3, ge=0, description="or KE below that of every sphere moving at this "
-                              "speed, m/s (well below wall speeds: inertia is negligible)")
+                              "speed at real density (mass scaling leaves KE unchanged), m/s (well below "
+                              "wall speeds: inertia is negligible)")
     pressure_tolerance: float = Field(0.1, gt=0, le=10, description="relative top/bottom pressure mismatch")
     pressure_floor: float = Field(5.0, ge=0, description="absolute pressure mismatch allowed, Pa")
     check_every: int = Field(500, ge=1, le=10**7, description="steps between checks")

@@ -107,6 +107,43 @@ def test_a_deposited_mat_is_at_rest(tmp_path):
     assert np.max(np.abs(contacts - contacts[0])) < 0.3, contacts
 
 
+@pytest.mark.parametrize("mass_scaling", [1.0, 100.0])
+def test_the_rest_test_does_not_change_with_mass_scaling(mass_scaling):
+    """A motion's kinetic energy is the same at every mass scaling s (masses x s, speeds / sqrt(s) in
+    the slowed dynamics), so the rest test must be too: spheres whose real-density speed is 1.5 x
+    rest_speed are not at rest, 0.5 x rest_speed are. With the scaled mass in the threshold, the x100
+    run called spheres up to 10 x rest_speed (real-density terms) at rest."""
+    from engine.protocol import ProtocolRunner
+
+    spec = Spec.model_validate({**TINY_MAT, "protocol": [{"kind": "deposit"}],
+                                "numerics": {"mass_scaling": mass_scaling}})
+    scene, sim = make_simulation(spec)
+    runner = ProtocolRunner(spec, scene, sim)
+    rest_speed = spec.numerics.quasi_static.rest_speed
+    assert runner.elastic_energy(sim.energies()) < 1e-30     # spawned unstrained: only the rest test can pass
+    for factor, at_rest in ((1.5, False), (0.5, True)):
+        sim.particles.velocity[:] = 0.0
+        sim.particles.velocity[:, 0] = factor * rest_speed / math.sqrt(mass_scaling)
+        assert runner.is_quasi_static(check_pressure=False) is at_rest, factor
+
+
+def test_a_mass_scaled_deposit_is_the_real_deposit_in_slow_motion(tiny_run, tmp_path):
+    """Under mass scaling s the deposit maps the fall speed and the drag to their real-density values at
+    the same real-time speed (engine.protocol, _deposit), so x100 settles the tiny mat like real density:
+    the fall takes the same number of steps (within 5 %; dt grows by sqrt(s) as the motion slows by it)
+    and the settled SVF agrees within 6 %, the spread of this 24-fibre mat between runs whose masses
+    differ by 1e-9 (0.419, 0.419, 0.438, measured). With the fall at the unscaled speed the fibres struck
+    the mat with 100 x the real impact energy: this mat fell in 19,000 steps and settled at SVF 0.341,
+    and the demo mat at 0.093 instead of 0.266 (docs/performance.md)."""
+    real = tiny_run[1].summary["stages"][0]
+    spec = {**TINY_MAT, "protocol": [{"kind": "deposit"}], "outputs": {"plots": False},
+            "numerics": {"mass_scaling": 100.0}}
+    scaled = run_spec(Spec.model_validate(spec), output=str(tmp_path / "x100.h5")).summary["stages"][0]
+    assert scaled["converged"] and real["converged"]
+    assert abs(scaled["fall_steps"] / real["fall_steps"] - 1.0) < 0.05, (scaled, real)
+    assert abs(scaled["settled_svf"] / real["settled_svf"] - 1.0) < 0.06, (scaled, real)
+
+
 def test_a_cancelled_run_keeps_what_it_computed(tmp_path):
     spec = Spec.model_validate(TINY)
     calls = {"rows": 0}
