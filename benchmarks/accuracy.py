@@ -90,9 +90,10 @@ GRID = {
     "mass-100-speed-0.025": ({"mass_scaling": 100.0}, {}, 0.025),
     "mass-100-speed-0.01": ({"mass_scaling": 100.0}, {}, 0.01),
     # Every time scale of the protocol stretched by sqrt(100) with the masses (wall speed, background
-    # damping time, rest speed): close to `default`'s dynamics in stretched time (not exactly: the
-    # relaxation checks come every 500 steps, which is 10x longer at x100), so close in states and steps.
-    "mass-100-self-similar": ({"mass_scaling": 100.0}, {"damping_time": 2e-4, "rest_speed": 1e-4}, 0.05),
+    # damping time; the rest test is in real-density terms already): `default`'s dynamics in stretched
+    # time (the relaxation checks, every 500 steps, are 500 steps of the stretched dynamics too), so
+    # close in states and steps.
+    "mass-100-self-similar": ({"mass_scaling": 100.0}, {"damping_time": 2e-4}, 0.05),
     "mass-100-tau-2e-4": ({"mass_scaling": 100.0}, {"damping_time": 2e-4}, 0.5),
     "mass-100-strict": ({"mass_scaling": 100.0}, STRICT, 0.5),
     "mass-100-strict-speed-0.05": ({"mass_scaling": 100.0}, STRICT, 0.05),

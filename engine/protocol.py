@@ -127,8 +127,9 @@ class ProtocolRunner:
         self.stage_fraction = 0.0
         self.stage_results = []
         self.on_stage_end = on_stage_end     # called with the runner after each completed stage
-        #: Mid-stage checkpoints: ``on_checkpoint(runner)`` after an increment when ``checkpoint_every_s``
-        #: has passed since the last one; ``stage_state`` holds what the stage's loop needs to go on.
+        #: Mid-stage checkpoints: ``on_checkpoint(runner)`` after an increment (a deposit: after a check)
+        #: when ``checkpoint_every_s`` has passed since the last one; ``stage_state`` holds what the
+        #: stage's loop needs to go on.
         self.on_checkpoint = None
         self.checkpoint_every_s = None
         self.stage_state = None
@@ -170,7 +171,7 @@ class ProtocolRunner:
         return state
 
     def _increment_done(self, **loop):
-        """Record the loop state after an increment; checkpoint if one is due."""
+        """Record the loop state after an increment (or a deposit's check); checkpoint if one is due."""
         first, started = self._stage_first
         self.stage_state = {"first_row": first, "first_step": started, "increment": self.increment, **loop}
         if (self.on_checkpoint is not None and self.checkpoint_every_s is not None
@@ -448,10 +449,49 @@ class ProtocolRunner:
         fall at the unscaled fall_speed the fibres struck the mat with s x the real impact energy,
         and the demo mat deposited at SVF 0.093 instead of 0.266 under the balanced preset.)
         """
+        ps = self.sim.particles
+        self.geometry.require_walls("deposit")
+        resumed = self._resumed() or {}       # the loop state of a mid-stage checkpoint of this deposit
+        if resumed.get("phase", "fall") == "fall":
+            fall_steps, fibres_landed = self._deposit_fall(stage, resumed)
+            resumed = {}
+        else:
+            fall_steps, fibres_landed = resumed["fall_steps"], resumed["fibres_landed"]
+            resumed = {k[len("settle_"):]: v for k, v in resumed.items() if k.startswith("settle_")}
+        g = -self.gravity[2]
+        diameter = 2.0 * float(ps.radius.mean())
+        tau_settle = math.sqrt(diameter / g) if g > 0 else self.qs.damping_time
+        self._quasi_static_body(tau_settle)
+        weight = self.weight_pressure()
+        done = resumed.get("done", 0)
+        streak = resumed.get("streak", 0)
+        ok = False
+        while done < stage.max_steps:
+            k = min(self.qs.check_every, stage.max_steps - done)
+            self._advance(k)
+            done += k
+            carried = self.pressures()[1]
+            held = abs(carried - weight) <= 0.05 * weight
+            streak = streak + 1 if held and self.is_quasi_static(check_pressure=False) else 0
+            self.tick(0.5 + 0.5 * min(done / max(stage.max_steps, 1), 1.0),
+                      f"settling: bottom wall carries {carried / weight if weight else 0:.2f} of the weight")
+            if streak >= self.qs.checks_in_a_row:
+                ok = True
+                break
+            self._increment_done(phase="settle", fall_steps=fall_steps, fibres_landed=fibres_landed,
+                                 settle_done=done, settle_streak=streak)
+        settle_steps = done
+        row = self.measure(settle_steps, ok, confined=False)
+        return {"fall_steps": fall_steps, "settle_steps": settle_steps, "converged": ok,
+                "fibres_landed": fibres_landed, "settled_svf": row["svf"], "mat_height_m": row["wall_gap_m"]}
+
+    def _deposit_fall(self, stage, resumed):
+        """The deposit's fall (see ``_deposit``), from its start or from a mid-stage checkpoint's loop
+        state; (steps, fibres landed). Every check may checkpoint (``_increment_done``): a deposit of a
+        thesis-size network takes hours, and a lost worker must not lose them."""
         sim = self.sim
         ps = sim.particles
         geo = self.geometry
-        geo.require_walls("deposit")
         fid = geo.fibre_id
         had_constraints = sim.constraints is not None
         if not had_constraints:
@@ -469,54 +509,39 @@ class ProtocolRunner:
         g_fall = fall_speed / tau
         sim.set_body(gravity=self.gravity, damping=self.base_damping + self.mass / tau,
                      angular_damping=self.base_angular_damping + self.inertia / tau)
-        ps.velocity[:, :] = 0.0
-        ps.velocity[:, 2] = -fall_speed
-        carrier[:, 2] = base_force[:, 2] - ps.mass * g_fall
-        height = float(ps.position[:, 2].max() - sim.walls.origin[geo.bottom, 2])
-        expected = max(int(height / fall_speed / sim.dt), 1)
-        landed = np.zeros(geo.n_fibres, dtype=bool)
-        ever = np.zeros(geo.n_fibres, dtype=bool)
-        done = 0
-        while done < stage.max_steps:
-            k = min(self.qs.check_every, stage.max_steps - done)
-            self._advance(k)
-            done += k
-            landed = self._landed_fibres()
-            ever |= landed
-            carrier[:, 2] = np.where(landed[fid], base_force[:, 2], base_force[:, 2] - ps.mass * g_fall)
-            self.tick(0.5 * min(done / expected, 1.0), f"falling: {int(ever.sum())}/{geo.n_fibres} landed")
-            # Every fibre has reached the mat once: the fall is over. (Waiting for all to touch at the
-            # same check can take forever: a few fibres on top chatter in and out of contact.)
-            if ever.all():
-                break
-        fall_steps = done
-        carrier[:] = base_force
-        if not had_constraints:
-            sim.constraints = None
-        g = -self.gravity[2]
-        diameter = 2.0 * float(ps.radius.mean())
-        tau_settle = math.sqrt(diameter / g) if g > 0 else self.qs.damping_time
-        self._quasi_static_body(tau_settle)
-        weight = self.weight_pressure()
-        done = 0
-        ok = False
-        streak = 0
-        while done < stage.max_steps:
-            k = min(self.qs.check_every, stage.max_steps - done)
-            self._advance(k)
-            done += k
-            carried = self.pressures()[1]
-            held = abs(carried - weight) <= 0.05 * weight
-            streak = streak + 1 if held and self.is_quasi_static(check_pressure=False) else 0
-            self.tick(0.5 + 0.5 * min(done / max(stage.max_steps, 1), 1.0),
-                      f"settling: bottom wall carries {carried / weight if weight else 0:.2f} of the weight")
-            if streak >= self.qs.checks_in_a_row:
-                ok = True
-                break
-        settle_steps = done
-        row = self.measure(settle_steps, ok, confined=False)
-        return {"fall_steps": fall_steps, "settle_steps": settle_steps, "converged": ok,
-                "fibres_landed": int(ever.sum()), "settled_svf": row["svf"], "mat_height_m": row["wall_gap_m"]}
+        if resumed:
+            done, expected = resumed["done"], resumed["expected"]
+            landed = np.asarray(resumed["landed"], dtype=bool)
+            ever = np.asarray(resumed["ever"], dtype=bool)
+        else:
+            ps.velocity[:, :] = 0.0
+            ps.velocity[:, 2] = -fall_speed
+            height = float(ps.position[:, 2].max() - sim.walls.origin[geo.bottom, 2])
+            expected = max(int(height / fall_speed / sim.dt), 1)
+            landed = np.zeros(geo.n_fibres, dtype=bool)
+            ever = np.zeros(geo.n_fibres, dtype=bool)
+            done = 0
+        carrier[:, 2] = np.where(landed[fid], base_force[:, 2], base_force[:, 2] - ps.mass * g_fall)
+        try:
+            while done < stage.max_steps:
+                k = min(self.qs.check_every, stage.max_steps - done)
+                self._advance(k)
+                done += k
+                landed = self._landed_fibres()
+                ever |= landed
+                carrier[:, 2] = np.where(landed[fid], base_force[:, 2], base_force[:, 2] - ps.mass * g_fall)
+                self.tick(0.5 * min(done / expected, 1.0), f"falling: {int(ever.sum())}/{geo.n_fibres} landed")
+                # Every fibre has reached the mat once: the fall is over. (Waiting for all to touch at the
+                # same check can take forever: a few fibres on top chatter in and out of contact.)
+                if ever.all():
+                    break
+                self._increment_done(phase="fall", done=done, expected=expected,
+                                     landed=landed.astype(int).tolist(), ever=ever.astype(int).tolist())
+        finally:
+            carrier[:] = base_force
+            if not had_constraints:
+                sim.constraints = None
+        return done, int(ever.sum())
 
     def _place_top_wall_on_mat(self):
         """Bring a top wall that does not touch the network down onto its highest sphere."""

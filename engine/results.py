@@ -303,7 +303,8 @@ def read_stages(path):
 
 def save_checkpoint(path, spec, runner):
     """Everything a run needs to continue, written atomically: after a completed stage, or inside a
-    compress/unload stage after an increment (``runner.stage_state`` holds that stage's loop state)."""
+    compress/unload stage after an increment or a deposit after a check (``runner.stage_state`` holds
+    that stage's loop state)."""
     def write(tmp):
         with h5py.File(tmp, "w") as f:
             f.attrs["spec"] = spec.model_dump_json()

@@ -43,8 +43,8 @@ def run_spec(spec: Spec, output=None, progress=None, plots=None, checkpoint=None
     """Run ``spec``; with ``output`` write the HDF5 result (+ XDMF, + PNG plots unless disabled).
 
     With ``checkpoint`` (a path), the full state and everything recorded are saved there (atomically)
-    after every completed stage and, inside compress/unload stages, after the first increment that ends
-    ``checkpoint_every_s`` after the last save; a run that finds the file resumes from it: a redelivered
+    after every completed stage and, inside deposit, compress and unload stages, after the first
+    increment (deposit: check) that ends ``checkpoint_every_s`` after the last save; a run that finds the file resumes from it: a redelivered
     job gives the same result as an uninterrupted one (bitwise: chunked runs are exact).
     """
     scene, sim = make_simulation(spec)

@@ -317,6 +317,34 @@ def test_a_run_resumed_from_a_mid_stage_checkpoint_matches_an_uninterrupted_run(
     assert [s["rows"] for s in resumed.runner.stage_results] == [s["rows"] for s in whole.runner.stage_results]
 
 
+@pytest.mark.parametrize("phase", ["fall", "settle"])
+def test_a_deposit_resumed_from_a_mid_stage_checkpoint_matches_an_uninterrupted_run(tiny_run, tmp_path, phase):
+    """A deposit checkpoints at its checks too (a thesis-size deposit takes hours): stopped in its fall
+    or its settle once such a checkpoint exists, then resumed, the run ends bitwise where the
+    uninterrupted run ended."""
+    spec, whole, _ = tiny_run
+    checkpoint = tmp_path / "deposit.ckpt.h5"
+
+    def stop_in_phase(stage, fraction, message):
+        if stage != 0 or not checkpoint.exists():
+            return False
+        with h5py.File(checkpoint) as f:
+            state = json.loads(f.attrs["stage_state"])
+        return state is not None and state["phase"] == phase
+
+    first = run_spec(spec, progress=stop_in_phase, checkpoint=str(checkpoint), checkpoint_every_s=0.0)
+    assert first.summary["status"] == "cancelled"
+    with h5py.File(checkpoint) as f:
+        assert json.loads(f.attrs["stage_state"])["phase"] == phase
+    resumed = run_spec(spec, checkpoint=str(checkpoint), plots=False)
+    assert resumed.summary["status"] == "completed"
+    assert resumed.sim.step == whole.sim.step
+    assert np.array_equal(resumed.sim.particles.position, whole.sim.particles.position)
+    a, b = resumed.runner.recorder.columns(), whole.runner.recorder.columns()
+    assert np.array_equal(a["pressure_top_pa"], b["pressure_top_pa"])
+    assert resumed.runner.stage_results[0] == whole.runner.stage_results[0]
+
+
 def test_result_files_get_the_mode_of_an_ordinary_file(tmp_path):
     """A result is written under a temporary name (mkstemp, mode 0600) and renamed; the renamed file
     must be readable as any file the user writes (0666 less the umask), not only by its owner."""
