@@ -21,7 +21,7 @@ class EmbeddedWorker:
         self.stopping = False
 
     def start(self):
-        for job_id in pending_jobs(self.catalog):
+        for job_id in pending_jobs(self.catalog, self.settings.stale_after_s):
             self.queue.put(job_id)
         for t in self.threads:
             t.start()

@@ -25,6 +25,12 @@ class Settings:
     auth: bool = field(default_factory=lambda: _env("AUTH", "1") not in ("0", "false", "no"))
     #: Worker: attempts before a job fails, checkpoint period, numba threads.
     max_attempts: int = field(default_factory=lambda: _env("MAX_ATTEMPTS", 3, int))
+    #: A running job saves a checkpoint at least this often (s): what a lost worker can lose.
+    checkpoint_every_s: float = field(default_factory=lambda: _env("CHECKPOINT_EVERY_S", 300.0, float))
+    #: A running job whose progress has not been written for this long (s) lost its worker: a worker
+    #: that starts requeues it (it resumes from its checkpoint). Well above the longest chunk of a
+    #: thesis-size run (~30 s) and a numba compile (~1 min).
+    stale_after_s: float = field(default_factory=lambda: _env("STALE_AFTER_S", 600.0, float))
     numba_threads: int = field(default_factory=lambda: _env("NUMBA_THREADS", 0, int))
     progress_every_s: float = field(default_factory=lambda: _env("PROGRESS_EVERY_S", 1.0, float))
     embedded_workers: int = field(default_factory=lambda: _env("EMBEDDED_WORKERS", 1, int))

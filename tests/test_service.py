@@ -12,6 +12,7 @@ from pathlib import Path
 
 import h5py
 import httpx
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
@@ -80,9 +81,9 @@ def _env(tmp_path, database_url, **extra):
 class Server:
     """``fibredem serve`` in a subprocess (and optionally ``fibredem worker``)."""
 
-    def __init__(self, tmp_path, database_url, broker=None, auth=True):
+    def __init__(self, tmp_path, database_url, broker=None, auth=True, worker=True, **env):
         self.port = _free_port()
-        extra = {"FIBREDEM_BROKER_URL": broker or ""}
+        extra = {"FIBREDEM_BROKER_URL": broker or "", **env}
         if not auth:
             extra["FIBREDEM_AUTH"] = "0"
         self.env = _env(tmp_path, database_url, **extra)
@@ -95,7 +96,7 @@ class Server:
                                         cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
         self.procs = [subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(self.port)],
                                        env=self.env, cwd=ROOT)]
-        if broker:
+        if broker and worker:
             self.procs.append(subprocess.Popen([sys.executable, "-m", "service.cli", "worker"], env=self.env,
                                                cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         deadline = time.monotonic() + 60
@@ -181,6 +182,66 @@ def test_celery_end_to_end_submit_progress_results_query_cancel_sweep(celery_ser
     assert bob.http.get(f"/jobs/{first['jobID']}").status_code == 404
     assert bob.http.get(f"/jobs/{first['jobID']}/results/result.h5").status_code == 404
     assert bob.http.delete(f"/jobs/{first['jobID']}").status_code == 404
+
+
+#: A job of ~20 s in three stages: deposit, compress, unload (the tiny run of tests/test_protocol.py).
+STAGED = {**TINY_MAT, "protocol": [{"kind": "deposit"},
+                                   {"kind": "compress", "target_pressure": 3e4, "strain_increment": 0.02},
+                                   {"kind": "unload", "strain_increment": 0.02}],
+          "numerics": {"quasi_static": {"max_relax_steps": 20000}}, "outputs": {"plots": False}}
+
+
+def test_a_job_whose_worker_was_killed_resumes_when_a_worker_starts(tmp_path):
+    """A worker killed outright in the middle of a job (SIGKILL: what a container stop past its grace
+    period does) leaves the job running in the catalog and its message unacknowledged until Redis'
+    visibility timeout, a day. The next worker to start requeues the job, which resumes from its
+    checkpoint (saved every second here) and ends bitwise where an uninterrupted run ends."""
+    import redis
+    from engine.results import read_state
+    from engine.runner import run_spec
+    from engine.spec import Spec
+
+    redis.Redis.from_url(REDIS).flushdb()
+    url = _fresh_postgres() if _postgres_available() else "sqlite:///" + str(tmp_path / "catalog.db")
+    server = Server(tmp_path, url, broker=REDIS, worker=False, FIBREDEM_CHECKPOINT_EVERY_S="1",
+                    FIBREDEM_STALE_AFTER_S="3")
+
+    def start_worker():
+        return subprocess.Popen([sys.executable, "-m", "service.cli", "worker"], env=server.env, cwd=ROOT,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+
+    workers = []
+    try:
+        alice = server.client()
+        job = alice.submit(STAGED)["jobID"]
+        workers.append(start_worker())
+        deadline = time.monotonic() + 240
+        while not (alice.status(job)["stage"] or "").startswith("2/3"):     # inside the compression
+            assert time.monotonic() < deadline, alice.status(job)
+            time.sleep(0.2)
+        os.killpg(workers[0].pid, signal.SIGKILL)
+        workers[0].wait(timeout=20)
+        killed = alice.status(job)
+        assert killed["status"] == "running" and killed["attempts"] == 1
+        time.sleep(3.5)                              # the job is now stale (FIBREDEM_STALE_AFTER_S)
+        workers.append(start_worker())
+        done = alice.wait(job, poll_s=0.3, timeout_s=240)
+        assert done["status"] == "successful", done["message"]
+        assert done["attempts"] == 2
+        path = alice.download(job, str(tmp_path / "resumed.h5"))
+        whole = run_spec(Spec.model_validate(STAGED))
+        with h5py.File(path) as f:
+            state = read_state(f["state"])
+        assert np.array_equal(state["particles/position"], whole.sim.particles.position)
+    finally:
+        for w in workers:
+            if w.poll() is None:
+                os.killpg(w.pid, signal.SIGTERM)
+                try:
+                    w.wait(timeout=20)
+                except subprocess.TimeoutExpired:
+                    os.killpg(w.pid, signal.SIGKILL)
+        server.stop()
 
 
 def test_embedded_end_to_end_with_range_download(tmp_path):

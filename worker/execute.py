@@ -96,7 +96,8 @@ def execute_job(job_id, settings, catalog):
         return state["cancel"] or state["limit"]
 
     try:
-        outcome = run_spec(spec, output=output, progress=progress, checkpoint=checkpoint)
+        outcome = run_spec(spec, output=output, progress=progress, checkpoint=checkpoint,
+                           checkpoint_every_s=settings.checkpoint_every_s)
     except (TimeStepError, ValueError) as err:
         _finish(catalog, job_id, "failed", f"{type(err).__name__}: {err}")
         return "failed"
@@ -153,10 +154,26 @@ def _jsonable(value):
     return clean(json.loads(json.dumps(value, default=lambda x: x.item() if hasattr(x, "item") else str(x))))
 
 
-def pending_jobs(catalog):
+def pending_jobs(catalog, stale_after_s=600.0):
     """Ids of accepted jobs, oldest first, and running jobs whose worker went quiet (stale updates)."""
-    stale = now() - dt.timedelta(minutes=10)
+    stale = now() - dt.timedelta(seconds=stale_after_s)
     with catalog.session() as s:
         accepted = s.scalars(select(Job.id).where(Job.status == "accepted").order_by(Job.created)).all()
         lost = s.scalars(select(Job.id).where(Job.status == "running", Job.updated < stale)).all()
     return list(accepted) + list(lost)
+
+
+def take_lost_jobs(catalog, stale_after_s):
+    """Ids of running jobs whose worker went quiet for ``stale_after_s``, each marked as requeued (its
+    ``updated`` set to now, under a row lock) so that two workers starting together requeue it once."""
+    stale = now() - dt.timedelta(seconds=stale_after_s)
+    taken = []
+    with catalog.session() as s, s.begin():
+        for job in s.scalars(select(Job).where(Job.status == "running", Job.updated < stale)
+                             .order_by(Job.created).with_for_update()).all():
+            updated = job.updated if job.updated.tzinfo else job.updated.replace(tzinfo=dt.timezone.utc)  # SQLite
+            quiet = (now() - updated).total_seconds()
+            job.message = f"requeued: its worker stopped reporting {quiet:.0f} s ago; resumes from its checkpoint"
+            job.updated = now()
+            taken.append(job.id)
+    return taken
