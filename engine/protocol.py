@@ -444,10 +444,11 @@ class ProtocolRunner:
         contact at that instant; docs/validation.md.)
         Under mass scaling s every force of the deposit keeps its value at the same real-time speed
         (fall speed and drag time are mapped, see below; contact and bond damping scale with sqrt(m)),
-        so the deposit takes the same number of steps as at real density (dt grows by sqrt(s)) and
-        settles to the same mat: mass scaling buys nothing here but costs nothing either. (With the
-        fall at the unscaled fall_speed the fibres struck the mat with s x the real impact energy,
-        and the demo mat deposited at SVF 0.093 instead of 0.266 under the balanced preset.)
+        so the deposit takes about the same number of steps as at real density (dt grows by sqrt(s))
+        and settles to the same mat within the spread between runs: mass scaling buys nothing here but
+        costs nothing either. (With the fall at the unscaled fall_speed, s x the real impact energy,
+        and the rest test in scaled mass, the demo mat deposited at SVF 0.093 instead of 0.266 under
+        the balanced preset; docs/performance.md.)
         """
         ps = self.sim.particles
         self.geometry.require_walls("deposit")
