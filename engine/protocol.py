@@ -522,7 +522,10 @@ class ProtocolRunner:
             landed = np.zeros(geo.n_fibres, dtype=bool)
             ever = np.zeros(geo.n_fibres, dtype=bool)
             done = 0
-        carrier[:, 2] = np.where(landed[fid], base_force[:, 2], base_force[:, 2] - ps.mass * g_fall)
+        def carry(landed):       # the carrier force on fibres still falling, none on landed ones
+            carrier[:, 2] = np.where(landed[fid], base_force[:, 2], base_force[:, 2] - ps.mass * g_fall)
+
+        carry(landed)
         try:
             while done < stage.max_steps:
                 k = min(self.qs.check_every, stage.max_steps - done)
@@ -530,7 +533,7 @@ class ProtocolRunner:
                 done += k
                 landed = self._landed_fibres()
                 ever |= landed
-                carrier[:, 2] = np.where(landed[fid], base_force[:, 2], base_force[:, 2] - ps.mass * g_fall)
+                carry(landed)
                 self.tick(0.5 * min(done / expected, 1.0), f"falling: {int(ever.sum())}/{geo.n_fibres} landed")
                 # Every fibre has reached the mat once: the fall is over. (Waiting for all to touch at the
                 # same check can take forever: a few fibres on top chatter in and out of contact.)

@@ -156,21 +156,23 @@ def _jsonable(value):
 
 def pending_jobs(catalog, stale_after_s=600.0):
     """Ids of accepted jobs, oldest first, and running jobs whose worker went quiet (stale updates)."""
-    stale = now() - dt.timedelta(seconds=stale_after_s)
     with catalog.session() as s:
         accepted = s.scalars(select(Job.id).where(Job.status == "accepted").order_by(Job.created)).all()
-        lost = s.scalars(select(Job.id).where(Job.status == "running", Job.updated < stale)).all()
+        lost = s.scalars(_lost(select(Job.id), stale_after_s)).all()
     return list(accepted) + list(lost)
+
+
+def _lost(query, stale_after_s):
+    """``query`` restricted to running jobs whose progress has not been written for ``stale_after_s``."""
+    return query.where(Job.status == "running", Job.updated < now() - dt.timedelta(seconds=stale_after_s))
 
 
 def take_lost_jobs(catalog, stale_after_s):
     """Ids of running jobs whose worker went quiet for ``stale_after_s``, each marked as requeued (its
     ``updated`` set to now, under a row lock) so that two workers starting together requeue it once."""
-    stale = now() - dt.timedelta(seconds=stale_after_s)
     taken = []
     with catalog.session() as s, s.begin():
-        for job in s.scalars(select(Job).where(Job.status == "running", Job.updated < stale)
-                             .order_by(Job.created).with_for_update()).all():
+        for job in s.scalars(_lost(select(Job), stale_after_s).order_by(Job.created).with_for_update()).all():
             updated = job.updated if job.updated.tzinfo else job.updated.replace(tzinfo=dt.timezone.utc)  # SQLite
             quiet = (now() - updated).total_seconds()
             job.message = f"requeued: its worker stopped reporting {quiet:.0f} s ago; resumes from its checkpoint"
