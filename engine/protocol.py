@@ -19,7 +19,10 @@ state, only how fast it is reached.
 Every increment records one row (``Recorder``): wall gap, SVF, bulk SVF, pressures, contacts per fibre,
 energies by mode, kinetic energy, the quasi-static ratio, steps spent. A stage handler calls
 ``self.tick`` between chunks: it reports progress and raises ``Cancelled`` when asked to stop, so what was
-recorded stays.
+recorded stays. A progress callback that returns ``SUSPEND`` instead asks the run to stop for good at
+the next point a checkpoint can be taken (the end of an increment, a deposit's check, or a stage), to
+save one there and raise ``Suspended``: a worker that shuts down hands its job on with nothing lost.
+``SUSPEND_NOW`` stops at once (the job resumes from its last checkpoint).
 """
 import math
 import time
@@ -38,6 +41,15 @@ BRAKE_OVERLAP = 0.6   # a moving wall stops when the largest overlap passes this
 
 class Cancelled(Exception):
     """The progress callback asked to stop; the runner keeps what was recorded."""
+
+
+class Suspended(Exception):
+    """The progress callback asked to suspend: the run stopped to be resumed from its checkpoint."""
+
+
+#: What a progress callback may return besides a truth value (True: cancel).
+SUSPEND = "suspend"
+SUSPEND_NOW = "suspend now"
 
 
 ROW_FIELDS = (
@@ -135,11 +147,21 @@ class ProtocolRunner:
         self.stage_state = None
         self._resume_state = None
         self._last_checkpoint = time.monotonic()
+        self._suspend_requested = False
 
     # -- plumbing ----------------------------------------------------------------------------------
     def tick(self, fraction, message=""):
         self.stage_fraction = min(max(fraction, 0.0), 1.0)
-        if self.progress is not None and self.progress(self.stage_index, self.stage_fraction, message):
+        if self.progress is None:
+            return
+        answer = self.progress(self.stage_index, self.stage_fraction, message)
+        if isinstance(answer, str):
+            if answer == SUSPEND_NOW or self.on_checkpoint is None:
+                raise Suspended("suspended; resumes from the last checkpoint")
+            if answer != SUSPEND:
+                raise ValueError(f"progress returned {answer!r}: expected a bool, SUSPEND or SUSPEND_NOW")
+            self._suspend_requested = True
+        elif answer:
             raise Cancelled()
 
     def _advance(self, steps, fraction_from=None, fraction_to=None, message=""):
@@ -174,8 +196,12 @@ class ProtocolRunner:
         """Record the loop state after an increment (or a deposit's check); checkpoint if one is due."""
         first, started = self._stage_first
         self.stage_state = {"first_row": first, "first_step": started, "increment": self.increment, **loop}
-        if (self.on_checkpoint is not None and self.checkpoint_every_s is not None
-                and time.monotonic() - self._last_checkpoint >= self.checkpoint_every_s):
+        if self.on_checkpoint is None:
+            return
+        if self._suspend_requested:
+            self.on_checkpoint(self)
+            raise Suspended("suspended at a checkpoint inside the stage")
+        if self.checkpoint_every_s is not None and time.monotonic() - self._last_checkpoint >= self.checkpoint_every_s:
             self.on_checkpoint(self)
             self._last_checkpoint = time.monotonic()
 
@@ -378,6 +404,8 @@ class ProtocolRunner:
             self._last_checkpoint = time.monotonic()
             if self.on_stage_end is not None:
                 self.on_stage_end(self)
+                if self._suspend_requested and index + 1 < len(self.spec.protocol):
+                    raise Suspended("suspended at the end of a stage")
             self.stage_index = index
             self.tick(1.0, f"{stage.kind} done")
         self.stage_index = len(self.spec.protocol)

@@ -3,7 +3,8 @@
 One entry point for every door (CLI, the service's workers). ``progress(stage_index, fraction, message)``
 is called between chunks and may return True to stop. A stop, a stability failure or a cancellation
 keeps everything recorded so far: the result file is still written (``completed = false`` and the
-reason in its summary), atomically.
+reason in its summary), atomically. A suspension (``protocol.SUSPEND``) writes no result file: the run
+is not over, and its checkpoint holds everything; status ``suspended``.
 """
 import os
 import time
@@ -12,7 +13,7 @@ from . import __version__
 from .analysis import summarize
 from .errors import StabilityError
 from .presets import PRESETS
-from .protocol import Cancelled, ProtocolRunner
+from .protocol import Cancelled, ProtocolRunner, Suspended
 from .simulation import Simulation
 from .spec import Spec, build_scene
 
@@ -62,12 +63,14 @@ def run_spec(spec: Spec, output=None, progress=None, plots=None, checkpoint=None
         runner.run()
     except Cancelled:
         status, reason = "cancelled", "stopped on request"
+    except Suspended as why:
+        status, reason = "suspended", str(why)
     except StabilityError as err:
         status, reason = "failed", str(err)
     wall = time.perf_counter() - started
     summary = summary_of(spec, scene, sim, runner, status, reason, wall)
     paths = {}
-    if output is not None:
+    if output is not None and status != "suspended":
         from .results import write_result
         paths["hdf5"] = os.path.abspath(output)
         paths["xdmf"] = write_result(output, spec=spec, scene=scene, sim=sim, recorder=runner.recorder,

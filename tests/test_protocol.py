@@ -317,6 +317,58 @@ def test_a_run_resumed_from_a_mid_stage_checkpoint_matches_an_uninterrupted_run(
     assert [s["rows"] for s in resumed.runner.stage_results] == [s["rows"] for s in whole.runner.stage_results]
 
 
+def test_a_suspended_run_checkpoints_at_its_next_increment_and_resumes_bitwise(tiny_run, tmp_path):
+    """SUSPEND (a worker shutting down) inside the compression's first relaxation: the run goes on to
+    the end of that increment, checkpoints there although no periodic checkpoint is due, stops
+    without writing a result file, and a run started from that checkpoint ends bitwise where the
+    uninterrupted run ended."""
+    from engine.protocol import SUSPEND
+
+    spec, whole, _ = tiny_run
+    checkpoint = tmp_path / "suspend.ckpt.h5"
+    asked = []
+
+    def shut_down(stage, fraction, message):
+        if stage == 1 and message == "relaxing":
+            asked.append(message)
+            return SUSPEND
+        return False
+
+    out = tmp_path / "suspended.h5"
+    first = run_spec(spec, output=str(out), progress=shut_down, checkpoint=str(checkpoint),
+                     checkpoint_every_s=1e9)
+    assert first.summary["status"] == "suspended" and asked
+    assert not out.exists() and not list(tmp_path.glob(".tmp-*"))
+    with h5py.File(checkpoint) as f:
+        state = json.loads(f.attrs["stage_state"])
+        assert f.attrs["stage_index"] == 1 and state["increment"] == 1    # the end of its first increment
+    assert 0 < first.sim.step < whole.sim.step
+    resumed = run_spec(spec, checkpoint=str(checkpoint), plots=False)
+    assert resumed.summary["status"] == "completed"
+    assert np.array_equal(resumed.sim.particles.position, whole.sim.particles.position)
+    a, b = resumed.runner.recorder.columns(), whole.runner.recorder.columns()
+    assert np.array_equal(a["pressure_top_pa"], b["pressure_top_pa"])
+
+
+def test_suspend_now_stops_at_once_and_resumes_from_the_last_checkpoint(tiny_run, tmp_path):
+    """SUSPEND_NOW (the worker's grace period is over) stops after the current chunk; the run resumes
+    from the last checkpoint it saved (here: the end of the deposit) and still ends bitwise."""
+    from engine.protocol import SUSPEND_NOW
+
+    spec, whole, _ = tiny_run
+    checkpoint = tmp_path / "now.ckpt.h5"
+
+    def now(stage, fraction, message):
+        return SUSPEND_NOW if stage == 1 and message == "relaxing" else False
+
+    first = run_spec(spec, progress=now, checkpoint=str(checkpoint), checkpoint_every_s=1e9)
+    assert first.summary["status"] == "suspended"
+    with h5py.File(checkpoint) as f:
+        assert f.attrs["stage_index"] == 1 and json.loads(f.attrs["stage_state"]) is None
+    resumed = run_spec(spec, checkpoint=str(checkpoint), plots=False)
+    assert np.array_equal(resumed.sim.particles.position, whole.sim.particles.position)
+
+
 @pytest.mark.parametrize("phase", ["fall", "settle"])
 def test_a_deposit_resumed_from_a_mid_stage_checkpoint_matches_an_uninterrupted_run(tiny_run, tmp_path, phase):
     """A deposit checkpoints at its checks too (a thesis-size deposit takes hours): stopped in its fall
