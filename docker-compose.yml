@@ -46,6 +46,9 @@ services:
   worker:
     <<: *fibredem
     command: ["fibredem", "worker", "--concurrency", "1"]
+    # On stop a worker checkpoints its job at the next increment (FIBREDEM_SUSPEND_GRACE_S, 30 s) and
+    # queues it again; give it that long before the SIGKILL.
+    stop_grace_period: 60s
 
 volumes:
   results:

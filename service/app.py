@@ -344,7 +344,12 @@ def create_app(settings: Settings | None = None, dispatcher=None):
     def cancel(job_id: str, owner=Depends(user)):
         with catalog.session() as s, s.begin():
             job = own_job(s, job_id, owner)
-            if job.status == "accepted":
+            resumable = os.path.exists(os.path.join(settings.job_dir(job.id), "checkpoint.h5"))
+            if job.status == "accepted" and resumable:
+                job.cancel_requested = True     # a suspended job: a worker writes what its checkpoint holds
+                job.message = "cancel requested; the results computed so far are being written"
+                job.updated = now()
+            elif job.status == "accepted":
                 job.status = "dismissed"
                 job.cancel_requested = True
                 job.message = "cancelled before it started"

@@ -31,6 +31,9 @@ class Settings:
     #: that starts requeues it (it resumes from its checkpoint). Well above the longest chunk of a
     #: thesis-size run (~30 s) and a numba compile (~1 min).
     stale_after_s: float = field(default_factory=lambda: _env("STALE_AFTER_S", 600.0, float))
+    #: A worker that shuts down stops its job at the next checkpoint, or after this long (s) at once
+    #: (the job then resumes from its last checkpoint). Keep it below the container's stop grace period.
+    suspend_grace_s: float = field(default_factory=lambda: _env("SUSPEND_GRACE_S", 30.0, float))
     numba_threads: int = field(default_factory=lambda: _env("NUMBA_THREADS", 0, int))
     progress_every_s: float = field(default_factory=lambda: _env("PROGRESS_EVERY_S", 1.0, float))
     embedded_workers: int = field(default_factory=lambda: _env("EMBEDDED_WORKERS", 1, int))

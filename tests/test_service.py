@@ -191,57 +191,205 @@ STAGED = {**TINY_MAT, "protocol": [{"kind": "deposit"},
           "numerics": {"quasi_static": {"max_relax_steps": 20000}}, "outputs": {"plots": False}}
 
 
-def test_a_job_whose_worker_was_killed_resumes_when_a_worker_starts(tmp_path):
-    """A worker killed outright in the middle of a job (SIGKILL: what a container stop past its grace
-    period does) leaves the job running in the catalog and its message unacknowledged until Redis'
-    visibility timeout, a day. The next worker to start requeues the job, which resumes from its
-    checkpoint (saved every second here) and ends bitwise where an uninterrupted run ends."""
-    import redis
+def _start_worker(server, log=None):
+    err = open(log, "w") if log else subprocess.DEVNULL
+    return subprocess.Popen([sys.executable, "-m", "service.cli", "worker"], env=server.env, cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+
+
+def _wait_until_ready(log, timeout_s=120):
+    deadline = time.monotonic() + timeout_s
+    while " ready." not in Path(log).read_text():
+        assert time.monotonic() < deadline, Path(log).read_text()[-2000:]
+        time.sleep(0.1)
+
+
+def _stop_all(workers, server):
+    for w in workers:
+        if w.poll() is None:
+            os.killpg(w.pid, signal.SIGTERM)
+            try:
+                w.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                os.killpg(w.pid, signal.SIGKILL)
+    server.stop()
+
+
+def _wait_for_stage(client, job, prefix, timeout_s=240):
+    deadline = time.monotonic() + timeout_s
+    while not (client.status(job)["stage"] or "").startswith(prefix):
+        assert time.monotonic() < deadline, client.status(job)
+        time.sleep(0.2)
+
+
+def _assert_same_as_uninterrupted(client, job, tmp_path, spec=STAGED):
     from engine.results import read_state
     from engine.runner import run_spec
     from engine.spec import Spec
 
+    path = client.download(job, str(tmp_path / f"{job}.h5"))
+    whole = run_spec(Spec.model_validate(spec))
+    with h5py.File(path) as f:
+        state = read_state(f["state"])
+    assert np.array_equal(state["particles/position"], whole.sim.particles.position)
+
+
+def _celery_server(tmp_path, **env):
+    import redis
     redis.Redis.from_url(REDIS).flushdb()
     url = _fresh_postgres() if _postgres_available() else "sqlite:///" + str(tmp_path / "catalog.db")
-    server = Server(tmp_path, url, broker=REDIS, worker=False, FIBREDEM_CHECKPOINT_EVERY_S="1",
-                    FIBREDEM_STALE_AFTER_S="3")
+    return Server(tmp_path, url, broker=REDIS, worker=False, **env)
 
-    def start_worker():
-        return subprocess.Popen([sys.executable, "-m", "service.cli", "worker"], env=server.env, cwd=ROOT,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
 
+def test_a_job_whose_worker_was_killed_resumes_on_a_worker_already_running(tmp_path):
+    """A worker killed outright in the middle of a job (SIGKILL: what a container stop past its grace
+    period does) leaves the job running in the catalog and its message unacknowledged until Redis'
+    visibility timeout, a day. A worker that was already running when that happened (so its start-up
+    sweep saw nothing stale) requeues the job on its periodic sweep; it resumes from its checkpoint
+    (saved every second here) and ends bitwise where an uninterrupted run ends."""
+    server = _celery_server(tmp_path, FIBREDEM_CHECKPOINT_EVERY_S="1", FIBREDEM_STALE_AFTER_S="3")
+    spec = json.loads(json.dumps(STAGED))
+    spec["protocol"][1]["strain_increment"] = 0.005                  # a longer job: ~20 s
     workers = []
     try:
         alice = server.client()
-        job = alice.submit(STAGED)["jobID"]
-        workers.append(start_worker())
-        deadline = time.monotonic() + 240
-        while not (alice.status(job)["stage"] or "").startswith("2/3"):     # inside the compression
-            assert time.monotonic() < deadline, alice.status(job)
-            time.sleep(0.2)
+        job = alice.submit(spec)["jobID"]
+        workers.append(_start_worker(server))
+        deadline = time.monotonic() + 120
+        while alice.status(job)["status"] != "running":
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+        workers.append(_start_worker(server, log=tmp_path / "second.log"))
+        _wait_until_ready(tmp_path / "second.log")                  # its start-up sweep found nothing
+        running = alice.status(job)
+        assert running["status"] == "running" and running["progress"] < 100.0, running
         os.killpg(workers[0].pid, signal.SIGKILL)
         workers[0].wait(timeout=20)
         killed = alice.status(job)
         assert killed["status"] == "running" and killed["attempts"] == 1
-        time.sleep(3.5)                              # the job is now stale (FIBREDEM_STALE_AFTER_S)
-        workers.append(start_worker())
         done = alice.wait(job, poll_s=0.3, timeout_s=240)
         assert done["status"] == "successful", done["message"]
         assert done["attempts"] == 2
-        path = alice.download(job, str(tmp_path / "resumed.h5"))
-        whole = run_spec(Spec.model_validate(STAGED))
-        with h5py.File(path) as f:
-            state = read_state(f["state"])
-        assert np.array_equal(state["particles/position"], whole.sim.particles.position)
+        _assert_same_as_uninterrupted(alice, job, tmp_path, spec)
     finally:
-        for w in workers:
-            if w.poll() is None:
-                os.killpg(w.pid, signal.SIGTERM)
-                try:
-                    w.wait(timeout=20)
-                except subprocess.TimeoutExpired:
-                    os.killpg(w.pid, signal.SIGKILL)
+        _stop_all(workers, server)
+
+
+def test_a_worker_that_shuts_down_hands_its_job_on_at_a_checkpoint(tmp_path):
+    """SIGTERM (docker compose stop, a deploy) to a worker in the middle of a job: the worker does not
+    wait for the job to end; the job stops at its next increment, checkpoints there (no periodic
+    checkpoint is due: the period is an hour), goes back to accepted without counting an attempt, and
+    is queued again; the next worker ends it bitwise where an uninterrupted run ends."""
+    server = _celery_server(tmp_path, FIBREDEM_CHECKPOINT_EVERY_S="3600", FIBREDEM_SUSPEND_GRACE_S="120")
+    workers = []
+    try:
+        alice = server.client()
+        job = alice.submit(STAGED)["jobID"]
+        workers.append(_start_worker(server))
+        _wait_for_stage(alice, job, "2/3")
+        asked = time.monotonic()
+        os.killpg(workers[0].pid, signal.SIGTERM)
+        workers[0].wait(timeout=100)
+        assert time.monotonic() - asked < 60.0
+        handed_on = alice.status(job)
+        assert handed_on["status"] == "accepted" and handed_on["attempts"] == 0, handed_on
+        assert "shut down" in handed_on["message"]
+        with h5py.File(server.env["FIBREDEM_DATA_DIR"] + f"/jobs/{job}/checkpoint.h5") as f:
+            assert f.attrs["stage_index"] == 1 and json.loads(f.attrs["stage_state"])["increment"] >= 1
+        workers.append(_start_worker(server))
+        done = alice.wait(job, poll_s=0.3, timeout_s=240)
+        assert done["status"] == "successful", done["message"]
+        assert done["attempts"] == 1
+        _assert_same_as_uninterrupted(alice, job, tmp_path)
+    finally:
+        _stop_all(workers, server)
+
+
+def test_the_embedded_worker_suspends_its_job_on_shutdown_and_resumes_it_on_start(tmp_path):
+    url = "sqlite:///" + str(tmp_path / "catalog.db")
+    env = {"FIBREDEM_CHECKPOINT_EVERY_S": "3600"}
+    server = Server(tmp_path, url, broker=None, auth=False, **env)
+    try:
+        client = server.client()
+        job = client.submit(STAGED)["jobID"]
+        _wait_for_stage(client, job, "2/3")
+    finally:
         server.stop()
+    assert [p.returncode for p in server.procs] in ([0], [-signal.SIGTERM])   # uvicorn re-raises it
+    catalog = Catalog(url)
+    with catalog.session() as s:
+        from service.catalog import Job
+        stopped = s.get(Job, job)
+        assert stopped.status == "accepted" and stopped.attempts == 0, stopped.message
+    server = Server(tmp_path, url, broker=None, auth=False, **env)
+    try:
+        client = server.client()
+        done = client.wait(job, poll_s=0.3, timeout_s=240)
+        assert done["status"] == "successful" and done["attempts"] == 1, done["message"]
+        _assert_same_as_uninterrupted(client, job, tmp_path)
+    finally:
+        server.stop()
+
+
+def test_a_run_whose_job_was_claimed_again_stops_and_leaves_the_job_alone(tmp_path):
+    """A worker that was only slow, not lost, finds its job requeued and claimed by another: it stops
+    at its next progress report and writes nothing to the job (one job, one writer)."""
+    import threading
+
+    from worker.execute import claim, execute_job, take_lost_jobs
+
+    settings = Settings(data_dir=str(tmp_path / "data"), database_url="sqlite:///" + str(tmp_path / "c.db"),
+                        auth=False, progress_every_s=0.05)
+    app = create_app(settings)
+    catalog = app.state.catalog
+    job = TestClient(app).post("/jobs", json={"spec": LONG}).json()["jobID"]
+    outcome = {}
+    runner = threading.Thread(target=lambda: outcome.update(status=execute_job(job, settings, catalog)))
+    runner.start()
+    deadline = time.monotonic() + 120
+    while True:
+        with catalog.session() as s:
+            from service.catalog import Job
+            row = s.get(Job, job)
+            if row.status == "running" and row.progress > 0:
+                break
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    assert take_lost_jobs(catalog, stale_after_s=-1.0) == [job]       # taken as lost while it runs
+    assert claim(catalog, job, max_attempts=3)[1] == 2                   # and claimed by another worker
+    runner.join(timeout=30)
+    assert outcome["status"] == "superseded"
+    with catalog.session() as s:
+        row = s.get(Job, job)
+        assert row.status == "running" and row.attempts == 2 and row.finished is None
+
+
+def test_a_suspended_job_that_is_cancelled_keeps_what_its_checkpoint_holds(tmp_path):
+    """Cancelling a job while it waits, suspended, for a worker: the worker that takes it writes the
+    rows its checkpoint holds as the job's result (status dismissed), rather than dropping them."""
+    from worker.execute import execute_job
+
+    settings = Settings(data_dir=str(tmp_path / "data"), database_url="sqlite:///" + str(tmp_path / "c.db"),
+                        auth=False, checkpoint_every_s=3600.0)
+    app = create_app(settings)
+    client = TestClient(app)
+    job = client.post("/jobs", json={"spec": STAGED}).json()["jobID"]
+    at_compression = {"seen": False}
+
+    def suspend():
+        with app.state.catalog.session() as s:
+            from service.catalog import Job
+            at_compression["seen"] = (s.get(Job, job).stage or "").startswith("2/3")
+        return at_compression["seen"]
+
+    assert execute_job(job, settings, app.state.catalog, suspend=suspend) == "suspended"
+    waiting = client.get(f"/jobs/{job}").json()
+    assert waiting["status"] == "accepted"
+    assert client.delete(f"/jobs/{job}").json()["status"] == "accepted"
+    assert execute_job(job, settings, app.state.catalog) == "dismissed"
+    results = client.get(f"/jobs/{job}/results").json()
+    assert results["summary"]["status"] == "cancelled"
+    assert results["summary"]["stages"][0]["kind"] == "deposit" and results["summary"]["settled_svf"] > 0
 
 
 def test_embedded_end_to_end_with_range_download(tmp_path):

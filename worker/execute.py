@@ -6,6 +6,12 @@ cancel flag is set or its wall-clock limit is passed. After every stage the full
 (``engine.runner.run_spec(checkpoint=...)``), so a redelivered job resumes after its last completed
 stage and ends with the same result as an uninterrupted run. The result file is written to a temporary
 name and renamed; its sha256 and summary metrics go to the catalog.
+
+A worker that shuts down (``suspend()`` turns true) asks the run to stop at its next checkpoint
+(``engine.protocol.SUSPEND``; after ``suspend_grace_s`` at once, from the last checkpoint): the job goes
+back to ``accepted`` for the next worker, without counting as a failed attempt. Each claim is an
+attempt number; a run whose job was claimed again since (requeued as lost while it was only slow)
+stops and writes nothing to the job, so one job never has two writers.
 """
 import datetime as dt
 import hashlib
@@ -26,13 +32,16 @@ def _sha256(path):
     return h.hexdigest()
 
 
-def claim(catalog, job_id, max_attempts):
-    """Mark the job running (one more attempt); None if it is not runnable any more."""
+def claim(catalog, job_id, max_attempts, resumable=False):
+    """Mark the job running (one more attempt): (spec, attempt number), or None if it is not runnable
+    (finished, cancelled before it started, or running under a live worker). A cancelled job with a
+    checkpoint (``resumable``) still runs: its first progress call stops it, and what the checkpoint
+    holds is written as its result."""
     with catalog.session() as s, s.begin():
         job = s.get(Job, job_id, with_for_update=True)
-        if job is None or job.status not in ("accepted", "running"):
+        if job is None or job.status != "accepted":
             return None
-        if job.cancel_requested:
+        if job.cancel_requested and not resumable:
             job.status = "dismissed"
             job.message = "cancelled before it started"
             job.finished = job.updated = now()
@@ -46,45 +55,63 @@ def claim(catalog, job_id, max_attempts):
         job.status = "running"
         job.started = job.started or now()
         job.updated = now()
-        return job.spec
+        return job.spec, job.attempts
 
 
-def execute_job(job_id, settings, catalog):
-    """Run the job to its end (successful, failed or dismissed). Returns the final status."""
+def execute_job(job_id, settings, catalog, suspend=None):
+    """Run the job to its end (successful, failed or dismissed) or until ``suspend()`` turns true
+    (``suspended``: the job is accepted again). Returns that status; ``superseded`` when another
+    worker claimed the job meanwhile, and the job's status when it was not runnable."""
     from engine.errors import TimeStepError
+    from engine.protocol import SUSPEND, SUSPEND_NOW
     from engine.runner import run_spec
     from engine.spec import Spec
 
     if settings.numba_threads:
         import numba
         numba.set_num_threads(min(settings.numba_threads, numba.config.NUMBA_NUM_THREADS))
-    spec_json = claim(catalog, job_id, settings.max_attempts)
-    if spec_json is None:
+    directory = settings.job_dir(job_id)
+    checkpoint = os.path.join(directory, "checkpoint.h5")
+    claimed = claim(catalog, job_id, settings.max_attempts, resumable=os.path.exists(checkpoint))
+    if claimed is None:
         with catalog.session() as s:
             job = s.get(Job, job_id)
             return job.status if job else "missing"
+    spec_json, attempt = claimed
     try:
         spec = Spec.model_validate(spec_json)
     except Exception as err:     # a spec the API accepted but this engine version refuses
-        _finish(catalog, job_id, "failed", f"spec refused by the worker: {err}")
+        _finish(catalog, job_id, attempt, "failed", f"spec refused by the worker: {err}")
         return "failed"
-    directory = settings.job_dir(job_id)
     os.makedirs(directory, exist_ok=True)
     output = os.path.join(directory, "result.h5")
-    checkpoint = os.path.join(directory, "checkpoint.h5")
     started = time.monotonic()
-    state = {"last": 0.0, "cancel": False, "limit": False}
+    state = {"last": 0.0, "cancel": False, "limit": False, "superseded": False, "suspend_asked": None}
+
+    def answer():
+        if state["superseded"]:
+            return SUSPEND_NOW
+        if state["cancel"] or state["limit"]:
+            return True
+        if suspend is not None and suspend():
+            asked = state["suspend_asked"] = state["suspend_asked"] or time.monotonic()
+            return SUSPEND_NOW if time.monotonic() - asked > settings.suspend_grace_s else SUSPEND
+        return False
+
     n_stages = len(spec.protocol)
 
     def progress(stage, fraction, message):
         t = time.monotonic()
         if t - state["last"] < settings.progress_every_s and fraction < 1.0:
-            return state["cancel"] or state["limit"]
+            return answer()
         state["last"] = t
         overall = (stage + fraction) / n_stages
         elapsed = t - started
         with catalog.session() as s, s.begin():
-            job = s.get(Job, job_id)
+            job = s.get(Job, job_id, with_for_update=True)
+            if job.attempts != attempt or job.status != "running":
+                state["superseded"] = True
+                return answer()
             job.progress = round(100.0 * overall, 2)
             job.stage = f"{stage + 1}/{n_stages} {spec.protocol[stage].kind}"
             job.message = message
@@ -93,18 +120,23 @@ def execute_job(job_id, settings, catalog):
             state["cancel"] = bool(job.cancel_requested)
         if elapsed > settings.max_wall_clock_s:
             state["limit"] = True
-        return state["cancel"] or state["limit"]
+        return answer()
 
     try:
         outcome = run_spec(spec, output=output, progress=progress, checkpoint=checkpoint,
                            checkpoint_every_s=settings.checkpoint_every_s)
     except (TimeStepError, ValueError) as err:
-        _finish(catalog, job_id, "failed", f"{type(err).__name__}: {err}")
+        _finish(catalog, job_id, attempt, "failed", f"{type(err).__name__}: {err}")
         return "failed"
     except Exception as err:    # a bug must not leave the job 'running' forever
-        _finish(catalog, job_id, "failed", f"internal error: {err!r}\n{traceback.format_exc(limit=5)}")
+        _finish(catalog, job_id, attempt, "failed", f"internal error: {err!r}\n{traceback.format_exc(limit=5)}")
         raise
     summary = outcome.summary
+    if state["superseded"]:
+        return "superseded"
+    if summary["status"] == "suspended":
+        _suspended(catalog, job_id, attempt, summary["reason"])
+        return "suspended"
     if summary["status"] == "completed":
         status, message = "successful", "completed"
     elif state["limit"]:
@@ -113,15 +145,39 @@ def execute_job(job_id, settings, catalog):
         status, message = "dismissed", "cancelled: the results computed so far are kept"
     else:
         status, message = "failed", summary["reason"]
-    _finish(catalog, job_id, status, message, output, summary)
+    if not _finish(catalog, job_id, attempt, status, message, output, summary):
+        return "superseded"      # its checkpoint is the other run's now
     if os.path.exists(checkpoint) and status in ("successful", "dismissed"):
         os.unlink(checkpoint)
     return status
 
 
-def _finish(catalog, job_id, status, message, output=None, summary=None):
+def _suspended(catalog, job_id, attempt, reason):
     with catalog.session() as s, s.begin():
-        job = s.get(Job, job_id)
+        job = s.get(Job, job_id, with_for_update=True)
+        if job.attempts != attempt:
+            return
+        job.status = "accepted"
+        job.attempts -= 1            # a clean hand-over is not a lost attempt
+        job.message = f"{reason}: its worker shut down; the next worker resumes it"
+        job.updated = now()
+
+
+def mark_lost(catalog, job_id):
+    """A suspended job that could not be queued again: mark it running and long quiet, so that the
+    next sweep of lost jobs (``take_lost_jobs``, in every worker) requeues it."""
+    with catalog.session() as s, s.begin():
+        job = s.get(Job, job_id, with_for_update=True)
+        if job is not None and job.status == "accepted":
+            job.status = "running"
+            job.updated = dt.datetime(2000, 1, 1, tzinfo=dt.timezone.utc)
+
+
+def _finish(catalog, job_id, attempt, status, message, output=None, summary=None):
+    with catalog.session() as s, s.begin():
+        job = s.get(Job, job_id, with_for_update=True)
+        if job.attempts != attempt or job.status != "running":
+            return False        # claimed again meanwhile: the other run writes the outcome
         job.status = status
         job.message = message
         job.finished = job.updated = now()
@@ -137,6 +193,7 @@ def _finish(catalog, job_id, status, message, output=None, summary=None):
             for name in METRICS:
                 value = summary.get(name)
                 setattr(job, name, float(value) if isinstance(value, (int, float)) else None)
+    return True
 
 
 def _jsonable(value):
@@ -155,11 +212,10 @@ def _jsonable(value):
 
 
 def pending_jobs(catalog, stale_after_s=600.0):
-    """Ids of accepted jobs, oldest first, and running jobs whose worker went quiet (stale updates)."""
+    """Ids of accepted jobs, oldest first, after taking back running jobs whose worker went quiet."""
+    take_lost_jobs(catalog, stale_after_s)
     with catalog.session() as s:
-        accepted = s.scalars(select(Job.id).where(Job.status == "accepted").order_by(Job.created)).all()
-        lost = s.scalars(_lost(select(Job.id), stale_after_s)).all()
-    return list(accepted) + list(lost)
+        return list(s.scalars(select(Job.id).where(Job.status == "accepted").order_by(Job.created)).all())
 
 
 def _lost(query, stale_after_s):
@@ -168,14 +224,15 @@ def _lost(query, stale_after_s):
 
 
 def take_lost_jobs(catalog, stale_after_s):
-    """Ids of running jobs whose worker went quiet for ``stale_after_s``, each marked as requeued (its
-    ``updated`` set to now, under a row lock) so that two workers starting together requeue it once."""
+    """Ids of running jobs whose worker went quiet for ``stale_after_s``, each set back to accepted
+    under a row lock, so that two workers sweeping together requeue it once; the caller queues them."""
     taken = []
     with catalog.session() as s, s.begin():
         for job in s.scalars(_lost(select(Job), stale_after_s).order_by(Job.created).with_for_update()).all():
             updated = job.updated if job.updated.tzinfo else job.updated.replace(tzinfo=dt.timezone.utc)  # SQLite
             quiet = (now() - updated).total_seconds()
             job.message = f"requeued: its worker stopped reporting {quiet:.0f} s ago; resumes from its checkpoint"
+            job.status = "accepted"
             job.updated = now()
             taken.append(job.id)
     return taken

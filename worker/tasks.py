@@ -5,15 +5,22 @@ from its last checkpoint, at most ``checkpoint_every_s`` old), prefetch of one, 
 above the longest allowed job, one task per child process at a time, and a capped number of attempts
 (counted in the catalog, so it holds across redeliveries) after which the job fails with its reason.
 
-A worker killed outright (SIGKILL, or a container stopped past its grace period while Celery's warm
-shutdown waits for the job) leaves its message unacknowledged, and Redis gives it back only after the
-visibility timeout, a day or more. So a worker that starts requeues every running job whose progress
-has not been written for ``stale_after_s`` (``take_lost_jobs``): it resumes within minutes.
+A worker that shuts down (SIGTERM: ``docker compose stop``, a rolling deploy) does not wait for a job of
+hours: its job stops at the next checkpoint it can take (``engine.protocol.SUSPEND``; after
+``suspend_grace_s`` at once, from the last checkpoint), goes back to ``accepted`` and is queued again
+for the next worker. A worker killed outright (SIGKILL, or a container stopped past its grace period)
+leaves its message unacknowledged, and Redis gives it back only after the visibility timeout, a day or
+more. So every worker sweeps the catalog, when it starts and every ``stale_after_s / 4`` after, for
+running jobs whose progress has not been written for ``stale_after_s`` (``take_lost_jobs``), and
+queues them again: they resume within minutes.
 """
 import logging
+import multiprocessing
+import threading
+import time
 
 from celery import Celery
-from celery.signals import worker_ready
+from celery.signals import worker_process_init, worker_ready, worker_shutting_down
 
 from service.settings import Settings
 
@@ -31,6 +38,15 @@ app.conf.update(
 )
 
 _catalog = None
+#: Set to 1 in the main process when the worker shuts down. Shared memory made before the pool forks,
+#: so its children (the prefork pool's task processes) see it too; lock-free, because the signal
+#: handler that sets it may interrupt the solo pool's task while it reads it.
+_shutting_down = multiprocessing.RawValue("b", 0)
+
+
+def shutting_down():
+    return bool(_shutting_down.value)
+log = logging.getLogger("fibredem.worker")
 
 
 def catalog():
@@ -43,13 +59,46 @@ def catalog():
 
 @app.task(name="fibredem.run_job", bind=True)
 def run_job(self, job_id):
-    from worker.execute import execute_job
-    return execute_job(job_id, settings, catalog())
+    from worker.execute import execute_job, mark_lost
+    status = execute_job(job_id, settings, catalog(), suspend=shutting_down)
+    if status == "suspended":
+        try:
+            run_job.delay(job_id)
+            log.warning("job %s suspended at its checkpoint and queued again", job_id)
+        except Exception:           # the broker is gone too: a live worker's sweep requeues it
+            log.exception("job %s suspended but could not be queued again", job_id)
+            mark_lost(catalog(), job_id)
+    return status
+
+
+@worker_shutting_down.connect
+def _suspend_running_jobs(**_):
+    _shutting_down.value = 1
+
+
+@worker_process_init.connect
+def _fresh_catalog_in_child(**_):
+    global _catalog
+    _catalog = None          # a forked child must not share the parent's database connections
+
+
+def sweep_lost_jobs():
+    """Queue again every running job whose worker went quiet (see the module docstring)."""
+    from worker.execute import take_lost_jobs
+    for job_id in take_lost_jobs(catalog(), settings.stale_after_s):
+        log.warning("requeueing job %s: its worker was lost", job_id)
+        run_job.delay(job_id)
 
 
 @worker_ready.connect
-def requeue_lost_jobs(**_):
-    from worker.execute import take_lost_jobs
-    for job_id in take_lost_jobs(catalog(), settings.stale_after_s):
-        logging.getLogger("fibredem.worker").warning("requeueing job %s: its worker was lost", job_id)
-        run_job.delay(job_id)
+def _start_sweeping(**_):
+    period = min(max(settings.stale_after_s / 4.0, 0.5), 300.0)
+
+    def loop():
+        while not shutting_down():
+            try:
+                sweep_lost_jobs()
+            except Exception:        # the catalog or the broker is down for a while: try again later
+                log.exception("sweep for lost jobs failed")
+            time.sleep(period)
+    threading.Thread(target=loop, name="fibredem-lost-job-sweep", daemon=True).start()
