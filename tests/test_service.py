@@ -191,10 +191,11 @@ STAGED = {**TINY_MAT, "protocol": [{"kind": "deposit"},
           "numerics": {"quasi_static": {"max_relax_steps": 20000}}, "outputs": {"plots": False}}
 
 
-def _start_worker(server, log=None):
+def _start_worker(server, log=None, concurrency=1):
     err = open(log, "w") if log else subprocess.DEVNULL
-    return subprocess.Popen([sys.executable, "-m", "service.cli", "worker"], env=server.env, cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+    return subprocess.Popen([sys.executable, "-m", "service.cli", "worker", "--concurrency", str(concurrency)],
+                            env=server.env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err,
+                            start_new_session=True)
 
 
 def _wait_until_ready(log, timeout_s=120):
@@ -275,20 +276,23 @@ def test_a_job_whose_worker_was_killed_resumes_on_a_worker_already_running(tmp_p
         _stop_all(workers, server)
 
 
-def test_a_worker_that_shuts_down_hands_its_job_on_at_a_checkpoint(tmp_path):
-    """SIGTERM (docker compose stop, a deploy) to a worker in the middle of a job: the worker does not
-    wait for the job to end; the job stops at its next increment, checkpoints there (no periodic
-    checkpoint is due: the period is an hour), goes back to accepted without counting an attempt, and
-    is queued again; the next worker ends it bitwise where an uninterrupted run ends."""
+@pytest.mark.parametrize("concurrency", [1, 2], ids=["solo-pool", "prefork-pool"])
+def test_a_worker_that_shuts_down_hands_its_job_on_at_a_checkpoint(tmp_path, concurrency):
+    """SIGTERM (docker compose stop, a deploy: to the worker's main process only) in the middle of a
+    job: the worker does not wait for the job to end; the job stops at its next increment,
+    checkpoints there (no periodic checkpoint is due: the period is an hour), goes back to accepted
+    without counting an attempt, and is queued again; the next worker ends it bitwise where an
+    uninterrupted run ends. With the prefork pool the job runs in a child process, which learns of
+    the shutdown through memory shared with the main process."""
     server = _celery_server(tmp_path, FIBREDEM_CHECKPOINT_EVERY_S="3600", FIBREDEM_SUSPEND_GRACE_S="120")
     workers = []
     try:
         alice = server.client()
         job = alice.submit(STAGED)["jobID"]
-        workers.append(_start_worker(server))
+        workers.append(_start_worker(server, concurrency=concurrency))
         _wait_for_stage(alice, job, "2/3")
         asked = time.monotonic()
-        os.killpg(workers[0].pid, signal.SIGTERM)
+        workers[0].send_signal(signal.SIGTERM)
         workers[0].wait(timeout=100)
         assert time.monotonic() - asked < 60.0
         handed_on = alice.status(job)
