@@ -226,7 +226,9 @@ class CompressStage(_Strict):
     target_strain: float | None = Field(None, gt=0, lt=1, description="stop at this engineering strain")
     target_pressure: float | None = Field(None, gt=0, description="stop when the mean pressure reaches, Pa")
     strain_increment: float = Field(0.02, gt=0, le=0.5, description="wall step / initial gap")
-    wall_speed: float = Field(0.5, gt=0, le=50, description="top wall speed during a step, m/s")
+    wall_speed: float = Field(0.5, gt=0, le=50, description="top wall speed during a step, m/s; 0.0625 "
+                              "or below for a pressure at a given SVF that no longer depends on it "
+                              "(halving it moves P by < 5 %, docs/validation.md)")
     max_svf: float = Field(0.6, gt=0, lt=1, description="never compress beyond this SVF")
     max_increments: int = Field(1000, ge=1, le=100_000)
 
