@@ -10,7 +10,7 @@ import logging
 import queue
 import threading
 
-from worker.execute import execute_job, pending_jobs, take_lost_jobs
+from worker.execute import execute_job, pending_jobs, sweep_period_s, take_lost_jobs
 
 log = logging.getLogger("fibredem.embedded")
 
@@ -54,8 +54,7 @@ class EmbeddedWorker:
                 log.exception("job %s failed", job_id)
 
     def _sweep(self):
-        period = min(max(self.settings.stale_after_s / 4.0, 0.5), 300.0)
-        while not self.stopping.wait(period):
+        while not self.stopping.wait(sweep_period_s(self.settings.stale_after_s)):
             try:
                 for job_id in take_lost_jobs(self.catalog, self.settings.stale_after_s):
                     log.warning("requeueing job %s: its worker was lost", job_id)

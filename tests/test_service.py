@@ -122,12 +122,17 @@ class Server:
                 p.kill()
 
 
-@pytest.fixture
-def celery_server(tmp_path):
+def _celery_server(tmp_path, worker=False, **env):
+    """A server on a flushed Redis database and a fresh catalog (PostgreSQL where it runs)."""
     import redis
     redis.Redis.from_url(REDIS).flushdb()
     url = _fresh_postgres() if _postgres_available() else "sqlite:///" + str(tmp_path / "catalog.db")
-    server = Server(tmp_path, url, broker=REDIS)
+    return Server(tmp_path, url, broker=REDIS, worker=worker, **env)
+
+
+@pytest.fixture
+def celery_server(tmp_path):
+    server = _celery_server(tmp_path, worker=True)
     yield server
     server.stop()
 
@@ -233,13 +238,6 @@ def _assert_same_as_uninterrupted(client, job, tmp_path, spec=STAGED):
     with h5py.File(path) as f:
         state = read_state(f["state"])
     assert np.array_equal(state["particles/position"], whole.sim.particles.position)
-
-
-def _celery_server(tmp_path, **env):
-    import redis
-    redis.Redis.from_url(REDIS).flushdb()
-    url = _fresh_postgres() if _postgres_available() else "sqlite:///" + str(tmp_path / "catalog.db")
-    return Server(tmp_path, url, broker=REDIS, worker=False, **env)
 
 
 def test_a_job_whose_worker_was_killed_resumes_on_a_worker_already_running(tmp_path):

@@ -223,6 +223,11 @@ def _lost(query, stale_after_s):
     return query.where(Job.status == "running", Job.updated < now() - dt.timedelta(seconds=stale_after_s))
 
 
+def sweep_period_s(stale_after_s):
+    """How often a worker sweeps for lost jobs: a quarter of the staleness, within 0.5-300 s."""
+    return min(max(stale_after_s / 4.0, 0.5), 300.0)
+
+
 def take_lost_jobs(catalog, stale_after_s):
     """Ids of running jobs whose worker went quiet for ``stale_after_s``, each set back to accepted
     under a row lock, so that two workers sweeping together requeue it once; the caller queues them."""

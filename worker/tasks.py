@@ -92,7 +92,8 @@ def sweep_lost_jobs():
 
 @worker_ready.connect
 def _start_sweeping(**_):
-    period = min(max(settings.stale_after_s / 4.0, 0.5), 300.0)
+    from worker.execute import sweep_period_s
+    period = sweep_period_s(settings.stale_after_s)
 
     def loop():
         while not shutting_down():
