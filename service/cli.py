@@ -92,6 +92,7 @@ def _demo(args):
     from engine.cli import _print_summary
     from engine.demo import DEMO_SPEC
 
+    from .catalog import Job
     from .client import Client
     from .server import build_app
     from .settings import Settings
@@ -122,8 +123,10 @@ def _demo(args):
         server.should_exit = True
         return 3
     results = client.results(doc["jobID"])
-    job_dir = settings.job_dir(doc["jobID"])
-    files = {"hdf5": os.path.join(job_dir, "result.h5"), "xdmf": os.path.join(job_dir, "result.xdmf"),
+    with app.state.catalog.session() as s:
+        hdf5 = s.get(Job, doc["jobID"]).result_path
+    job_dir = os.path.dirname(hdf5)
+    files = {"hdf5": hdf5, "xdmf": os.path.splitext(hdf5)[0] + ".xdmf",
              "plots": [os.path.join(job_dir, os.path.basename(p)) for p in results["links"]["plots"]]}
     _print_summary(results["summary"], files)
     server.should_exit = True

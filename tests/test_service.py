@@ -366,6 +366,45 @@ def test_a_run_whose_job_was_claimed_again_stops_and_leaves_the_job_alone(tmp_pa
         assert row.status == "running" and row.attempts == 2 and row.finished is None
 
 
+def test_a_run_that_loses_its_claim_after_its_last_report_cannot_overwrite_the_result(tmp_path, monkeypatch):
+    """The other order of the race above: the slow run is past its last progress report when its job is
+    taken as lost, claimed and run to the end by another worker; the slow run then writes its own
+    complete result. It must not land over the result the catalog points at (whose sha256 is the
+    download's ETag), and it leaves no file behind."""
+    import hashlib
+
+    import engine.runner
+    from service.catalog import Job
+    from worker.execute import attempt_dir, execute_job, take_lost_jobs
+
+    settings = Settings(data_dir=str(tmp_path / "data"), database_url="sqlite:///" + str(tmp_path / "c.db"),
+                        auth=False)
+    app = create_app(settings)
+    catalog = app.state.catalog
+    job = TestClient(app).post("/jobs", json={"spec": FAST}).json()["jobID"]
+    real_run_spec = engine.runner.run_spec
+    second = {}
+
+    def slow_run(spec, output=None, progress=None, **kw):
+        if not second:          # the slow run (attempt 1): its job is lost and done by another meanwhile
+            second["status"] = "started"
+            assert take_lost_jobs(catalog, stale_after_s=-1.0) == [job]
+            second["status"] = execute_job(job, settings, catalog)
+            return real_run_spec(spec, output=output, progress=None, **kw)    # past its last report
+        return real_run_spec(spec, output=output, progress=progress, **kw)
+
+    monkeypatch.setattr(engine.runner, "run_spec", slow_run)
+    assert execute_job(job, settings, catalog) == "superseded"
+    assert second["status"] == "successful"
+    with catalog.session() as s:
+        row = s.get(Job, job)
+        assert row.status == "successful" and row.attempts == 2
+        assert row.result_path == os.path.join(attempt_dir(settings, job, 2), "result.h5")
+        with open(row.result_path, "rb") as f:
+            assert hashlib.sha256(f.read()).hexdigest() == row.result_sha256
+    assert not os.path.exists(attempt_dir(settings, job, 1))
+
+
 def test_a_suspended_job_that_is_cancelled_keeps_what_its_checkpoint_holds(tmp_path):
     """Cancelling a job while it waits, suspended, for a worker: the worker that takes it writes the
     rows its checkpoint holds as the job's result (status dismissed), rather than dropping them."""

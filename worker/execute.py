@@ -11,11 +11,13 @@ A worker that shuts down (``suspend()`` turns true) asks the run to stop at its 
 (``engine.protocol.SUSPEND``; after ``suspend_grace_s`` at once, from the last checkpoint): the job goes
 back to ``accepted`` for the next worker, without counting as a failed attempt. Each claim is an
 attempt number; a run whose job was claimed again since (requeued as lost while it was only slow)
-stops and writes nothing to the job, so one job never has two writers.
+stops and writes nothing to the job, so one job never has two writers; each attempt writes its result
+files into its own folder (``attempt_dir``), so neither does the result file.
 """
 import datetime as dt
 import hashlib
 import os
+import shutil
 import time
 import traceback
 
@@ -83,8 +85,12 @@ def execute_job(job_id, settings, catalog, suspend=None):
     except Exception as err:     # a spec the API accepted but this engine version refuses
         _finish(catalog, job_id, attempt, "failed", f"spec refused by the worker: {err}")
         return "failed"
-    os.makedirs(directory, exist_ok=True)
-    output = os.path.join(directory, "result.h5")
+    # Each attempt writes its result files into a folder of its own and the catalog points at the one
+    # whose claim holds: a run that lost its claim while it was writing cannot rename its file over
+    # the result of the run that holds it (it deletes its folder instead).
+    output_dir = attempt_dir(settings, job_id, attempt)
+    os.makedirs(output_dir, exist_ok=True)
+    output = os.path.join(output_dir, "result.h5")
     started = time.monotonic()
     state = {"last": 0.0, "cancel": False, "limit": False, "superseded": False, "suspend_asked": None}
 
@@ -133,6 +139,7 @@ def execute_job(job_id, settings, catalog, suspend=None):
         raise
     summary = outcome.summary
     if state["superseded"]:
+        shutil.rmtree(output_dir, ignore_errors=True)
         return "superseded"
     if summary["status"] == "suspended":
         _suspended(catalog, job_id, attempt, summary["reason"])
@@ -146,10 +153,16 @@ def execute_job(job_id, settings, catalog, suspend=None):
     else:
         status, message = "failed", summary["reason"]
     if not _finish(catalog, job_id, attempt, status, message, output, summary):
+        shutil.rmtree(output_dir, ignore_errors=True)
         return "superseded"      # its checkpoint is the other run's now
     if os.path.exists(checkpoint) and status in ("successful", "dismissed"):
         os.unlink(checkpoint)
     return status
+
+
+def attempt_dir(settings, job_id, attempt):
+    """The folder attempt number ``attempt`` of a job writes its result files (HDF5, XDMF, plots) to."""
+    return os.path.join(settings.job_dir(job_id), f"attempt-{attempt}")
 
 
 def _suspended(catalog, job_id, attempt, reason):
