@@ -189,10 +189,12 @@ def test_celery_end_to_end_submit_progress_results_query_cancel_sweep(celery_ser
     assert bob.http.delete(f"/jobs/{first['jobID']}").status_code == 404
 
 
-#: A job of ~20 s in three stages: deposit, compress, unload (the tiny run of tests/test_protocol.py).
+#: A job of ~20 s in three stages: deposit, compress, unload (the tiny run of tests/test_protocol.py,
+#: with its fast wall).
 STAGED = {**TINY_MAT, "protocol": [{"kind": "deposit"},
-                                   {"kind": "compress", "target_pressure": 3e4, "strain_increment": 0.02},
-                                   {"kind": "unload", "strain_increment": 0.02}],
+                                   {"kind": "compress", "target_pressure": 3e4, "strain_increment": 0.02,
+                                    "wall_speed": 0.5},
+                                   {"kind": "unload", "strain_increment": 0.02, "wall_speed": 0.5}],
           "numerics": {"quasi_static": {"max_relax_steps": 20000}}, "outputs": {"plots": False}}
 
 
@@ -403,6 +405,7 @@ def test_a_run_that_loses_its_claim_after_its_last_report_cannot_overwrite_the_r
         with open(row.result_path, "rb") as f:
             assert hashlib.sha256(f.read()).hexdigest() == row.result_sha256
     assert not os.path.exists(attempt_dir(settings, job, 1))
+    assert not os.path.exists(os.path.join(settings.job_dir(job), "checkpoint.h5"))   # its late checkpoint too
 
 
 def test_a_suspended_job_that_is_cancelled_keeps_what_its_checkpoint_holds(tmp_path):

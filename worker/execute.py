@@ -139,7 +139,7 @@ def execute_job(job_id, settings, catalog, suspend=None):
         raise
     summary = outcome.summary
     if state["superseded"]:
-        shutil.rmtree(output_dir, ignore_errors=True)
+        _leave_to_the_holder(catalog, job_id, output_dir, checkpoint)
         return "superseded"
     if summary["status"] == "suspended":
         _suspended(catalog, job_id, attempt, summary["reason"])
@@ -153,11 +153,23 @@ def execute_job(job_id, settings, catalog, suspend=None):
     else:
         status, message = "failed", summary["reason"]
     if not _finish(catalog, job_id, attempt, status, message, output, summary):
-        shutil.rmtree(output_dir, ignore_errors=True)
-        return "superseded"      # its checkpoint is the other run's now
+        _leave_to_the_holder(catalog, job_id, output_dir, checkpoint)
+        return "superseded"
     if os.path.exists(checkpoint) and status in ("successful", "dismissed"):
         os.unlink(checkpoint)
     return status
+
+
+def _leave_to_the_holder(catalog, job_id, output_dir, checkpoint):
+    """A run that lost its claim removes what it wrote: its result folder, and the checkpoint if the
+    job has ended meanwhile (a checkpoint it wrote after the holder finished and removed its own would
+    otherwise stay; while the holder runs, the checkpoint is the holder's to resume from)."""
+    shutil.rmtree(output_dir, ignore_errors=True)
+    with catalog.session() as s:
+        job = s.get(Job, job_id)
+        ended = job is None or job.status in ("successful", "dismissed")
+    if ended and os.path.exists(checkpoint):
+        os.unlink(checkpoint)
 
 
 def attempt_dir(settings, job_id, attempt):
