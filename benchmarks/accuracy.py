@@ -3,6 +3,7 @@
     python benchmarks/accuracy.py                  # every grid point (cached runs are reused)
     python benchmarks/accuracy.py --only default,mass-100   # run these; the table shows every cached one
     python benchmarks/accuracy.py --plot docs/img/accuracy.png --json benchmarks/accuracy.json
+    python benchmarks/accuracy.py --study thesis-like --only reference     # the aspect-ratio-40 mat
 
 The network (``NETWORK``: 60 fibres of 20 spheres, aspect ratio 20, 1,200 spheres, thesis materials,
 gravity x20) is deposited once with the default numerics; every grid point starts from that same
@@ -28,7 +29,16 @@ Its errors against the unperturbed twin are the chaotic spread of the observable
 runs of the *same* numerics drift apart once contacts open and close in a different order. An error
 against the reference below that floor cannot be told from chance on this network.
 
-Runs are cached in ``benchmarks/.cache/accuracy/NAME.h5`` (the result files themselves), so the grid can
+**Two studies** (``--study``). ``short-fibre`` (the default, above) is cheap but barely poses the
+pressure comparison: its loading curve is so steep (d ln P / d ln SVF ~ 70) that the reference has three
+rows above 100 Pa. ``thesis-like`` (``THESIS_LIKE``) is the 150-fibre, aspect-ratio-40 mat of
+``examples/thesis_like_mat.json`` (6,000 spheres; the deposit of ``benchmarks/wall_speed.py``, shared with
+it), compressed to 5 kPa in 2 % wall steps and unloaded in 1 % steps, with ``max_overlap_ratio`` 0.3 on
+every point (as in docs/validation.md): d ln P / d ln SVF ~ 27, eight rows above 100 Pa. Its reference
+moves the wall at 1/32 m/s, where ``benchmarks/wall_speed.py`` found the loading curve converged
+(halving 1/16 -> 1/32 m/s moved it by 3.0 % max, 1.7 % RMS); it takes about 1.5 h on one core.
+
+Runs are cached in ``benchmarks/.cache/accuracy/NAME.h5`` (``accuracy_thesis_like/`` for the second study) (the result files themselves), so the grid can
 be run in parts; ``--fresh`` reruns. Wall-clock comes from each file's summary: compare only runs made on
 the same machine under the same load.
 """
@@ -44,7 +54,6 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
 
-CACHE = os.path.join(HERE, ".cache", "accuracy")
 P_FLOOR = 100.0      # Pa: matched-SVF comparison only where both curves are above this
 READ_AT = 100.0      # Pa: unloaded SVF read here (thesis)
 PRESSURES_READ = (300.0, 1000.0, 3000.0)   # Pa: SVF at these pressures on loading, compared too
@@ -110,30 +119,77 @@ PERTURBED = ("mass-100~1", "mass-100~2", "mass-100~3", "mass-100-speed-0.25~1", 
              "mass-100-speed-0.025~1", "mass-100-speed-0.01~1", "safety-0.25~1")
 PERTURBATION_M = 1e-12
 
+#: The thesis-like study: (numerics overrides, quasi-static overrides, wall speed m/s), every point with
+#: THESIS_LIKE_NUMERICS under its own overrides. Names follow GRID's; the reference is slower.
+THESIS_LIKE_NUMERICS = {"max_overlap_ratio": 0.3}
+THESIS_LIKE_GRID = {
+    "reference": ({"safety_factor": 0.1}, STRICT, 0.03125),
+    "default": ({}, {}, 0.5),
+    "speed-0.25": ({}, {}, 0.25),
+    "speed-0.0625": ({}, {}, 0.0625),
+    "speed-0.03125": ({}, {}, 0.03125),
+    "safety-0.9-speed-0.0625": ({"safety_factor": 0.9}, {}, 0.0625),
+    "safety-0.9-speed-0.03125": ({"safety_factor": 0.9}, {}, 0.03125),
+    "safety-0.9-speed-0.125": ({"safety_factor": 0.9}, {}, 0.125),
+    "mass-100": ({"mass_scaling": 100.0}, {}, 0.5),
+    "mass-10-speed-0.02": ({"mass_scaling": 10.0}, {}, 0.02),
+}
 
-def split_name(name):
+
+class Study:
+    """One network, its protocol and its grid of numerics; runs cached under ``cache``."""
+
+    def __init__(self, name, network, protocol, grid, perturbed=(), base_numerics=None, deposit=None,
+                 rank_key="worst_error"):
+        self.name, self.network, self.protocol, self.grid = name, network, protocol, grid
+        self.rank_key = rank_key      # the error the front and the plot rank by (see main)
+        self.perturbed, self.base_numerics = tuple(perturbed), dict(base_numerics or {})
+        self.cache = os.path.join(HERE, ".cache", "accuracy" if name == "short-fibre" else f"accuracy_{name.replace('-', '_')}")
+        self.deposit = deposit or os.path.join(self.cache, "deposit.h5")
+
+    def path(self, name):
+        return os.path.join(self.cache, f"{name}.h5")
+
+
+def study_named(name):
+    if name == "short-fibre":
+        return Study(name, NETWORK, [
+            {"kind": "compress", "target_pressure": 10_000.0, "strain_increment": 0.02},
+            {"kind": "unload", "strain_increment": 0.01}], GRID, PERTURBED)
+    if name == "thesis-like":
+        sys.path.insert(0, HERE)
+        import wall_speed
+        return Study(name, wall_speed.deposit_spec(), [
+            {"kind": "compress", "target_pressure": 5_000.0, "strain_increment": 0.02},
+            {"kind": "unload", "strain_increment": 0.01}], THESIS_LIKE_GRID, ("speed-0.0625~1",),
+            THESIS_LIKE_NUMERICS, deposit=os.path.join(wall_speed.CACHE, "deposit.h5"),
+            rank_key="worst_error_with_pressure")
+    raise SystemExit(f"unknown study {name!r}; known: short-fibre, thesis-like")
+
+
+def split_name(study, name):
     """(grid point, perturbation seed or None) of a run name such as ``mass-100~2``."""
     base, _, seed = name.partition("~")
-    if base not in GRID or (seed and not seed.isdigit()):
-        raise SystemExit(f"unknown run {name!r}; known: {', '.join(GRID)}, each optionally with ~K")
+    if base not in study.grid or (seed and not seed.isdigit()):
+        raise SystemExit(f"unknown run {name!r}; known: {', '.join(study.grid)}, each optionally with ~K")
     return base, (int(seed) if seed else None)
 
 
-def deposit_path(perturbation=None):
-    return os.path.join(CACHE, "deposit.h5" if perturbation is None else f"deposit~{perturbation}.h5")
+def deposit_path(study, perturbation=None):
+    return study.deposit if perturbation is None else os.path.join(study.cache, f"deposit~{perturbation}.h5")
 
 
-def ensure_perturbed_deposit(seed):
+def ensure_perturbed_deposit(study, seed):
     """A copy of the deposit with every sphere centre moved by a random PERTURBATION_M (seed ``seed``),
     written under a temporary name and renamed."""
     import shutil
 
     import h5py
 
-    path = deposit_path(seed)
+    path = deposit_path(study, seed)
     if not os.path.exists(path):
         tmp = path + ".tmp"
-        shutil.copyfile(deposit_path(), tmp)
+        shutil.copyfile(deposit_path(study), tmp)
         with h5py.File(tmp, "r+") as f:
             position = f["state/particles/position"]
             rng = np.random.default_rng(seed)
@@ -142,43 +198,41 @@ def ensure_perturbed_deposit(seed):
     return path
 
 
-def ensure_deposit(fresh=False):
+def ensure_deposit(study, fresh=False):
     from engine.runner import run_spec
     from engine.spec import Spec
 
-    path = deposit_path()
+    path = deposit_path(study)
     if fresh or not os.path.exists(path):
-        os.makedirs(CACHE, exist_ok=True)
+        os.makedirs(os.path.dirname(path), exist_ok=True)
         started = time.perf_counter()
-        out = run_spec(Spec.model_validate(NETWORK), output=path, plots=False)
+        out = run_spec(Spec.model_validate(study.network), output=path, plots=False)
         print(f"deposited: SVF {out.summary.get('settled_svf'):.4f}, {out.sim.step} steps, "
               f"{time.perf_counter() - started:.0f} s", file=sys.stderr)
     return path
 
 
-def spec_of(name):
+def spec_of(study, name):
     from engine.spec import Spec
 
-    base, perturbation = split_name(name)
-    numerics, quasi_static, speed = GRID[base]
-    doc = {k: NETWORK[k] for k in ("box", "material", "body", "outputs", "seed")}
-    doc["network"] = {"kind": "result", "path": deposit_path() if perturbation is None
-                      else ensure_perturbed_deposit(perturbation)}
-    doc["protocol"] = [
-        {"kind": "compress", "target_pressure": 10_000.0, "strain_increment": 0.02, "wall_speed": speed},
-        {"kind": "unload", "strain_increment": 0.01, "wall_speed": speed},
-    ]
-    doc["numerics"] = dict(numerics, quasi_static=quasi_static)
+    base, perturbation = split_name(study, name)
+    numerics, quasi_static, speed = study.grid[base]
+    doc = {k: study.network[k] for k in ("box", "material", "body", "outputs", "seed") if k in study.network}
+    doc["network"] = {"kind": "result", "path": deposit_path(study) if perturbation is None
+                      else ensure_perturbed_deposit(study, perturbation)}
+    doc["protocol"] = [dict(stage, wall_speed=speed) for stage in study.protocol]
+    doc["numerics"] = dict(study.base_numerics, **numerics, quasi_static=quasi_static)
     return Spec.model_validate(doc)
 
 
-def run_point(name, fresh=False):
+def run_point(study, name, fresh=False):
     from engine.runner import run_spec
 
-    path = os.path.join(CACHE, f"{name}.h5")
+    path = study.path(name)
     if fresh or not os.path.exists(path):
+        os.makedirs(study.cache, exist_ok=True)
         started = time.perf_counter()
-        out = run_spec(spec_of(name), output=path, plots=False)
+        out = run_spec(spec_of(study, name), output=path, plots=False)
         print(f"{name}: {out.summary['status']}, {out.sim.step} steps, {time.perf_counter() - started:.0f} s",
               file=sys.stderr, flush=True)
     return path
@@ -244,20 +298,22 @@ def _error_cells(r):
             f"{_pct(r.get('contacts_rms_rel_error'))}")
 
 
-def cached_perturbed():
-    return sorted(n[:-3] for n in os.listdir(CACHE) if "~" in n and n.endswith(".h5") and not n.startswith("deposit"))
+def cached_perturbed(study):
+    if not os.path.isdir(study.cache):
+        return []
+    return sorted(n[:-3] for n in os.listdir(study.cache) if "~" in n and n.endswith(".h5") and not n.startswith("deposit"))
 
 
-def noise_floor():
+def noise_floor(study):
     """Each cached perturbed run against its unperturbed twin (same numerics): printed as a table,
     returned as JSON rows."""
     rows = []
-    for name in cached_perturbed():
-        base, _ = split_name(name)
-        twin = os.path.join(CACHE, f"{base}.h5")
+    for name in cached_perturbed(study):
+        base, _ = split_name(study, name)
+        twin = study.path(base)
         if not os.path.exists(twin):
             continue
-        (cur, summary), (ref, _) = curves(os.path.join(CACHE, f"{name}.h5")), curves(twin)
+        (cur, summary), (ref, _) = curves(study.path(name)), curves(twin)
         if summary["status"] != "completed":
             continue
         rows.append(dict(name=name, twin=base, perturbation_m=PERTURBATION_M, **errors(cur, ref)))
@@ -271,42 +327,46 @@ def noise_floor():
     return rows
 
 
-def pareto(rows):
+def pareto(rows, key="worst_error"):
     """Names on the front: completed runs that no other completed run beats on both cost (sphere-steps)
-    and worst error (of the SVF readings)."""
+    and worst error (``key``: of the SVF readings, or with pressure at matched SVF)."""
     done = [r for r in rows if r["status"] == "completed" and "~" not in r["name"]]
     front = []
     for r in done:
-        e = r["worst_error"]
-        if not any(o["sphere_steps"] < r["sphere_steps"] and o["worst_error"] <= e for o in done if o is not r):
+        e = r[key]
+        if not any(o["sphere_steps"] < r["sphere_steps"] and o[key] <= e for o in done if o is not r):
             front.append(r["name"])
     return front
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--study", default="short-fibre", help="short-fibre (default) or thesis-like")
     parser.add_argument("--only", help="comma-separated grid points (default: all)")
     parser.add_argument("--fresh", action="store_true", help="rerun the named points even if cached")
+    parser.add_argument("--against", default="reference",
+                        help="the run the errors are measured against (default: the reference)")
     parser.add_argument("--json", help="write the table as JSON here")
     parser.add_argument("--plot", help="write the run-time-vs-error plot here")
     args = parser.parse_args()
-    names = args.only.split(",") if args.only else list(GRID) + list(PERTURBED)
+    study = study_named(args.study)
+    names = args.only.split(",") if args.only else list(study.grid) + list(study.perturbed)
     for name in names:
-        split_name(name)
-    ensure_deposit()
+        split_name(study, name)
+    ensure_deposit(study)
     for name in names:
-        run_point(name, args.fresh)
-    noise = noise_floor()
-    if not os.path.exists(os.path.join(CACHE, "reference.h5")):
-        raise SystemExit("no reference run yet: run --only reference (the longest point) to get the errors")
-    ref_curves, ref_summary = curves(os.path.join(CACHE, "reference.h5"))
-    deposit_steps = curves(deposit_path())[1]["steps"]      # step counts go on from the deposit's
+        run_point(study, name, args.fresh)
+    noise = noise_floor(study)
+    if not os.path.exists(study.path(args.against)):
+        raise SystemExit(f"no {args.against} run yet: run --only {args.against} to get the errors against it")
+    ref_curves, ref_summary = curves(study.path(args.against))
+    deposit_steps = curves(deposit_path(study))[1]["steps"]      # step counts go on from the deposit's
     ref_steps = ref_summary["steps"] - deposit_steps
     rows = []
     # The table covers every cached point, also those run in earlier parts.
-    for name in (n for n in list(GRID) + cached_perturbed() if os.path.exists(os.path.join(CACHE, f"{n}.h5"))):
-        cur, summary = curves(os.path.join(CACHE, f"{name}.h5"))
-        numerics, quasi_static, speed = GRID[split_name(name)[0]]
+    for name in (n for n in list(study.grid) + cached_perturbed(study) if os.path.exists(study.path(n))):
+        cur, summary = curves(study.path(name))
+        numerics, quasi_static, speed = study.grid[split_name(study, name)[0]]
         row = {"name": name, "numerics": numerics, "quasi_static": quasi_static, "wall_speed_m_s": speed,
                "status": summary["status"], "reason": summary["reason"], "wall_clock_s": summary["wall_clock_s"],
                "steps": summary["steps"] - deposit_steps,
@@ -321,14 +381,14 @@ def main():
         row["worst_error_with_pressure"] = max(finite(row.get("pressure_max_rel_error")),
                                                finite(row["unloaded_svf_rel_error"]))
         rows.append(row)
-    front = pareto(rows)
+    front = pareto(rows, study.rank_key)
     header = f"{'run':<30}{'status':>10}{'wall s':>8}{'Msteps':>8}{'speedup':>9}{ERROR_HEADER}  front"
     print(header)
     print("-" * len(header))
     for r in rows:
         print(f"{r['name']:<30}{r['status']:>10}{r['wall_clock_s']:>8.1f}{r['steps'] / 1e6:>8.3f}"
               f"{r['speedup_steps']:>8.1f}x{_error_cells(r)}  {'*' if r['name'] in front else ''}")
-    print("speedup: the reference's steps over the run's (same network, so the same cost per step within "
+    print(f"speedup: {args.against}'s steps over the run's (same network, so the same cost per step within "
           "the contact count's effect); wall-clock depends on the machine's load when each ran")
     if args.plot:
         import matplotlib
@@ -336,31 +396,33 @@ def main():
         import matplotlib.pyplot as plt
         fig, ax = plt.subplots(figsize=(6.5, 4.5))
         for r in rows:
-            if r["name"] == "reference" or r["status"] != "completed" or "~" in r["name"]:
+            if r["name"] == args.against or r["status"] != "completed" or "~" in r["name"]:
                 continue
-            e = max(r["worst_error"], 1e-4)
+            e = max(r[study.rank_key], 1e-4)
             ax.scatter(r["sphere_steps"], 100 * e, color="C1" if r["name"] in front else "C0")
             ax.annotate(r["name"], (r["sphere_steps"], 100 * e), fontsize=7, xytext=(3, 3),
                         textcoords="offset points")
-        on_front = sorted((r for r in rows if r["name"] in front and r["name"] != "reference"),
+        on_front = sorted((r for r in rows if r["name"] in front and r["name"] != args.against),
                           key=lambda r: r["sphere_steps"])
-        ax.plot([r["sphere_steps"] for r in on_front], [100 * max(r["worst_error"], 1e-4) for r in on_front],
+        ax.plot([r["sphere_steps"] for r in on_front], [100 * max(r[study.rank_key], 1e-4) for r in on_front],
                 color="C1", lw=1, label="Pareto front")
         ax.axvline(ref_steps * ref_summary['spheres'] / 20, color="grey", ls=":",
-                   label="20x cheaper than the reference")
+                   label=f"20x cheaper than {args.against}")
         ax.axhline(2.0, color="grey", ls="--", label="2 % error")
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("sphere-steps (cost)")
-        ax.set_ylabel("worst error (SVF at 0.3-3 kPa, unloaded SVF), %")
-        ax.set_title(f"reference: {ref_steps * ref_summary['spheres']:.3g} sphere-steps; failed runs left out",
+        ax.set_ylabel("worst error (SVF at 0.3-3 kPa, unloaded SVF), %" if study.rank_key == "worst_error"
+                      else "worst error (P at matched SVF max, unloaded SVF), %")
+        ax.set_title(f"{args.against}: {ref_steps * ref_summary['spheres']:.3g} sphere-steps; failed runs left out",
                      fontsize=9)
         ax.legend(fontsize=7)
         fig.tight_layout()
         fig.savefig(args.plot, dpi=120)
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"rows": rows, "pareto_front": front, "noise_floor": noise}, fh, indent=1)
+            json.dump({"study": study.name, "against": args.against, "rows": rows, "pareto_front": front,
+                       "noise_floor": noise}, fh, indent=1)
     for r in rows:
         print(json.dumps(r))
 
