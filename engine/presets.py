@@ -4,50 +4,52 @@
 stages) that the spec does not set itself; what the spec sets wins. The result file's ``parameters``
 hold the spec after defaults, so the preset's name and every value it filled are recorded.
 
-The numbers come from ``benchmarks/accuracy.py`` (docs/performance.md), rerun on 2026-12-12 after the
-deposit settled to rest and the rest test stopped depending on mass scaling: one deposited network of
-1,200 spheres (aspect ratio 20) compressed to 10 kPa and unloaded, each setting against a reference
-with real density, dt = 0.1 x critical, a 0.1 m/s wall and KE/elastic < 0.01. "SVF at P" is the
-largest error of the SVF read at 0.3, 1 and 3 kPa on loading, "unloaded SVF" the error of the SVF at
-0.1 kPa on unloading, "P at matched SVF" the pressure error on the loading rows at the reference's wall
-gaps above 100 Pa; "x fewer steps" is the reference's steps over the setting's.
+The numbers come from ``benchmarks/accuracy.py --study thesis-like`` (docs/performance.md, "The
+thesis-like mat", 2026-12-13): the 150-fibre, aspect-ratio-40 mat of ``examples/thesis_like_mat.json``
+(6,000 spheres) deposited once, compressed to 5 kPa in 2 % wall steps and unloaded in 1 % steps; each
+preset's errors are against the slowest real-density run of the study, ``accurate``'s own (dt = 0.5 x
+critical, 1/32 m/s), and docs/performance.md gives them against the study's conservative reference
+too. "P at matched SVF" is the pressure error on the loading rows at the same wall gap above 100 Pa
+(9 rows, 0.1-5.8 kPa), "SVF at P" the largest error of the SVF read at 0.3, 1 and 3 kPa on loading,
+"unloaded SVF" the error of the SVF at 0.1 kPa on unloading. Two runs of the same numerics whose
+deposits differ by 1e-12 m per sphere agree within 0.11 % in pressure at 1/16 m/s, so these errors are
+the numerics', not chance.
 
-Read the pressure errors with the curve's steepness in mind: that network's loading curve rises from
-2 Pa to 11 kPa within three wall steps (d ln P / d ln SVF ~ 70), so a 0.1 % shift in SVF is a 7 % change
-in pressure, the same numerics perturbed by 1e-12 m differ by 3-34 % in pressure at matched SVF (the
-noise floor at these wall speeds), and no setting came within 25 % of the reference there, while the SVF
-at a given pressure agrees within 0.5-1.4 %. Mass scaling x1000 and a 2 m/s wall with mass scaling stop
-on the overlap guard (the wall drives the heavier spheres into one another), so no preset uses them;
-slower walls with mass scaling converge to a state 2.3-3.2 % in SVF from the reference
-(docs/performance.md), so the mass-scaled presets keep 0.5 m/s.
-
-``accurate`` was dt = 0.25 x critical at 0.5 m/s until this rerun; on both grids (before and after the
-settle fix) the default dt with a 0.25 m/s wall was cheaper and closer to the reference (worst SVF
-error 1.19 % and 0.48 % against 1.43 % and 1.14 %), so ``accurate`` is now that.
+What sets the cost is the wall: the loading curve converges as the wall slows (halving 1/16 -> 1/32
+m/s moves it by 3 %, 0.5 -> 0.25 m/s by 53 %), and at a slow wall most steps are the wall's travel, so
+the presets differ in wall speed. dt at 0.9 x critical instead of 0.5 moves the curve by 1.5 % and
+saves 43 % of the steps. Mass scaling does not pay on this mat: x100 at 0.5 m/s took 1.08x the steps
+of the 1/16 m/s wall at real density (its unloading relaxations are long) and was 31 % off in
+pressure; and it cannot make a slow wall cheaper, because the moves' inertial number grows as
+sqrt(mass) while dt grows only as fast. (Until 2026-12-13 the presets came from a mat of short fibres,
+aspect ratio 20, whose loading curve was too steep for a pressure comparison; ``balanced`` and ``fast``
+were mass scaling x100 at 0.5 m/s: docs/performance.md keeps that study.)
 """
 
 PRESETS = {
     "accurate": {
         "numerics": {"safety_factor": 0.5, "mass_scaling": 1.0},
-        "wall_speed": 0.25,
-        "measured": "18x fewer steps than the reference; SVF at 0.3-3 kPa: 0.48 %; unloaded SVF: 0.06 %; "
-                    "loading pressure at matched SVF: max 91 %, RMS 64 % (2 rows; noise floor 3-34 %); "
-                    "contacts per fibre RMS 2.9 % (benchmarks/accuracy.py, 2026-12-12)",
+        "wall_speed": 0.03125,
+        "measured": "1.38 M steps for the study's cycle (5 kPa and back, deposit not counted); halving "
+                    "the wall speed to it from 1/16 m/s moved the pressure at matched SVF by 3.1 % max, "
+                    "1.7 % RMS, the SVF at 0.3-3 kPa by 0.09 %, the unloaded SVF by 0.31 % "
+                    "(benchmarks/accuracy.py --study thesis-like, 2026-12-13)",
     },
     "balanced": {
-        "numerics": {"safety_factor": 0.5, "mass_scaling": 100.0},
-        "wall_speed": 0.5,
-        "measured": "145x fewer steps than the reference; SVF at 0.3-3 kPa: 1.4 %; unloaded SVF: 0.88 %; "
-                    "loading pressure at matched SVF: max 54 %, RMS 50 % (3 rows; noise floor of this "
-                    "setting 3-12 %); contacts per fibre RMS 24 % (benchmarks/accuracy.py, 2026-12-12)",
+        "numerics": {"safety_factor": 0.9, "mass_scaling": 1.0},
+        "wall_speed": 0.0625,
+        "measured": "429,000 steps for the study's cycle (3.2x fewer than accurate); against accurate's "
+                    "run: P at matched SVF max 3.0 %, RMS 1.7 %; SVF at 0.3-3 kPa 0.09 %; unloaded SVF "
+                    "0.41 %; contacts per fibre RMS 1.5 % (benchmarks/accuracy.py --study thesis-like, "
+                    "2026-12-13)",
     },
     "fast": {
-        "numerics": {"safety_factor": 0.5, "mass_scaling": 100.0, "quasi_static": {"ke_ratio": 0.3}},
-        "wall_speed": 0.5,
-        "measured": "144x fewer steps than the reference (no fewer than balanced on that network, whose "
-                    "relaxations end on the pressure balance, not the KE ratio); SVF at 0.3-3 kPa: 1.4 %; "
-                    "unloaded SVF: 0.90 %; loading pressure at matched SVF: max 55 %, RMS 51 % "
-                    "(benchmarks/accuracy.py, 2026-12-12)",
+        "numerics": {"safety_factor": 0.9, "mass_scaling": 1.0},
+        "wall_speed": 0.125,
+        "measured": "266,000 steps for the study's cycle (5.2x fewer than accurate); against accurate's "
+                    "run: P at matched SVF max 7.9 %, RMS 3.7 %; SVF at 0.3-3 kPa 0.23 %; unloaded SVF "
+                    "1.0 %; contacts per fibre RMS 2.9 % (benchmarks/accuracy.py --study thesis-like, "
+                    "2026-12-13)",
     },
 }
 

@@ -476,7 +476,7 @@ class ProtocolRunner:
         and settles to the same mat within the spread between runs: mass scaling buys nothing here but
         costs nothing either. (With the fall at the unscaled fall_speed, s x the real impact energy,
         and the rest test in scaled mass, the demo mat deposited at SVF 0.093 instead of 0.266 under
-        the balanced preset; docs/performance.md.)
+        mass scaling x100, the balanced preset then; docs/performance.md.)
         """
         ps = self.sim.particles
         self.geometry.require_walls("deposit")

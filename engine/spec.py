@@ -226,9 +226,10 @@ class CompressStage(_Strict):
     target_strain: float | None = Field(None, gt=0, lt=1, description="stop at this engineering strain")
     target_pressure: float | None = Field(None, gt=0, description="stop when the mean pressure reaches, Pa")
     strain_increment: float = Field(0.02, gt=0, le=0.5, description="wall step / initial gap")
-    wall_speed: float = Field(0.5, gt=0, le=50, description="top wall speed during a step, m/s; 0.0625 "
-                              "or below for a pressure at a given SVF that no longer depends on it "
-                              "(halving it moves P by < 5 %, docs/validation.md)")
+    wall_speed: float = Field(0.0625, gt=0, le=50, description="top wall speed during a step, m/s; at "
+                              "the default halving it moves the pressure at a given SVF by < 5 % (3.0 % "
+                              "max on the thesis-like mat, docs/validation.md); 0.5 m/s is 1.7x cheaper "
+                              "but 54 % off in pressure at matched SVF (docs/performance.md)")
     max_svf: float = Field(0.6, gt=0, lt=1, description="never compress beyond this SVF")
     max_increments: int = Field(1000, ge=1, le=100_000)
 
@@ -247,7 +248,8 @@ class UnloadStage(_Strict):
     target_svf: float | None = Field(None, gt=0, lt=1, description="stop at this SVF")
     target_pressure: float | None = Field(None, ge=0, description="stop when the top pressure falls to, Pa")
     strain_increment: float = Field(0.02, gt=0, le=0.5, description="wall step / gap at the stage start")
-    wall_speed: float = Field(0.5, gt=0, le=50, description="top wall speed during a step, m/s")
+    wall_speed: float = Field(0.0625, gt=0, le=50, description="top wall speed during a step, m/s (the "
+                              "compression's default, for the same reason)")
     max_increments: int = Field(1000, ge=1, le=100_000)
 
 

@@ -17,11 +17,13 @@ from engine.spec import Spec
 
 ROOT = Path(__file__).resolve().parents[1]
 
+#: The protocol's mechanics on a tiny mat; a 0.5 m/s wall (8x the quasi-static default) keeps it short,
+#: which these tests can afford because none of them reads the pressure curve as physics.
 TINY = {
     **TINY_MAT,
     "protocol": [{"kind": "deposit"},
-                 {"kind": "compress", "target_pressure": 3e4, "strain_increment": 0.02},
-                 {"kind": "unload", "strain_increment": 0.02}],
+                 {"kind": "compress", "target_pressure": 3e4, "strain_increment": 0.02, "wall_speed": 0.5},
+                 {"kind": "unload", "strain_increment": 0.02, "wall_speed": 0.5}],
     "numerics": {"quasi_static": {"max_relax_steps": 20000}},
     "outputs": {"snapshot_every": 2},
 }

@@ -84,10 +84,12 @@ def test_a_preset_fills_what_the_spec_leaves_unset_and_is_recorded(tmp_path):
     from engine.runner import run_spec
 
     doc = json.loads((ROOT / "examples" / "cantilever.json").read_text())
-    doc["numerics"] = {"preset": "fast", "safety_factor": 0.3}
     doc["protocol"] = [{"kind": "run", "steps": 50}]
-    spec = Spec.model_validate(doc)
     fast = PRESETS["fast"]["numerics"]
+    doc["numerics"] = {"preset": "fast"}
+    assert Spec.model_validate(doc).numerics.safety_factor == fast["safety_factor"] != 0.5   # filled in
+    doc["numerics"] = {"preset": "fast", "safety_factor": 0.3}
+    spec = Spec.model_validate(doc)
     assert spec.numerics.mass_scaling == fast["mass_scaling"]
     assert spec.numerics.safety_factor == 0.3            # what the spec sets wins
     # Idempotent: the spec after defaults validates to itself.
