@@ -124,7 +124,7 @@ PERTURBATION_M = 1e-12
 THESIS_LIKE_NUMERICS = {"max_overlap_ratio": 0.3}
 THESIS_LIKE_GRID = {
     "reference": ({"safety_factor": 0.1}, STRICT, 0.03125),
-    "default": ({}, {}, 0.5),
+    "speed-0.5": ({}, {}, 0.5),           # the default until 2026-12-13; "speed-0.0625" is the default now
     "speed-0.25": ({}, {}, 0.25),
     "speed-0.0625": ({}, {}, 0.0625),
     "speed-0.03125": ({}, {}, 0.03125),

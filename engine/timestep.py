@@ -9,7 +9,8 @@ exact for the chain, a tight upper bound for finite fibres):
   and rotation Phi at wave number kappa, the shear strain is ``W (e^{i kappa} - 1) - l Phi (1 + e^{i kappa})/2``
   and the bending strain ``Phi (e^{i kappa} - 1)``; omega_max is the largest eigenvalue of
   ``M^-1/2 K(kappa) M^-1/2`` over kappa in [0, pi]. At kappa = 0 the spheres spin against the chord with
-  ``omega^2 = k_s l^2 / I``, which for the thesis' fibres is the fastest mode of all.
+  ``omega^2 = k_s l^2 / I``, which for the thesis' fibres is within 2 % of the stretch mode
+  ``4 k_n / m``, the fastest (so scaling the rotational inertia alone would not lengthen the step).
 
 For contacts the Rayleigh-wave step ``T_R = pi R sqrt(rho / G) / (0.1631 nu + 0.8766)`` (Li, Xu & Thornton
 2005, Powder Technol. 160:219) bounds the step of sphere packings; we also bound it by the Hertz normal
