@@ -79,7 +79,7 @@ REFERENCE = ({"safety_factor": 0.1}, {"ke_ratio": 0.01, "pressure_tolerance": 0.
 STRICT = REFERENCE[1]      # the reference's relaxation criteria, alone
 GRID = {
     "reference": REFERENCE,
-    "default": ({}, {}, 0.5),
+    "default": ({}, {}, 0.5),             # the defaults of 2026-12-12 (the wall is 0.0625 m/s since)
     "safety-0.25": ({"safety_factor": 0.25}, {}, 0.5),
     "safety-0.9": ({"safety_factor": 0.9}, {}, 0.5),
     "mass-10": ({"mass_scaling": 10.0}, {}, 0.5),

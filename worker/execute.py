@@ -168,8 +168,11 @@ def _leave_to_the_holder(catalog, job_id, output_dir, checkpoint):
     with catalog.session() as s:
         job = s.get(Job, job_id)
         ended = job is None or job.status in ("successful", "dismissed")
-    if ended and os.path.exists(checkpoint):
-        os.unlink(checkpoint)
+    if ended:
+        try:
+            os.unlink(checkpoint)
+        except FileNotFoundError:
+            pass
 
 
 def attempt_dir(settings, job_id, attempt):
