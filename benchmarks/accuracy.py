@@ -119,7 +119,8 @@ PERTURBED = ("mass-100~1", "mass-100~2", "mass-100~3", "mass-100-speed-0.25~1", 
              "mass-100-speed-0.025~1", "mass-100-speed-0.01~1", "safety-0.25~1")
 PERTURBATION_M = 1e-12
 
-#: The thesis-like study: (numerics overrides, quasi-static overrides, wall speed m/s), every point with
+#: The thesis-like study: (numerics overrides, quasi-static overrides, wall speed m/s or a dict of the
+#: compress and unload stages' move fields), every point with
 #: THESIS_LIKE_NUMERICS under its own overrides. Names follow GRID's; the reference is slower.
 THESIS_LIKE_NUMERICS = {"max_overlap_ratio": 0.3}
 THESIS_LIKE_GRID = {
@@ -131,8 +132,15 @@ THESIS_LIKE_GRID = {
     "safety-0.9-speed-0.0625": ({"safety_factor": 0.9}, {}, 0.0625),
     "safety-0.9-speed-0.03125": ({"safety_factor": 0.9}, {}, 0.03125),
     "safety-0.9-speed-0.125": ({"safety_factor": 0.9}, {}, 0.125),
+    "safety-0.9-speed-0.125-strict": ({"safety_factor": 0.9}, STRICT, 0.125),
     "mass-100": ({"mass_scaling": 100.0}, {}, 0.5),
     "mass-10-speed-0.02": ({"mass_scaling": 10.0}, {}, 0.02),
+    # The wall sped up where the pressure allows, to a constant inertial number (engine.protocol,
+    # move_speed): the stage fields instead of a single speed.
+    "safety-0.9-speed-0.03125-inertial-0.005": ({"safety_factor": 0.9}, {},
+                                                {"wall_speed": 0.03125, "speed_up_to_inertial_number": 0.005}),
+    "safety-0.9-speed-0.0625-inertial-0.01": ({"safety_factor": 0.9}, {},
+                                              {"wall_speed": 0.0625, "speed_up_to_inertial_number": 0.01}),
 }
 
 
@@ -220,7 +228,8 @@ def spec_of(study, name):
     doc = {k: study.network[k] for k in ("box", "material", "body", "outputs", "seed") if k in study.network}
     doc["network"] = {"kind": "result", "path": deposit_path(study) if perturbation is None
                       else ensure_perturbed_deposit(study, perturbation)}
-    doc["protocol"] = [dict(stage, wall_speed=speed) for stage in study.protocol]
+    moves = speed if isinstance(speed, dict) else {"wall_speed": speed}
+    doc["protocol"] = [dict(stage, **moves) for stage in study.protocol]
     doc["numerics"] = dict(study.base_numerics, **numerics, quasi_static=quasi_static)
     return Spec.model_validate(doc)
 

@@ -1,7 +1,7 @@
 """Numerics presets: settings of the run-time-vs-error study, with the error each was measured at.
 
-``numerics.preset`` in a spec fills the numerics fields (and the ``wall_speed`` of compress and unload
-stages) that the spec does not set itself; what the spec sets wins. The result file's ``parameters``
+``numerics.preset`` in a spec fills the numerics fields (and the move fields of compress and unload
+stages: ``wall_speed``, ``speed_up_to_inertial_number``) that the spec does not set itself; what the spec sets wins. The result file's ``parameters``
 hold the spec after defaults, so the preset's name and every value it filled are recorded.
 
 The numbers come from ``benchmarks/accuracy.py --study thesis-like`` (docs/performance.md, "The
@@ -17,7 +17,12 @@ the numerics', not chance.
 
 What sets the cost is the wall: the loading curve converges as the wall slows (halving 1/16 -> 1/32
 m/s moves it by 3 %, 0.5 -> 0.25 m/s by 53 %), and at a slow wall most steps are the wall's travel, so
-the presets differ in wall speed. dt at 0.9 x critical instead of 0.5 moves the curve by 1.5 % and
+the presets differ in wall speed. What sets the error is the moves' inertial number, which falls as
+1 / sqrt(P) at a given speed: ``balanced`` and ``fast`` move the wall at 1/32 and 1/16 m/s where the
+mat is soft and speed it up where the pressure allows, to I = 0.005 and 0.01
+(``speed_up_to_inertial_number``, engine.protocol): for the steps of a uniform 1/16 m/s wall that is
+a third of its pressure error (1.0 % against 3.0 %), and for those of a uniform 1/8 m/s wall less than
+half of it (3.4 % against 7.9 %). dt at 0.9 x critical instead of 0.5 moves the curve by 1.5 % and
 saves 43 % of the steps. Mass scaling does not pay on this mat: x100 at 0.5 m/s took 1.08x the steps
 of the 1/16 m/s wall at real density (its unloading relaxations are long) and was 31 % off in
 pressure; and it cannot make a slow wall cheaper, because the moves' inertial number grows as
@@ -29,7 +34,7 @@ were mass scaling x100 at 0.5 m/s: docs/performance.md keeps that study.)
 PRESETS = {
     "accurate": {
         "numerics": {"safety_factor": 0.5, "mass_scaling": 1.0},
-        "wall_speed": 0.03125,
+        "moves": {"wall_speed": 0.03125},
         "measured": "1.38 M steps for the study's cycle (5 kPa and back, deposit not counted); halving "
                     "the wall speed to it from 1/16 m/s moved the pressure at matched SVF by 3.1 % max, "
                     "1.7 % RMS, the SVF at 0.3-3 kPa by 0.09 %, the unloaded SVF by 0.31 % "
@@ -37,18 +42,18 @@ PRESETS = {
     },
     "balanced": {
         "numerics": {"safety_factor": 0.9, "mass_scaling": 1.0},
-        "wall_speed": 0.0625,
-        "measured": "429,000 steps for the study's cycle (3.2x fewer than accurate); against accurate's "
-                    "run: P at matched SVF max 3.0 %, RMS 1.7 %; SVF at 0.3-3 kPa 0.09 %; unloaded SVF "
-                    "0.41 %; contacts per fibre RMS 1.5 % (benchmarks/accuracy.py --study thesis-like, "
+        "moves": {"wall_speed": 0.03125, "speed_up_to_inertial_number": 0.005},
+        "measured": "455,000 steps for the study's cycle (3.0x fewer than accurate); against accurate's "
+                    "run: P at matched SVF max 1.0 %, RMS 0.6 %; SVF at 0.3-3 kPa 0.06 %; unloaded SVF "
+                    "0.17 %; contacts per fibre RMS 1.4 % (benchmarks/accuracy.py --study thesis-like, "
                     "2026-12-13)",
     },
     "fast": {
         "numerics": {"safety_factor": 0.9, "mass_scaling": 1.0},
-        "wall_speed": 0.125,
-        "measured": "266,000 steps for the study's cycle (5.2x fewer than accurate); against accurate's "
-                    "run: P at matched SVF max 7.9 %, RMS 3.7 %; SVF at 0.3-3 kPa 0.23 %; unloaded SVF "
-                    "1.0 %; contacts per fibre RMS 2.9 % (benchmarks/accuracy.py --study thesis-like, "
+        "moves": {"wall_speed": 0.0625, "speed_up_to_inertial_number": 0.01},
+        "measured": "291,000 steps for the study's cycle (4.7x fewer than accurate); against accurate's "
+                    "run: P at matched SVF max 3.4 %, RMS 2.3 %; SVF at 0.3-3 kPa 0.10 %; unloaded SVF "
+                    "0.63 %; contacts per fibre RMS 2.4 % (benchmarks/accuracy.py --study thesis-like, "
                     "2026-12-13)",
     },
 }
@@ -71,7 +76,6 @@ def apply_preset(data):
     filled["quasi_static"] = quasi_static
     protocol = data.get("protocol")
     if isinstance(protocol, list):
-        protocol = [dict(s, wall_speed=preset["wall_speed"])
-                    if isinstance(s, dict) and s.get("kind") in ("compress", "unload") and "wall_speed" not in s
+        protocol = [{**preset["moves"], **s} if isinstance(s, dict) and s.get("kind") in ("compress", "unload")
                     else s for s in protocol]
     return {**data, "numerics": filled, **({"protocol": protocol} if protocol is not None else {})}

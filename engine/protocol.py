@@ -39,6 +39,23 @@ BRAKE_CHECK = 200     # steps between overlap checks while a wall moves
 BRAKE_OVERLAP = 0.6   # a moving wall stops when the largest overlap passes this x the guard limit
 
 
+def wall_speed_at_inertial_number(inertial_number, gap, diameter, density, pressure):
+    """The wall speed v whose move has inertial number I = (v / gap) D sqrt(rho / P) (GDR MiDi 2004,
+    Eur. Phys. J. E 14:341; da Cruz et al. 2005, Phys. Rev. E 72:021309): v = I gap sqrt(P / rho) / D.
+    Its strain rate v / gap is I times the inverse of the time a sphere of diameter D and density rho
+    takes to move by D under the pressure P."""
+    return inertial_number * gap * math.sqrt(pressure / density) / diameter
+
+
+def wall_move_speed(wall_speed, max_wall_speed, inertial_number, gap, diameter, density, pressure):
+    """``wall_speed``, or with an ``inertial_number`` and a positive ``pressure`` the speed at that
+    inertial number where it is faster, never above ``max_wall_speed`` (nor below ``wall_speed``)."""
+    if inertial_number is None or not pressure > 0:
+        return wall_speed
+    faster = wall_speed_at_inertial_number(inertial_number, gap, diameter, density, pressure)
+    return min(max(wall_speed, faster), max(max_wall_speed, wall_speed))
+
+
 class Cancelled(Exception):
     """The progress callback asked to stop; the runner keeps what was recorded."""
 
@@ -57,15 +74,15 @@ ROW_FIELDS = (
     "pressure_bottom_pa", "pressure_pa", "contacts_per_fibre", "sphere_contacts", "toll_contacts_per_fibre",
     "toll_f", "toll_g", "energy_bond_normal_j", "energy_bond_shear_j", "energy_bond_twist_j",
     "energy_bond_bending_j", "energy_contact_j", "energy_wall_contact_j", "energy_kinetic_j",
-    "ke_ratio", "inertial_number", "relax_steps", "converged",
+    "ke_ratio", "wall_speed_m_s", "inertial_number", "relax_steps", "converged",
 )
 #: Columns that are not defined for every scene or row and hold NaN there ("not applicable", never a
 #: value of the dynamics): pressures without that wall, SVF without a wall gap, bulk SVF of a mat
 #: thinner than its margins, Toll's terms without fibre directions, the KE ratio without elastic energy,
-#: the inertial number outside wall moves or without pressure on the top wall.
+#: the wall speed outside wall moves, the inertial number there too or without pressure on the top wall.
 MAY_BE_UNDEFINED = (
     "wall_gap_m", "svf", "bulk_svf", "pressure_top_pa", "pressure_bottom_pa", "pressure_pa",
-    "toll_contacts_per_fibre", "toll_f", "toll_g", "ke_ratio", "inertial_number",
+    "toll_contacts_per_fibre", "toll_f", "toll_g", "ke_ratio", "inertial_number", "wall_speed_m_s",
 )
 
 
@@ -244,6 +261,21 @@ class ProtocolRunner:
         return (e["bond_normal"] + e["bond_shear"] + e["bond_twist"] + e["bond_bending"] + e["contact"]
                 + e["wall_contact"])
 
+    def move_speed(self, stage, gap):
+        """The speed of a compress or unload stage's next move: ``stage.wall_speed``, or with
+        ``speed_up_to_inertial_number`` the faster speed whose inertial number at the top pressure
+        now is that number (``wall_speed_at_inertial_number``), capped at ``max_wall_speed``.
+
+        Why: the error of the step-and-relax loading is set by the moves' inertial number (GDR MiDi
+        2004; da Cruz et al. 2005), not by the speed itself, and I falls as 1 / sqrt(P): a wall slow
+        enough where the mat is soft is needlessly slow at high pressure. On the thesis-like mat a
+        1/32 m/s wall sped up to I = 0.005 took the steps of a uniform 1/16 m/s wall at a third of
+        its pressure error (docs/performance.md)."""
+        density = self.spec.material.density * self.spec.numerics.mass_scaling
+        diameter = 2.0 * float(self.sim.particles.radius.max())
+        return wall_move_speed(stage.wall_speed, stage.max_wall_speed, stage.speed_up_to_inertial_number,
+                               gap, diameter, density, self.pressures()[0])
+
     def inertial_number(self, wall_speed, gap, pressure):
         """I = (v / gap) D sqrt(rho / P) of the wall's move into this row (GDR MiDi 2004, Eur. Phys. J.
         E 14:341; da Cruz et al. 2005, Phys. Rev. E 72:021309): strain rate times the time a sphere
@@ -289,6 +321,7 @@ class ProtocolRunner:
             "energy_bond_twist_j": e["bond_twist"], "energy_bond_bending_j": e["bond_bending"],
             "energy_contact_j": e["contact"], "energy_wall_contact_j": e["wall_contact"],
             "energy_kinetic_j": kinetic, "ke_ratio": kinetic / elastic if elastic > 0 else math.nan,
+            "wall_speed_m_s": wall_speed if wall_speed else math.nan,
             "inertial_number": self.inertial_number(wall_speed, gap, p_top) if confined else math.nan,
             "relax_steps": relax_steps, "converged": 1.0 if converged else 0.0,
         }
@@ -628,12 +661,13 @@ class ProtocolRunner:
                 fraction = (gap0 - gap) / (gap0 - target_gap)
                 new_gap = max(gap - step, target_gap)
             self.increment += 1
-            whole = self.move_top_wall(new_gap - gap, stage.wall_speed, fraction, "compressing",
+            speed = self.move_speed(stage, gap)
+            whole = self.move_top_wall(new_gap - gap, speed, fraction, "compressing",
                                        brake_at=BRAKE_OVERLAP)
             new_gap = self.wall_gap()
             # A wall still approaching the mat has nothing to relax.
             steps, ok = self.relax() if self.top_wall_touched() else (0, True)
-            row = self.measure(steps, ok, wall_speed=stage.wall_speed)
+            row = self.measure(steps, ok, wall_speed=speed)
             # Jammed load paths take wall travel as overlap: smaller steps while overlaps are large.
             if not whole or self._largest_overlap_ratio() > 0.4 * self.sim.guard_limits[0]:
                 step = max(0.5 * step, min_step)
@@ -673,9 +707,10 @@ class ProtocolRunner:
             elif p > 0 and self.recorder.rows["pressure_top_pa"]:
                 p_start = max(self.recorder.rows["pressure_top_pa"][-1], 1.0)
                 fraction = 1.0 - math.log(max(p, 1.0)) / math.log(max(p_start, 1.0 + 1e-9))
-            self.move_top_wall(new_gap - gap, stage.wall_speed, fraction, "unloading")
+            speed = self.move_speed(stage, gap)
+            self.move_top_wall(new_gap - gap, speed, fraction, "unloading")
             steps, ok = self.relax()
-            row = self.measure(steps, ok, wall_speed=stage.wall_speed)
+            row = self.measure(steps, ok, wall_speed=speed)
             self._increment_done(gap0=gap0, done=done)
             if new_gap >= target_gap * (1.0 - 1e-12):
                 reached = True

@@ -81,6 +81,9 @@ def test_inertial_number_of_each_wall_move(tiny_run):
     summary, _, curves = read_summary(out)
     loaded = (curves["stage"] > 0) & (curves["pressure_top_pa"] > 0)
     speed = np.where(curves["stage"] == 1, spec.protocol[1].wall_speed, spec.protocol[2].wall_speed)
+    moves = curves["stage"] > 0
+    assert np.array_equal(curves["wall_speed_m_s"][moves], speed[moves])    # no speed-up asked for
+    assert np.isnan(curves["wall_speed_m_s"][~moves]).all()
     rho = spec.material.density * spec.numerics.mass_scaling
     expected = (speed / curves["wall_gap_m"] * spec.material.diameter
                 * np.sqrt(rho / np.where(loaded, curves["pressure_top_pa"], 1.0)))
@@ -92,7 +95,47 @@ def test_inertial_number_of_each_wall_move(tiny_run):
         curves["inertial_number"][on_curve].max(), rel=1e-12)
 
 
-def test_a_deposited_mat_is_at_rest(tmp_path):
+def test_the_wall_speed_at_an_inertial_number_inverts_it():
+    """v = I gap sqrt(P / rho) / D is the speed whose move has inertial number I = (v / gap) D
+    sqrt(rho / P) (GDR MiDi 2004, Eur. Phys. J. E 14:341): the round trip holds to rounding; the
+    sped-up wall never goes below wall_speed (low pressure, no pressure) nor above max_wall_speed."""
+    from engine.protocol import wall_move_speed, wall_speed_at_inertial_number
+
+    gap, d, rho = 3e-4, 18e-6, 1000.0
+    v = wall_speed_at_inertial_number(0.005, gap, d, rho, 4000.0)
+    assert v == pytest.approx(0.005 * 3e-4 * 2.0 / 18e-6, rel=1e-12)          # sqrt(4000 / 1000) = 2
+    assert (v / gap) * d * math.sqrt(rho / 4000.0) == pytest.approx(0.005, rel=1e-12)
+    assert wall_move_speed(0.03125, 0.5, 0.005, gap, d, rho, 4000.0) == pytest.approx(v, rel=1e-12)
+    assert wall_move_speed(0.03125, 0.5, 0.005, gap, d, rho, 10.0) == 0.03125     # I there is lower
+    assert wall_move_speed(0.03125, 0.5, 0.005, gap, d, rho, 0.0) == 0.03125      # nothing to scale by
+    assert wall_move_speed(0.03125, 0.5, None, gap, d, rho, 4000.0) == 0.03125    # no speed-up asked
+    assert wall_move_speed(0.03125, 0.1, 0.005, gap, d, rho, 4000.0) == 0.1       # capped
+
+
+def test_a_sped_up_wall_moves_at_the_inertial_number_of_the_pressure_it_starts_from(tiny_run, tmp_path):
+    """With speed_up_to_inertial_number each move's recorded speed is wall_move_speed of the gap and
+    top pressure the move starts from (the previous row's), and where the mat carries the wall the
+    move goes faster than the floor: the row's recorded inertial number then follows from it."""
+    from engine.protocol import wall_move_speed
+
+    spec, _, deposited = tiny_run
+    doc = {k: v for k, v in TINY.items() if k not in ("network", "protocol")}
+    doc["network"] = {"kind": "result", "path": str(deposited)}
+    doc["protocol"] = [{"kind": "compress", "target_pressure": 3e4, "strain_increment": 0.02,
+                        "wall_speed": 0.1, "speed_up_to_inertial_number": 0.01, "max_wall_speed": 5.0},
+                       {"kind": "unload", "strain_increment": 0.02, "wall_speed": 0.1,
+                        "speed_up_to_inertial_number": 0.01, "max_wall_speed": 5.0}]
+    doc["outputs"] = {"snapshot_every": 0, "plots": False}
+    sped = Spec.model_validate(doc)
+    out = tmp_path / "sped.h5"
+    run_spec(sped, output=str(out), plots=False)
+    _, _, c = read_summary(out)
+    rho, d = sped.material.density * sped.numerics.mass_scaling, sped.material.diameter
+    expected = [wall_move_speed(0.1, 5.0, 0.01, c["wall_gap_m"][k - 1], d, rho, c["pressure_top_pa"][k - 1])
+                for k in range(1, len(c["step"]))]
+    assert np.allclose(c["wall_speed_m_s"][1:], expected, rtol=1e-12)
+    assert c["wall_speed_m_s"].max() > 0.1 * 1.5       # some move started under load and sped up
+
     """The deposit ends only when the mat is at rest: holding it under gravity for another 2e-4 s of
     quasi-static damping (4 holds, ~8 x the settling drag time) moves its SVF by < 0.1 % and its
     contacts per fibre by < 0.3 (one contact of 24 fibres is 0.08). A settle that stopped on a loose

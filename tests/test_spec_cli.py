@@ -104,16 +104,29 @@ def test_a_preset_fills_what_the_spec_leaves_unset_and_is_recorded(tmp_path):
     assert summary["numerics_preset"] == "fast" and summary["numerics_preset_measured"]
 
 
-def test_a_preset_sets_the_wall_speed_of_stages_that_do_not_give_one():
+def test_a_preset_sets_the_move_fields_of_stages_that_do_not_give_them():
     from engine.presets import PRESETS
 
     doc = json.loads((ROOT / "examples" / "thesis_compression.json").read_text())
     doc["numerics"] = {"preset": "balanced"}
     doc["protocol"] = [{"kind": "deposit"}, {"kind": "compress", "target_svf": 0.2},
-                       {"kind": "unload", "wall_speed": 0.1}]
+                       {"kind": "unload", "wall_speed": 0.1, "speed_up_to_inertial_number": None}]
     spec = Spec.model_validate(doc)
-    assert spec.protocol[1].wall_speed == PRESETS["balanced"]["wall_speed"]
-    assert spec.protocol[2].wall_speed == 0.1
+    moves = PRESETS["balanced"]["moves"]
+    assert spec.protocol[1].wall_speed == moves["wall_speed"]
+    assert spec.protocol[1].speed_up_to_inertial_number == moves["speed_up_to_inertial_number"] > 0
+    assert spec.protocol[2].wall_speed == 0.1 and spec.protocol[2].speed_up_to_inertial_number is None
+
+
+def test_a_speed_cap_below_the_wall_speed_is_refused_naming_both_fields():
+    doc = json.loads((ROOT / "examples" / "thesis_compression.json").read_text())
+    doc["protocol"] = [{"kind": "deposit"},
+                       {"kind": "compress", "target_svf": 0.2, "wall_speed": 0.25,
+                        "speed_up_to_inertial_number": 0.01, "max_wall_speed": 0.1}]
+    with pytest.raises(ValidationError) as err:
+        Spec.model_validate(doc)
+    text = str(err.value)
+    assert "protocol.1.compress" in text and "max_wall_speed (0.1 m/s)" in text and "wall_speed (0.25" in text
 
 
 def test_an_unknown_preset_is_refused_with_the_names_allowed():
