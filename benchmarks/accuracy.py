@@ -36,7 +36,9 @@ rows above 100 Pa. ``thesis-like`` (``THESIS_LIKE``) is the 150-fibre, aspect-ra
 it), compressed to 5 kPa in 2 % wall steps and unloaded in 1 % steps, with ``max_overlap_ratio`` 0.3 on
 every point (as in docs/validation.md): d ln P / d ln SVF ~ 27, eight rows above 100 Pa. Its reference
 moves the wall at 1/32 m/s, where ``benchmarks/wall_speed.py`` found the loading curve converged
-(halving 1/16 -> 1/32 m/s moved it by 3.0 % max, 1.7 % RMS); it takes about 1.5 h on one core.
+(halving 1/16 -> 1/32 m/s moved it by 3.0 % max, 1.7 % RMS); it took 8.92 M steps, 78 min on one
+core (2026-12-13). Points with a dict instead of a wall speed set the stages' move fields, such as
+``speed_up_to_inertial_number`` (the wall sped up where the pressure allows).
 
 Runs are cached in ``benchmarks/.cache/accuracy/NAME.h5`` (``accuracy_thesis_like/`` for the second study) (the result files themselves), so the grid can
 be run in parts; ``--fresh`` reruns. Wall-clock comes from each file's summary: compare only runs made on
@@ -141,6 +143,10 @@ THESIS_LIKE_GRID = {
                                                 {"wall_speed": 0.03125, "speed_up_to_inertial_number": 0.005}),
     "safety-0.9-speed-0.0625-inertial-0.01": ({"safety_factor": 0.9}, {},
                                               {"wall_speed": 0.0625, "speed_up_to_inertial_number": 0.01}),
+    "safety-0.9-speed-0.03125-inertial-0.006": ({"safety_factor": 0.9}, {},
+                                                {"wall_speed": 0.03125, "speed_up_to_inertial_number": 0.006}),
+    "safety-0.9-speed-0.03125-inertial-0.008": ({"safety_factor": 0.9}, {},
+                                                {"wall_speed": 0.03125, "speed_up_to_inertial_number": 0.008}),
 }
 
 
@@ -391,11 +397,11 @@ def main():
                                                finite(row["unloaded_svf_rel_error"]))
         rows.append(row)
     front = pareto(rows, study.rank_key)
-    header = f"{'run':<30}{'status':>10}{'wall s':>8}{'Msteps':>8}{'speedup':>9}{ERROR_HEADER}  front"
+    header = f"{'run':<42}{'status':>10}{'wall s':>8}{'Msteps':>8}{'speedup':>9}{ERROR_HEADER}  front"
     print(header)
     print("-" * len(header))
     for r in rows:
-        print(f"{r['name']:<30}{r['status']:>10}{r['wall_clock_s']:>8.1f}{r['steps'] / 1e6:>8.3f}"
+        print(f"{r['name']:<42}{r['status']:>10}{r['wall_clock_s']:>8.1f}{r['steps'] / 1e6:>8.3f}"
               f"{r['speedup_steps']:>8.1f}x{_error_cells(r)}  {'*' if r['name'] in front else ''}")
     print(f"speedup: {args.against}'s steps over the run's (same network, so the same cost per step within "
           "the contact count's effect); wall-clock depends on the machine's load when each ran")
@@ -409,8 +415,9 @@ def main():
                 continue
             e = max(r[study.rank_key], 1e-4)
             ax.scatter(r["sphere_steps"], 100 * e, color="C1" if r["name"] in front else "C0")
-            ax.annotate(r["name"], (r["sphere_steps"], 100 * e), fontsize=7, xytext=(3, 3),
-                        textcoords="offset points")
+            label = r["name"].replace("safety-", "dt ").replace("speed-", "v ").replace("-inertial-", " I ")
+            ax.annotate(label.replace("-", " "), (r["sphere_steps"], 100 * e), fontsize=6.5, xytext=(3, 3),
+                        textcoords="offset points", rotation=20)
         on_front = sorted((r for r in rows if r["name"] in front and r["name"] != args.against),
                           key=lambda r: r["sphere_steps"])
         ax.plot([r["sphere_steps"] for r in on_front], [100 * max(r[study.rank_key], 1e-4) for r in on_front],

@@ -7,10 +7,10 @@ hold the spec after defaults, so the preset's name and every value it filled are
 The numbers come from ``benchmarks/accuracy.py --study thesis-like`` (docs/performance.md, "The
 thesis-like mat", 2026-12-13): the 150-fibre, aspect-ratio-40 mat of ``examples/thesis_like_mat.json``
 (6,000 spheres) deposited once, compressed to 5 kPa in 2 % wall steps and unloaded in 1 % steps; each
-preset's errors are against the slowest real-density run of the study, ``accurate``'s own (dt = 0.5 x
-critical, 1/32 m/s), and docs/performance.md gives them against the study's conservative reference
-too. "P at matched SVF" is the pressure error on the loading rows at the same wall gap above 100 Pa
-(9 rows, 0.1-5.8 kPa), "SVF at P" the largest error of the SVF read at 0.3, 1 and 3 kPa on loading,
+preset's errors are against the study's conservative reference (real density, dt = 0.1 x critical,
+1/32 m/s, KE / elastic < 0.01 and pressures within 2 % on three checks; 8.92 M steps, 78 min on one
+core). "P at matched SVF" is the pressure error on the loading rows at the same wall gap above 100 Pa
+(9 rows, 0.19-5.8 kPa), "SVF at P" the largest error of the SVF read at 0.3, 1 and 3 kPa on loading,
 "unloaded SVF" the error of the SVF at 0.1 kPa on unloading. Two runs of the same numerics whose
 deposits differ by 1e-12 m per sphere agree within 0.11 % in pressure at 1/16 m/s, so these errors are
 the numerics', not chance.
@@ -19,11 +19,12 @@ What sets the cost is the wall: the loading curve converges as the wall slows (h
 m/s moves it by 3 %, 0.5 -> 0.25 m/s by 53 %), and at a slow wall most steps are the wall's travel, so
 the presets differ in wall speed. What sets the error is the moves' inertial number, which falls as
 1 / sqrt(P) at a given speed: ``balanced`` and ``fast`` move the wall at 1/32 and 1/16 m/s where the
-mat is soft and speed it up where the pressure allows, to I = 0.005 and 0.01
-(``speed_up_to_inertial_number``, engine.protocol): for the steps of a uniform 1/16 m/s wall that is
-a third of its pressure error (1.0 % against 3.0 %), and for those of a uniform 1/8 m/s wall less than
-half of it (3.4 % against 7.9 %). dt at 0.9 x critical instead of 0.5 moves the curve by 1.5 % and
-saves 43 % of the steps. Mass scaling does not pay on this mat: x100 at 0.5 m/s took 1.08x the steps
+mat is soft and speed it up where the pressure allows, to I = 0.008 and 0.01
+(``speed_up_to_inertial_number``, engine.protocol): ``balanced`` is then 1.2x cheaper than a uniform
+1/16 m/s wall at 2.6 % instead of 4.5 % (max; RMS 1.6 % against 2.2 %). The largest error, on the
+rows at 0.2-0.35 kPa, is about that of the uniform 1/32 m/s wall at dt 0.5 (2.5 %): no setting of the
+study is within 2 % on every row. dt at 0.9 x critical instead of
+0.5 moves the curve by 1.5 % and saves 43 % of the steps. Mass scaling does not pay on this mat: x100 at 0.5 m/s took 1.08x the steps
 of the 1/16 m/s wall at real density (its unloading relaxations are long) and was 31 % off in
 pressure; and it cannot make a slow wall cheaper, because the moves' inertial number grows as
 sqrt(mass) while dt grows only as fast. (Until 2026-12-13 the presets came from a mat of short fibres,
@@ -35,26 +36,27 @@ PRESETS = {
     "accurate": {
         "numerics": {"safety_factor": 0.5, "mass_scaling": 1.0},
         "moves": {"wall_speed": 0.03125},
-        "measured": "1.38 M steps for the study's cycle (5 kPa and back, deposit not counted); halving "
-                    "the wall speed to it from 1/16 m/s moved the pressure at matched SVF by 3.1 % max, "
-                    "1.7 % RMS, the SVF at 0.3-3 kPa by 0.09 %, the unloaded SVF by 0.31 % "
-                    "(benchmarks/accuracy.py --study thesis-like, 2026-12-13)",
+        "measured": "1.38 M steps for the study's cycle (5 kPa and back, deposit not counted), 6.5x "
+                    "fewer than the study's conservative reference; against it: P at matched SVF max "
+                    "2.5 %, RMS 1.1 %; SVF at 0.3-3 kPa 0.04 %; unloaded SVF 0.11 %; contacts per fibre "
+                    "RMS 1.2 % (benchmarks/accuracy.py --study thesis-like, 2026-12-13)",
     },
     "balanced": {
         "numerics": {"safety_factor": 0.9, "mass_scaling": 1.0},
-        "moves": {"wall_speed": 0.03125, "speed_up_to_inertial_number": 0.005},
-        "measured": "455,000 steps for the study's cycle (3.0x fewer than accurate); against accurate's "
-                    "run: P at matched SVF max 1.0 %, RMS 0.6 %; SVF at 0.3-3 kPa 0.06 %; unloaded SVF "
-                    "0.17 %; contacts per fibre RMS 1.4 % (benchmarks/accuracy.py --study thesis-like, "
+        "moves": {"wall_speed": 0.03125, "speed_up_to_inertial_number": 0.008},
+        "measured": "362,000 steps for the study's cycle, 24.6x fewer than the study's conservative "
+                    "reference (dt 0.1 x critical, 1/32 m/s, strict relaxation; 8.92 M steps); against "
+                    "it: P at matched SVF max 2.6 %, RMS 1.6 %; SVF at 0.3-3 kPa 0.13 %; unloaded SVF "
+                    "0.04 %; contacts per fibre RMS 2.4 % (benchmarks/accuracy.py --study thesis-like, "
                     "2026-12-13)",
     },
     "fast": {
         "numerics": {"safety_factor": 0.9, "mass_scaling": 1.0},
         "moves": {"wall_speed": 0.0625, "speed_up_to_inertial_number": 0.01},
-        "measured": "291,000 steps for the study's cycle (4.7x fewer than accurate); against accurate's "
-                    "run: P at matched SVF max 3.4 %, RMS 2.3 %; SVF at 0.3-3 kPa 0.10 %; unloaded SVF "
-                    "0.63 %; contacts per fibre RMS 2.4 % (benchmarks/accuracy.py --study thesis-like, "
-                    "2026-12-13)",
+        "measured": "291,000 steps for the study's cycle, 30.6x fewer than the study's conservative "
+                    "reference; against it: P at matched SVF max 5.1 %, RMS 2.8 %; SVF at 0.3-3 kPa "
+                    "0.15 %; unloaded SVF 0.52 %; contacts per fibre RMS 3.0 % (benchmarks/accuracy.py "
+                    "--study thesis-like, 2026-12-13)",
     },
 }
 

@@ -269,8 +269,9 @@ class ProtocolRunner:
         Why: the error of the step-and-relax loading is set by the moves' inertial number (GDR MiDi
         2004; da Cruz et al. 2005), not by the speed itself, and I falls as 1 / sqrt(P): a wall slow
         enough where the mat is soft is needlessly slow at high pressure. On the thesis-like mat a
-        1/32 m/s wall sped up to I = 0.005 took the steps of a uniform 1/16 m/s wall at a third of
-        its pressure error (docs/performance.md)."""
+        1/32 m/s wall sped up to I = 0.008 took fewer steps than a uniform 1/16 m/s wall (24.6x
+        against 20.8x fewer than the conservative reference) at 2.6 % instead of 4.5 % in pressure
+        at matched SVF (docs/performance.md)."""
         density = self.spec.material.density * self.spec.numerics.mass_scaling
         diameter = 2.0 * float(self.sim.particles.radius.max())
         return wall_move_speed(stage.wall_speed, stage.max_wall_speed, stage.speed_up_to_inertial_number,
