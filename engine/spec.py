@@ -217,6 +217,16 @@ class DepositStage(_Strict):
     max_steps: int = Field(5_000_000, ge=1, le=10**10, description="cap on each of fall and settle")
 
 
+#: The speed-up fields of compress and unload stages (engine.protocol.move_speed), declared once.
+_SPEED_UP = Field(
+    None, gt=0, le=1, description="null: the wall moves at wall_speed throughout. A number I: where "
+    "the top pressure P allows, each move goes faster than wall_speed, at the speed whose inertial "
+    "number (v / gap) D sqrt(rho / P) (P at the move's start, rho with mass scaling) is I, up to "
+    "max_wall_speed; wall_speed stays the floor where P is low (engine.protocol, docs/performance.md)")
+_MAX_WALL_SPEED = Field(0.5, gt=0, le=50, description="cap on a sped-up wall, m/s (with "
+                        "speed_up_to_inertial_number; at least wall_speed)")
+
+
 def _check_speed_cap(stage):
     if stage.speed_up_to_inertial_number is not None and stage.max_wall_speed < stage.wall_speed:
         raise ValueError(f"max_wall_speed ({stage.max_wall_speed} m/s) must be at least wall_speed "
@@ -237,13 +247,8 @@ class CompressStage(_Strict):
                               "the default halving it moves the pressure at a given SVF by < 5 % (3.0 % "
                               "max on the thesis-like mat, docs/validation.md); 0.5 m/s is 1.7x cheaper "
                               "but 54 % off in pressure at matched SVF (docs/performance.md)")
-    speed_up_to_inertial_number: float | None = Field(
-        None, gt=0, le=1, description="null: the wall moves at wall_speed throughout. A number I: where "
-        "the top pressure P allows, each move goes faster than wall_speed, at the speed whose inertial "
-        "number (v / gap) D sqrt(rho / P) (P at the move's start, rho with mass scaling) is I, up to "
-        "max_wall_speed; wall_speed stays the floor where P is low (engine.protocol, docs/performance.md)")
-    max_wall_speed: float = Field(0.5, gt=0, le=50, description="cap on a sped-up wall, m/s (with "
-                                  "speed_up_to_inertial_number; at least wall_speed)")
+    speed_up_to_inertial_number: float | None = _SPEED_UP
+    max_wall_speed: float = _MAX_WALL_SPEED
     max_svf: float = Field(0.6, gt=0, lt=1, description="never compress beyond this SVF")
     max_increments: int = Field(1000, ge=1, le=100_000)
 
@@ -264,13 +269,8 @@ class UnloadStage(_Strict):
     strain_increment: float = Field(0.02, gt=0, le=0.5, description="wall step / gap at the stage start")
     wall_speed: float = Field(0.0625, gt=0, le=50, description="top wall speed during a step, m/s (the "
                               "compression's default, for the same reason)")
-    speed_up_to_inertial_number: float | None = Field(
-        None, gt=0, le=1, description="null: the wall moves at wall_speed throughout. A number I: where "
-        "the top pressure P allows, each move goes faster than wall_speed, at the speed whose inertial "
-        "number (v / gap) D sqrt(rho / P) (P at the move's start, rho with mass scaling) is I, up to "
-        "max_wall_speed; wall_speed stays the floor where P is low (engine.protocol, docs/performance.md)")
-    max_wall_speed: float = Field(0.5, gt=0, le=50, description="cap on a sped-up wall, m/s (with "
-                                  "speed_up_to_inertial_number; at least wall_speed)")
+    speed_up_to_inertial_number: float | None = _SPEED_UP
+    max_wall_speed: float = _MAX_WALL_SPEED
     max_increments: int = Field(1000, ge=1, le=100_000)
 
     @model_validator(mode="after")
