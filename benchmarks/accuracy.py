@@ -382,7 +382,9 @@ def main():
     for name in (n for n in list(study.grid) + cached_perturbed(study) if os.path.exists(study.path(n))):
         cur, summary = curves(study.path(name))
         numerics, quasi_static, speed = study.grid[split_name(study, name)[0]]
-        row = {"name": name, "numerics": numerics, "quasi_static": quasi_static, "wall_speed_m_s": speed,
+        moves = speed if isinstance(speed, dict) else {"wall_speed": speed}
+        row = {"name": name, "numerics": numerics, "quasi_static": quasi_static,
+               "wall_speed_m_s": moves["wall_speed"], "moves": moves,
                "status": summary["status"], "reason": summary["reason"], "wall_clock_s": summary["wall_clock_s"],
                "steps": summary["steps"] - deposit_steps,
                "sphere_steps": (summary["steps"] - deposit_steps) * summary["spheres"], "dt_s": summary["dt_s"],
