@@ -31,17 +31,17 @@ against the reference below that floor cannot be told from chance on this networ
 
 **Two studies** (``--study``). ``short-fibre`` (the default, above) is cheap but barely poses the
 pressure comparison: its loading curve is so steep (d ln P / d ln SVF ~ 70) that the reference has three
-rows above 100 Pa. ``thesis-like`` (``THESIS_LIKE``) is the 150-fibre, aspect-ratio-40 mat of
+rows above 100 Pa. ``thesis-like`` (``THESIS_LIKE_GRID``) is the 150-fibre, aspect-ratio-40 mat of
 ``examples/thesis_like_mat.json`` (6,000 spheres; the deposit of ``benchmarks/wall_speed.py``, shared with
 it), compressed to 5 kPa in 2 % wall steps and unloaded in 1 % steps, with ``max_overlap_ratio`` 0.3 on
-every point (as in docs/validation.md): d ln P / d ln SVF ~ 27, eight rows above 100 Pa. Its reference
+every point (as in docs/validation.md): d ln P / d ln SVF ~ 27, nine rows above 100 Pa. Its reference
 moves the wall at 1/32 m/s, where ``benchmarks/wall_speed.py`` found the loading curve converged
 (halving 1/16 -> 1/32 m/s moved it by 3.0 % max, 1.7 % RMS); it took 8.92 M steps, 78 min on one
 core (2026-12-13). Points with a dict instead of a wall speed set the stages' move fields, such as
 ``speed_up_to_inertial_number`` (the wall sped up where the pressure allows).
 
-Runs are cached in ``benchmarks/.cache/accuracy/NAME.h5`` (``accuracy_thesis_like/`` for the second study) (the result files themselves), so the grid can
-be run in parts; ``--fresh`` reruns. Wall-clock comes from each file's summary: compare only runs made on
+Runs are cached as their result files, ``benchmarks/.cache/accuracy/NAME.h5`` (``accuracy_thesis_like/``
+for the second study), so the grid can be run in parts; ``--fresh`` reruns. Wall-clock comes from each file's summary: compare only runs made on
 the same machine under the same load.
 """
 import argparse
@@ -226,16 +226,22 @@ def ensure_deposit(study, fresh=False):
     return path
 
 
+def moves_of(entry):
+    """The compress and unload stages' move fields of a grid entry (its third item: a wall speed in
+    m/s, or a dict of move fields such as ``speed_up_to_inertial_number``)."""
+    speed = entry[2]
+    return dict(speed) if isinstance(speed, dict) else {"wall_speed": speed}
+
+
 def spec_of(study, name):
     from engine.spec import Spec
 
     base, perturbation = split_name(study, name)
-    numerics, quasi_static, speed = study.grid[base]
+    numerics, quasi_static, _ = study.grid[base]
     doc = {k: study.network[k] for k in ("box", "material", "body", "outputs", "seed") if k in study.network}
     doc["network"] = {"kind": "result", "path": deposit_path(study) if perturbation is None
                       else ensure_perturbed_deposit(study, perturbation)}
-    moves = speed if isinstance(speed, dict) else {"wall_speed": speed}
-    doc["protocol"] = [dict(stage, **moves) for stage in study.protocol]
+    doc["protocol"] = [dict(stage, **moves_of(study.grid[base])) for stage in study.protocol]
     doc["numerics"] = dict(study.base_numerics, **numerics, quasi_static=quasi_static)
     return Spec.model_validate(doc)
 
@@ -381,8 +387,8 @@ def main():
     # The table covers every cached point, also those run in earlier parts.
     for name in (n for n in list(study.grid) + cached_perturbed(study) if os.path.exists(study.path(n))):
         cur, summary = curves(study.path(name))
-        numerics, quasi_static, speed = study.grid[split_name(study, name)[0]]
-        moves = speed if isinstance(speed, dict) else {"wall_speed": speed}
+        entry = study.grid[split_name(study, name)[0]]
+        numerics, quasi_static, moves = entry[0], entry[1], moves_of(entry)
         row = {"name": name, "numerics": numerics, "quasi_static": quasi_static,
                "wall_speed_m_s": moves["wall_speed"], "moves": moves,
                "status": summary["status"], "reason": summary["reason"], "wall_clock_s": summary["wall_clock_s"],
