@@ -38,7 +38,11 @@ every point (as in docs/validation.md): d ln P / d ln SVF ~ 27, nine rows above 
 moves the wall at 1/32 m/s, where ``benchmarks/wall_speed.py`` found the loading curve converged
 (halving 1/16 -> 1/32 m/s moved it by 3.0 % max, 1.7 % RMS); it took 8.92 M steps, 78 min on one
 core (2026-12-13). Points with a dict instead of a wall speed set the stages' move fields, such as
-``speed_up_to_inertial_number`` (the wall sped up where the pressure allows).
+``speed_up_to_inertial_number`` (the wall sped up where the pressure allows). The ``balanced-*`` points
+are ``balanced`` with one relaxation criterion tightened or its dt halved, and ``balanced-check-*`` its
+twins whose relaxation checks fall every 400-600 steps instead of 500: the spread over those twins
+(``path_noise``, printed before the table and kept in the JSON) is the path noise of the mat, which
+the 1e-12 m twins of the noise floor, staying on one path, do not show.
 
 Runs are cached as their result files, ``benchmarks/.cache/accuracy/NAME.h5`` (``accuracy_thesis_like/``
 for the second study), so the grid can be run in parts; ``--fresh`` reruns. Wall-clock comes from each file's summary: compare only runs made on
@@ -125,6 +129,7 @@ PERTURBATION_M = 1e-12
 #: compress and unload stages' move fields), every point with
 #: THESIS_LIKE_NUMERICS under its own overrides. Names follow GRID's; the reference is slower.
 THESIS_LIKE_NUMERICS = {"max_overlap_ratio": 0.3}
+BALANCED_MOVES = {"wall_speed": 0.03125, "speed_up_to_inertial_number": 0.008}    # engine.presets
 THESIS_LIKE_GRID = {
     "reference": ({"safety_factor": 0.1}, STRICT, 0.03125),
     "speed-0.5": ({}, {}, 0.5),           # the default until 2026-12-13; "speed-0.0625" is the default now
@@ -147,6 +152,21 @@ THESIS_LIKE_GRID = {
                                                 {"wall_speed": 0.03125, "speed_up_to_inertial_number": 0.006}),
     "safety-0.9-speed-0.03125-inertial-0.008": ({"safety_factor": 0.9}, {},
                                                 {"wall_speed": 0.03125, "speed_up_to_inertial_number": 0.008}),
+    # `balanced` with one relaxation criterion tightened at a time, and at the default dt: which of the
+    # reference's differences leaves the rows at 0.2-0.35 kPa 2-2.7 % off.
+    "balanced-ptol-0.03": ({"safety_factor": 0.9}, {"pressure_tolerance": 0.03}, BALANCED_MOVES),
+    "balanced-ptol-0.02": ({"safety_factor": 0.9}, {"pressure_tolerance": 0.02}, BALANCED_MOVES),
+    "balanced-ke-0.03": ({"safety_factor": 0.9}, {"ke_ratio": 0.03}, BALANCED_MOVES),
+    "balanced-strict": ({"safety_factor": 0.9}, STRICT, BALANCED_MOVES),
+    "balanced-safety-0.5": ({}, {}, BALANCED_MOVES),
+    "accurate-ptol-0.03": ({}, {"pressure_tolerance": 0.03}, 0.03125),
+    # `balanced` with its relaxation checks 100 steps more or less often: a change with no quasi-static
+    # meaning that ends each relaxation at a slightly different step, so the spread of the curve over
+    # such twins is the path noise of one 150-fibre mat (the 1e-12 m twin stays on the same path).
+    "balanced-check-400": ({"safety_factor": 0.9}, {"check_every": 400}, BALANCED_MOVES),
+    "balanced-check-600": ({"safety_factor": 0.9}, {"check_every": 600}, BALANCED_MOVES),
+    "balanced-check-450": ({"safety_factor": 0.9}, {"check_every": 450}, BALANCED_MOVES),
+    "balanced-check-550": ({"safety_factor": 0.9}, {"check_every": 550}, BALANCED_MOVES),
 }
 
 
@@ -348,6 +368,50 @@ def noise_floor(study):
     return rows
 
 
+#: Twins of `balanced` that differ only in ``check_every`` (THESIS_LIKE_GRID): the first is the twin
+#: the others are compared with.
+PATH_TWINS = ("safety-0.9-speed-0.03125-inertial-0.008", "balanced-check-400", "balanced-check-450",
+              "balanced-check-550", "balanced-check-600")
+
+
+def path_noise(study, reference_name):
+    """The spread of the loading curve over PATH_TWINS (the cached ones, at least two): each twin
+    against the first, and per matched row the standard deviation of the pressure over the twins
+    (relative to their mean) and the twins' mean against ``reference_name``'s. Printed as a table;
+    returned as JSON (None with fewer than two twins cached)."""
+    names = [n for n in PATH_TWINS if n in study.grid and os.path.exists(study.path(n))]
+    if len(names) < 2 or not os.path.exists(study.path(reference_name)):
+        return None
+    loads = {n: curves(study.path(n))[0] for n in names}
+    first = loads[names[0]]
+    pairs = [dict(name=n, twin=names[0], **errors(loads[n], first)) for n in names[1:]]
+    phi_r, p_r, _ = curves(study.path(reference_name))[0]["load"]
+    rows = []
+    for m in range(phi_r.shape[0]):
+        p = []
+        for n in names:
+            phi, pn, _ = loads[n]["load"]
+            k = np.nonzero(np.abs(phi / phi_r[m] - 1.0) < MATCH_SVF)[0]
+            if k.size:
+                p.append(pn[k[0]])
+        if len(p) == len(names) and p_r[m] > P_FLOOR and min(p) > P_FLOOR:
+            p = np.array(p)
+            rows.append({"svf": float(phi_r[m]), "pressure_reference_pa": float(p_r[m]),
+                         "twins_rel_std": float(np.std(p, ddof=1) / np.mean(p)),
+                         "twins_mean_rel_error": float(np.mean(p) / p_r[m] - 1.0)})
+    header = f"{'path noise: twin vs ' + names[0]:<60}{'rows':>6}{ERROR_HEADER}"
+    print(header)
+    print("-" * len(header))
+    for r in pairs:
+        print(f"{r['name']:<60}{r['matched_rows']:>6}{_error_cells(r)}")
+    print(f"per row over the {len(names)} twins: SVF, {reference_name}'s P, twins' std / mean, twins' mean vs {reference_name}")
+    for r in rows:
+        print(f"  {r['svf']:.5f} {r['pressure_reference_pa']:9.1f} Pa {100 * r['twins_rel_std']:7.2f}%"
+              f" {100 * r['twins_mean_rel_error']:+8.2f}%")
+    print("(twins differ only in check_every, the steps between relaxation checks: no quasi-static meaning)\n")
+    return {"twins": names, "pairs": pairs, "rows": rows}
+
+
 def pareto(rows, key="worst_error"):
     """Names on the front: completed runs that no other completed run beats on both cost (sphere-steps)
     and worst error (``key``: of the SVF readings, or with pressure at matched SVF)."""
@@ -380,6 +444,7 @@ def main():
     noise = noise_floor(study)
     if not os.path.exists(study.path(args.against)):
         raise SystemExit(f"no {args.against} run yet: run --only {args.against} to get the errors against it")
+    paths_noise = path_noise(study, args.against)
     ref_curves, ref_summary = curves(study.path(args.against))
     deposit_steps = curves(deposit_path(study))[1]["steps"]      # step counts go on from the deposit's
     ref_steps = ref_summary["steps"] - deposit_steps
@@ -444,9 +509,10 @@ def main():
         fig.tight_layout()
         fig.savefig(args.plot, dpi=120)
     if args.json:
-        with open(args.json, "w") as fh:
+        with open(args.json + ".tmp", "w") as fh:
             json.dump({"study": study.name, "against": args.against, "rows": rows, "pareto_front": front,
-                       "noise_floor": noise}, fh, indent=1)
+                       "noise_floor": noise, "path_noise": paths_noise}, fh, indent=1)
+        os.replace(args.json + ".tmp", args.json)
     for r in rows:
         print(json.dumps(r))
 

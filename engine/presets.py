@@ -23,7 +23,9 @@ mat is soft and speed it up where the pressure allows, to I = 0.008 and 0.01
 (``speed_up_to_inertial_number``, engine.protocol): ``balanced`` is then 1.2x cheaper than a uniform
 1/16 m/s wall at 2.6 % instead of 4.5 % (max; RMS 1.6 % against 2.2 %). The largest error, on the
 rows at 0.2-0.35 kPa, is about that of the uniform 1/32 m/s wall at dt 0.5 (2.5 %): no setting of the
-study is within 2 % on every row. dt at 0.9 x critical instead of
+study is within 2 % on every row, tightening ``balanced``'s relaxation criteria or its dt does not
+bring it there, and twins of ``balanced`` whose relaxation checks fall 100 steps apart differ by up to
+1.9 % on a row (the path noise of a 150-fibre mat; docs/performance.md). dt at 0.9 x critical instead of
 0.5 moves the curve by 1.5 % and saves 43 % of the steps. Mass scaling does not pay on this mat: x100 at 0.5 m/s took 1.08x the steps
 of the 1/16 m/s wall at real density (its unloading relaxations are long) and was 31 % off in
 pressure; and it cannot make a slow wall cheaper, because the moves' inertial number grows as
@@ -46,9 +48,10 @@ PRESETS = {
         "moves": {"wall_speed": 0.03125, "speed_up_to_inertial_number": 0.008},
         "measured": "362,000 steps for the study's cycle, 24.6x fewer than the study's conservative "
                     "reference (dt 0.1 x critical, 1/32 m/s, strict relaxation; 8.92 M steps); against "
-                    "it: P at matched SVF max 2.6 %, RMS 1.6 %; SVF at 0.3-3 kPa 0.13 %; unloaded SVF "
-                    "0.04 %; contacts per fibre RMS 2.4 % (benchmarks/accuracy.py --study thesis-like, "
-                    "2026-12-13)",
+                    "it: P at matched SVF max 2.6 %, RMS 1.6 % (over five twins whose relaxation "
+                    "checks fall 400-600 steps apart: max 2.5-3.9 %, RMS 1.5-2.1 %); SVF at 0.3-3 kPa "
+                    "0.13 %; unloaded SVF 0.04 %; contacts per fibre RMS 2.4 % (benchmarks/accuracy.py "
+                    "--study thesis-like, 2026-12-13)",
     },
     "fast": {
         "numerics": {"safety_factor": 0.9, "mass_scaling": 1.0},
