@@ -339,6 +339,15 @@ def _error_cells(r):
             f"{_pct(r.get('contacts_rms_rel_error'))}")
 
 
+def _print_pairs(title, width, rows, label):
+    """A table of run-against-twin error rows, each labelled ``label(row)``."""
+    header = f"{title:<{width}}{'rows':>6}{ERROR_HEADER}"
+    print(header)
+    print("-" * len(header))
+    for r in rows:
+        print(f"{label(r):<{width}}{r['matched_rows']:>6}{_error_cells(r)}")
+
+
 def cached_perturbed(study):
     if not os.path.isdir(study.cache):
         return []
@@ -359,11 +368,7 @@ def noise_floor(study):
             continue
         rows.append(dict(name=name, twin=base, perturbation_m=PERTURBATION_M, **errors(cur, ref)))
     if rows:
-        header = f"{'noise floor: run vs twin':<44}{'rows':>6}{ERROR_HEADER}"
-        print(header)
-        print("-" * len(header))
-        for r in rows:
-            print(f"{r['name'] + ' vs ' + r['twin']:<44}{r['matched_rows']:>6}{_error_cells(r)}")
+        _print_pairs("noise floor: run vs twin", 44, rows, lambda r: f"{r['name']} vs {r['twin']}")
         print(f"(each twin pair differs only by a random {PERTURBATION_M:g} m move of every sphere before loading)\n")
     return rows
 
@@ -399,11 +404,7 @@ def path_noise(study, reference_name):
             rows.append({"svf": float(phi_r[m]), "pressure_reference_pa": float(p_r[m]),
                          "twins_rel_std": float(np.std(p, ddof=1) / np.mean(p)),
                          "twins_mean_rel_error": float(np.mean(p) / p_r[m] - 1.0)})
-    header = f"{'path noise: twin vs ' + names[0]:<60}{'rows':>6}{ERROR_HEADER}"
-    print(header)
-    print("-" * len(header))
-    for r in pairs:
-        print(f"{r['name']:<60}{r['matched_rows']:>6}{_error_cells(r)}")
+    _print_pairs(f"path noise: twin vs {names[0]}", 60, pairs, lambda r: r["name"])
     print(f"per row over the {len(names)} twins: SVF, {reference_name}'s P, twins' std / mean, twins' mean vs {reference_name}")
     for r in rows:
         print(f"  {r['svf']:.5f} {r['pressure_reference_pa']:9.1f} Pa {100 * r['twins_rel_std']:7.2f}%"
