@@ -31,6 +31,8 @@ ROOT = os.path.dirname(HERE)
 sys.path.insert(0, ROOT)
 sys.path.insert(0, HERE)
 
+from wall_speed import _run  # noqa: E402  (runs a spec document in a child process, for --jobs)
+
 CACHE = os.path.join(HERE, ".cache", "reversibility")
 TARGET_PA = 5e3
 #: name -> overrides of spec blocks (merged into the block), on top of the balanced cycle
@@ -54,13 +56,6 @@ def cycle_spec(overrides, deposit):
     for block, fields in overrides.items():
         spec[block] = {**spec.get(block, {}), **fields}
     return spec
-
-
-def _run(spec_doc, path):
-    """Run a spec document to ``path`` in a child process (so two runs use two cores)."""
-    from engine.runner import run_spec
-    from engine.spec import Spec
-    return run_spec(Spec.model_validate(spec_doc), output=path, plots=False).summary["status"]
 
 
 def row_of(name, path, deposit_steps):

@@ -39,6 +39,14 @@ BRAKE_CHECK = 200     # steps between overlap checks while a wall moves
 BRAKE_OVERLAP = 0.6   # a moving wall stops when the largest overlap passes this x the guard limit
 
 
+def inertial_number_of_move(wall_speed, gap, diameter, density, pressure):
+    """I = (v / gap) D sqrt(rho / P) of a wall move (GDR MiDi 2004, Eur. Phys. J. E 14:341; da Cruz
+    et al. 2005, Phys. Rev. E 72:021309); NaN without a speed, a gap or a positive pressure."""
+    if not (wall_speed and gap > 0 and pressure > 0):
+        return math.nan
+    return wall_speed / gap * diameter * math.sqrt(density / pressure)
+
+
 def wall_speed_at_inertial_number(inertial_number, gap, diameter, density, pressure):
     """The wall speed v whose move has inertial number I = (v / gap) D sqrt(rho / P) (GDR MiDi 2004,
     Eur. Phys. J. E 14:341; da Cruz et al. 2005, Phys. Rev. E 72:021309): v = I gap sqrt(P / rho) / D.
@@ -272,10 +280,14 @@ class ProtocolRunner:
         1/32 m/s wall sped up to I = 0.008 took fewer steps than a uniform 1/16 m/s wall (24.6x
         against 20.8x fewer than the conservative reference) at 2.6 % instead of 4.5 % in pressure
         at matched SVF (docs/performance.md)."""
-        density = self.spec.material.density * self.spec.numerics.mass_scaling
-        diameter = 2.0 * float(self.sim.particles.radius.max())
         return wall_move_speed(stage.wall_speed, stage.max_wall_speed, stage.speed_up_to_inertial_number,
-                               gap, diameter, density, self.pressures()[0])
+                               gap, *self._inertia_scales(), self.pressures()[0])
+
+    def _inertia_scales(self):
+        """(D, rho) of the inertial number: the largest sphere's diameter and the density the dynamics
+        has (mass scaling included)."""
+        return (2.0 * float(self.sim.particles.radius.max()),
+                self.spec.material.density * self.spec.numerics.mass_scaling)
 
     def inertial_number(self, wall_speed, gap, pressure):
         """I = (v / gap) D sqrt(rho / P) of the wall's move into this row (GDR MiDi 2004, Eur. Phys. J.
@@ -283,11 +295,7 @@ class ProtocolRunner:
         of density rho (mass scaling included: that is the inertia the dynamics has) takes to move
         by its diameter under the pressure P. Quasi-static loading needs I << 1 (dense flow starts
         near 1e-2); docs/performance.md measures what it costs in pressure error."""
-        if not (wall_speed and gap > 0 and pressure > 0):
-            return math.nan
-        density = self.spec.material.density * self.spec.numerics.mass_scaling
-        diameter = 2.0 * float(self.sim.particles.radius.max())
-        return wall_speed / gap * diameter * math.sqrt(density / pressure)
+        return inertial_number_of_move(wall_speed, gap, *self._inertia_scales(), pressure)
 
     def measure(self, relax_steps=0, converged=True, confined=True, wall_speed=None):
         sim = self.sim
