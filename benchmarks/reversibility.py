@@ -11,14 +11,18 @@ This asks which part of the scene the irreversibility comes from: from the depos
 each variant of ``VARIANTS`` compresses to 5 kPa in 2 % wall steps, unloads in 1 % steps until the
 wall loses contact and compresses to 5 kPa again, under the ``balanced`` preset and
 ``max_overlap_ratio`` 0.3, changing one thing against ``balanced``: the amplified deposit gravity
-(x20) replaced by real gravity for the cycle, or the fibre-fibre friction switched off. The numerics'
-share is read off the accuracy study instead (its reference's own loading and unloading, at dt 0.1 x
-critical, 1/32 m/s and strict relaxation).
+(x20) replaced by real gravity for the cycle, the fibre-fibre friction switched off for the cycle, or
+the deposit itself (``MATS``): the same fibres at the same areal density in a box 1.41x or 2x as wide
+(the thesis-like box is 1.25 fibre lengths wide, the thesis' 5), or deposited without friction. The
+numerics' share is read off the accuracy study instead (its reference's own loading and unloading, at
+dt 0.1 x critical, 1/32 m/s and strict relaxation).
 
 Per variant: the unloaded SVF per loading (read at 0.1 kPa, ``engine.analysis.summarize``), its change,
-and the contacts retrace (RMS and largest relative difference on the unloading rows above 10 Pa).
-Runs are cached in ``benchmarks/.cache/reversibility/``; ``--fresh`` reruns. About 5 minutes per
-variant on one core; the frictionless one about 20 (its mat sinks further and relaxes longer).
+and the contacts retrace (RMS and largest relative difference on the unloading rows above 10 Pa); per
+deposit, its settled SVF and its contacts per fibre counted three ways (``contact_counts``) against
+Toll's equation (issue 3: within 15 %). Runs are cached in ``benchmarks/.cache/reversibility/``;
+``--fresh`` reruns the cycles. About 5 minutes per variant on one core; the frictionless ones about 20
+(the mat sinks further and relaxes longer); the 2x box 4x as long, deposit included.
 """
 import argparse
 import concurrent.futures
@@ -35,18 +39,51 @@ from wall_speed import _run  # noqa: E402  (runs a spec document in a child proc
 
 CACHE = os.path.join(HERE, ".cache", "reversibility")
 TARGET_PA = 5e3
-#: name -> overrides of spec blocks (merged into the block), on top of the balanced cycle
+#: mat name -> its deposit: ``scale`` (box side / the thesis-like mat's 0.9 mm) and ``count`` (fibres) put
+#: the same fibres at the same areal density (so the same mat thickness) in a wider periodic box: the
+#: thesis' mats are 5 fibre lengths wide (2 mm fibres in 1 cm), the thesis-like one 1.25; ``material``
+#: overrides the deposit's material block.
+MATS = {
+    "thesis-like": {"scale": 1.0, "count": 150},
+    "box-1.41x": {"scale": 2.0**0.5, "count": 300},
+    "box-2x": {"scale": 2.0, "count": 600},
+    "frictionless-deposit": {"scale": 1.0, "count": 150, "material": {"friction": 0.0}},
+}
+#: name -> overrides of spec blocks (merged into the block), on top of the balanced cycle; the key "mat"
+#: names the deposit (default thesis-like)
 VARIANTS = {
     "balanced": {},
     "real-gravity": {"body": {"gravity": [0.0, 0.0, -9.81]}},
     "frictionless": {"material": {"friction": 0.0}},
+    "box-1.41x": {"mat": "box-1.41x"},
+    "box-2x": {"mat": "box-2x"},
+    "frictionless-deposit": {"mat": "frictionless-deposit", "material": {"friction": 0.0}},
 }
 
 
-def cycle_spec(overrides, deposit):
+def mat_deposit_spec(mat):
+    """The thesis-like deposit spec with the box side scaled and the fibre count set (``MATS``)."""
     import wall_speed
 
+    mat = MATS[mat]
     spec = wall_speed.deposit_spec()
+    lx, ly, lz = spec["box"]["length"]
+    spec["box"] = {**spec["box"], "length": [lx * mat["scale"], ly * mat["scale"], lz]}
+    spec["network"]["fibres"]["count"] = mat["count"]
+    spec["material"] = {**spec.get("material", {}), **mat.get("material", {})}
+    return spec
+
+
+def mat_deposit_path(mat):
+    import wall_speed
+
+    if mat == "thesis-like":
+        return os.path.join(wall_speed.CACHE, "deposit.h5")
+    return os.path.join(CACHE, f"deposit-{mat}.h5")
+
+
+def cycle_spec(overrides, deposit):
+    spec = mat_deposit_spec(overrides.get("mat", "thesis-like"))
     spec["network"] = {"kind": "result", "path": deposit}
     spec["numerics"] = {"max_overlap_ratio": 0.3, "preset": "balanced"}
     spec["protocol"] = [
@@ -54,17 +91,34 @@ def cycle_spec(overrides, deposit):
         {"kind": "unload", "strain_increment": 0.01},
         {"kind": "compress", "target_pressure": TARGET_PA, "strain_increment": 0.02}]
     for block, fields in overrides.items():
+        if block == "mat":
+            continue
         spec[block] = {**spec.get(block, {}), **fields}
     return spec
 
 
-def row_of(name, path, deposit_steps):
+def _deposit_and_cycle(name, path):
+    """Make the variant's deposit if it is not there yet, then run its cycle (in a child process)."""
+    mat = VARIANTS[name].get("mat", "thesis-like")
+    deposit = mat_deposit_path(mat)
+    if not os.path.exists(deposit):
+        _run(mat_deposit_spec(mat), deposit)
+    return _run(cycle_spec(VARIANTS[name], deposit), path)
+
+
+def row_of(name, path):
+    import wall_speed
     from engine.results import read_summary
 
     summary, _, _ = read_summary(path)
+    deposit_path = mat_deposit_path(VARIANTS[name].get("mat", "thesis-like"))
+    deposit, _ = wall_speed.curve(deposit_path)
+    deposit_steps = deposit["steps"]
     unload = next(s for s in summary["stages"] if s["kind"] == "unload")
     return {"name": name, "overrides": VARIANTS[name], "status": summary["status"],
             "steps": summary["steps"] - deposit_steps,
+            "fibres": MATS[VARIANTS[name].get("mat", "thesis-like")]["count"],
+            "deposit": deposit_row(deposit, deposit_path),
             "unloaded_svf_per_loading": summary["unloaded_svf_per_loading"],
             "unloaded_svf_change": summary["unloaded_svf_change"][0] if summary["unloaded_svf_change"] else None,
             "contacts_retrace_rows": unload.get("contacts_retrace_rows"),
@@ -72,8 +126,64 @@ def row_of(name, path, deposit_steps):
             "contacts_retrace_max_abs": unload.get("contacts_retrace_max_abs")}
 
 
+#: Two touching sphere pairs of the same two fibres belong to one contact point when their indices
+#: along both fibres are within this many spheres of each other.
+POINT_GAP_SPHERES = 3
+
+
+def contact_counts(path):
+    """Contacts per fibre of a result's final state, counted three ways: the fibres each touches (the
+    engine's, the thesis' definition), contact points (runs of touching sphere pairs between one pair of
+    fibres, split where the index along either fibre jumps by more than POINT_GAP_SPHERES: what Toll's
+    equation counts for fibres that may cross twice), and touching sphere pairs."""
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    from engine.results import read_final_state
+
+    state, scene = read_final_state(path)
+    box = np.asarray(scene["box_length"], dtype=float)
+    periodic = np.asarray(scene["periodic"], dtype=bool)
+    pos = state["particles/position"].copy()
+    pos[:, periodic] %= box[periodic]
+    # cKDTree is periodic in every axis or none: the open axis gets a period far beyond the mat.
+    pos[:, ~periodic] -= pos[:, ~periodic].min(axis=0)
+    period = np.where(periodic, box, 10.0 * (pos.max(axis=0) + 1e-3))
+    radius, fibre, index = scene["radius"], scene["fibre_id"], scene["index_in_fibre"]
+    pairs = cKDTree(pos, boxsize=period).query_pairs(2.0 * radius.max(), output_type="ndarray")
+    d = pos[pairs[:, 0]] - pos[pairs[:, 1]]
+    d -= period * np.round(d / period)
+    touching = np.sqrt((d**2).sum(axis=1)) < radius[pairs[:, 0]] + radius[pairs[:, 1]]
+    pairs = pairs[touching & (fibre[pairs[:, 0]] != fibre[pairs[:, 1]])]
+    n_fibres = int(fibre.max()) + 1
+    by_fibre_pair = {}
+    for a, b in pairs:
+        if fibre[a] > fibre[b]:
+            a, b = b, a
+        by_fibre_pair.setdefault((fibre[a], fibre[b]), []).append((index[a], index[b]))
+    points = 0
+    for members in by_fibre_pair.values():
+        runs = []
+        for ia, ib in sorted(members):
+            run = next((r for r in runs if any(abs(ia - xa) <= POINT_GAP_SPHERES and abs(ib - xb) <= POINT_GAP_SPHERES
+                                               for xa, xb in r)), None)
+            (run.append((ia, ib)) if run is not None else runs.append([(ia, ib)]))
+        points += len(runs)
+    return {"fibres_touched": 2.0 * len(by_fibre_pair) / n_fibres, "contact_points": 2.0 * points / n_fibres,
+            "sphere_pairs": 2.0 * len(pairs) / n_fibres}
+
+
+def deposit_row(summary, path):
+    """The deposit's settled state: steps, SVF (and bulk SVF), contacts per fibre (``contact_counts``)
+    against Toll's count."""
+    final = next(s for s in summary["stages"] if s["kind"] == "deposit")["final"]
+    return {**contact_counts(path),"steps": summary["steps"], "settled_svf": summary["settled_svf"], "settled_bulk_svf": final["bulk_svf"],
+            "contacts_per_fibre": summary["deposited_contacts_per_fibre"],
+            "toll_contacts_per_fibre": summary["deposited_toll_contacts_per_fibre"],
+            "toll_f": final["toll_f"], "toll_g": final["toll_g"]}
+
+
 def main():
-    import wall_speed
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--only", help="comma-separated variants (default: all)")
@@ -85,19 +195,22 @@ def main():
     unknown = [n for n in names if n not in VARIANTS]
     if unknown:
         raise SystemExit(f"unknown variant(s) {', '.join(unknown)}; known: {', '.join(VARIANTS)}")
-    deposit = os.path.join(wall_speed.CACHE, "deposit.h5")
-    if not os.path.exists(deposit):
-        os.makedirs(wall_speed.CACHE, exist_ok=True)
-        _run(wall_speed.deposit_spec(), deposit)
     os.makedirs(CACHE, exist_ok=True)
+    os.makedirs(os.path.dirname(mat_deposit_path("thesis-like")), exist_ok=True)
     paths = {n: os.path.join(CACHE, f"{n}.h5") for n in names}
     todo = [n for n in names if args.fresh or not os.path.exists(paths[n])]
+    # A deposit that several variants start from is made first; any other in its variant's own task.
+    mats_of_todo = [VARIANTS[n].get("mat", "thesis-like") for n in todo]
+    shared = sorted({m for m in mats_of_todo if mats_of_todo.count(m) > 1 and not os.path.exists(mat_deposit_path(m))})
     with concurrent.futures.ProcessPoolExecutor(max_workers=max(args.jobs, 1)) as pool:
-        for n, status in zip(todo, pool.map(_run, [cycle_spec(VARIANTS[n], deposit) for n in todo],
-                                             [paths[n] for n in todo])):
+        for m, status in zip(shared, pool.map(_run, [mat_deposit_spec(m) for m in shared],
+                                               [mat_deposit_path(m) for m in shared])):
+            print(f"deposit {m}: {status}", file=sys.stderr)
+        # widest mats first, so that the longest task does not start last
+        todo.sort(key=lambda n: -MATS[VARIANTS[n].get("mat", "thesis-like")]["count"])
+        for n, status in zip(todo, pool.map(_deposit_and_cycle, todo, [paths[n] for n in todo])):
             print(f"{n}: {status}", file=sys.stderr)
-    deposit_steps = wall_speed.curve(deposit)[0]["steps"]
-    rows = [row_of(n, paths[n], deposit_steps) for n in names]
+    rows = [row_of(n, paths[n]) for n in names]
     header = f"{'variant':<16}{'Msteps':>8}{'unloaded SVF 1 -> 2':>22}{'change':>9}{'retrace rms':>13}{'max':>8}"
     print(header)
     print("-" * len(header))
@@ -106,11 +219,25 @@ def main():
         print(f"{r['name']:<16}{r['steps'] / 1e6:>8.3f}{f'{phi[0]:.5f} -> {phi[1]:.5f}':>22}"
               f"{100 * r['unloaded_svf_change']:>8.2f}%{100 * r['contacts_retrace_rms']:>12.1f}%"
               f"{100 * r['contacts_retrace_max_abs']:>7.1f}%")
-    print("(issue 3: unloaded SVF change < 3 %; contacts on unloading within 10 % of loading at the same SVF)")
+    print("(issue 3: unloaded SVF change < 3 %; contacts on unloading within 10 % of loading at the same SVF)\n")
+    header = (f"{'deposit of':<22}{'fibres':>7}{'Msteps':>8}{'SVF':>8}{'bulk':>8}{'fibres':>8}{'points':>8}"
+              f"{'sph.pairs':>10}{'Toll':>7}{'vs Toll':>9}")
+    print(header)
+    print("-" * len(header))
+    by_mat = {}
+    for r in rows:
+        by_mat.setdefault(VARIANTS[r["name"]].get("mat", "thesis-like"), r)
+    for name, r in by_mat.items():
+        d = r["deposit"]
+        print(f"{name:<22}{r['fibres']:>7}{d['steps'] / 1e6:>8.3f}{d['settled_svf']:>8.4f}{d['settled_bulk_svf']:>8.4f}"
+              f"{d['fibres_touched']:>8.2f}{d['contact_points']:>8.2f}{d['sphere_pairs']:>10.2f}"
+              f"{d['toll_contacts_per_fibre']:>7.2f}{100 * (d['fibres_touched'] / d['toll_contacts_per_fibre'] - 1):>8.1f}%")
+    print("(contacts per fibre: fibres touched (the thesis' definition), contact points, touching sphere pairs;"
+          " Toll with the measured f, g and the bulk SVF; issue 3: within 15 %)")
     if args.json:
         tmp = args.json + ".tmp"
         with open(tmp, "w") as f:
-            json.dump({"target_pa": TARGET_PA, "deposit_steps": deposit_steps, "rows": rows}, f, indent=1)
+            json.dump({"target_pa": TARGET_PA, "rows": rows}, f, indent=1)
         os.replace(tmp, args.json)
 
 
