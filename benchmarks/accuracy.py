@@ -167,6 +167,10 @@ THESIS_LIKE_GRID = {
     "balanced-check-600": ({"safety_factor": 0.9}, {"check_every": 600}, BALANCED_MOVES),
     "balanced-check-450": ({"safety_factor": 0.9}, {"check_every": 450}, BALANCED_MOVES),
     "balanced-check-550": ({"safety_factor": 0.9}, {"check_every": 550}, BALANCED_MOVES),
+    # The reference's own path twin (checks every 550 steps, so its three checks in a row span 1,650
+    # steps instead of 1,500: if anything stricter): how far the reference itself is reproducible on
+    # this mat, which bounds the row error any setting can be shown to have against it.
+    "reference-check-550": ({"safety_factor": 0.1}, {**STRICT, "check_every": 550}, 0.03125),
 }
 
 

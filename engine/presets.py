@@ -25,7 +25,9 @@ mat is soft and speed it up where the pressure allows, to I = 0.008 and 0.01
 rows at 0.2-0.35 kPa, is about that of the uniform 1/32 m/s wall at dt 0.5 (2.5 %): no setting of the
 study is within 2 % on every row, tightening ``balanced``'s relaxation criteria or its dt does not
 bring it there, and twins of ``balanced`` whose relaxation checks fall 100 steps apart differ by up to
-1.9 % on a row (the path noise of a 150-fibre mat; docs/performance.md). dt at 0.9 x critical instead of
+1.9 % on a row (the path noise of a 150-fibre mat), while the reference's own twin agrees with it
+within 0.9 %: the twins' mean is off by +2.6 % at 0.33 kPa and -2.2 % at 2.4 kPa, a bias of
+``balanced``, not noise of the reference (docs/performance.md). dt at 0.9 x critical instead of
 0.5 moves the curve by 1.5 % and saves 43 % of the steps. Mass scaling does not pay on this mat: x100 at 0.5 m/s took 1.08x the steps
 of the 1/16 m/s wall at real density (its unloading relaxations are long) and was 31 % off in
 pressure; and it cannot make a slow wall cheaper, because the moves' inertial number grows as
