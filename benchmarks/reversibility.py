@@ -111,14 +111,10 @@ def row_of(name, path):
     from engine.results import read_summary
 
     summary, _, _ = read_summary(path)
-    deposit_path = mat_deposit_path(VARIANTS[name].get("mat", "thesis-like"))
-    deposit, _ = wall_speed.curve(deposit_path)
-    deposit_steps = deposit["steps"]
+    deposit_steps = wall_speed.curve(mat_deposit_path(VARIANTS[name].get("mat", "thesis-like")))[0]["steps"]
     unload = next(s for s in summary["stages"] if s["kind"] == "unload")
     return {"name": name, "overrides": VARIANTS[name], "status": summary["status"],
             "steps": summary["steps"] - deposit_steps,
-            "fibres": MATS[VARIANTS[name].get("mat", "thesis-like")]["count"],
-            "deposit": deposit_row(deposit, deposit_path),
             "unloaded_svf_per_loading": summary["unloaded_svf_per_loading"],
             "unloaded_svf_change": summary["unloaded_svf_change"][0] if summary["unloaded_svf_change"] else None,
             "contacts_retrace_rows": unload.get("contacts_retrace_rows"),
@@ -173,22 +169,27 @@ def contact_counts(path):
             "sphere_pairs": 2.0 * len(pairs) / n_fibres}
 
 
-def deposit_row(summary, path):
-    """The deposit's settled state: steps, SVF (and bulk SVF), contacts per fibre (``contact_counts``)
-    against Toll's count."""
+def deposit_row(mat):
+    """The mat's settled deposit: fibres, steps, SVF (and bulk SVF), contacts per fibre
+    (``contact_counts``) against Toll's count."""
+    import wall_speed
+
+    path = mat_deposit_path(mat)
+    summary, _ = wall_speed.curve(path)
     final = next(s for s in summary["stages"] if s["kind"] == "deposit")["final"]
-    return {**contact_counts(path),"steps": summary["steps"], "settled_svf": summary["settled_svf"], "settled_bulk_svf": final["bulk_svf"],
+    return {"fibres": MATS[mat]["count"], **contact_counts(path),"steps": summary["steps"], "settled_svf": summary["settled_svf"], "settled_bulk_svf": final["bulk_svf"],
             "contacts_per_fibre": summary["deposited_contacts_per_fibre"],
             "toll_contacts_per_fibre": summary["deposited_toll_contacts_per_fibre"],
             "toll_f": final["toll_f"], "toll_g": final["toll_g"]}
 
 
 def main():
-
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--only", help="comma-separated variants (default: all)")
     parser.add_argument("--fresh", action="store_true", help="rerun even if cached")
     parser.add_argument("--jobs", type=int, default=1, help="runs at once (one core each)")
+    parser.add_argument("--deposits-only", action="store_true",
+                        help="make and report the named variants' deposits, no cycles")
     parser.add_argument("--json", help="write the table as JSON here")
     args = parser.parse_args()
     names = args.only.split(",") if args.only else list(VARIANTS)
@@ -198,10 +199,13 @@ def main():
     os.makedirs(CACHE, exist_ok=True)
     os.makedirs(os.path.dirname(mat_deposit_path("thesis-like")), exist_ok=True)
     paths = {n: os.path.join(CACHE, f"{n}.h5") for n in names}
-    todo = [n for n in names if args.fresh or not os.path.exists(paths[n])]
-    # A deposit that several variants start from is made first; any other in its variant's own task.
+    todo = [] if args.deposits_only else [n for n in names if args.fresh or not os.path.exists(paths[n])]
+    mats = sorted({VARIANTS[n].get("mat", "thesis-like") for n in names})
+    # A deposit that several variants start from is made first (every one, with --deposits-only); any
+    # other in its variant's own task.
     mats_of_todo = [VARIANTS[n].get("mat", "thesis-like") for n in todo]
-    shared = sorted({m for m in mats_of_todo if mats_of_todo.count(m) > 1 and not os.path.exists(mat_deposit_path(m))})
+    shared = sorted({m for m in (mats if args.deposits_only else mats_of_todo)
+                     if (args.deposits_only or mats_of_todo.count(m) > 1) and not os.path.exists(mat_deposit_path(m))})
     with concurrent.futures.ProcessPoolExecutor(max_workers=max(args.jobs, 1)) as pool:
         for m, status in zip(shared, pool.map(_run, [mat_deposit_spec(m) for m in shared],
                                                [mat_deposit_path(m) for m in shared])):
@@ -210,7 +214,19 @@ def main():
         todo.sort(key=lambda n: -MATS[VARIANTS[n].get("mat", "thesis-like")]["count"])
         for n, status in zip(todo, pool.map(_deposit_and_cycle, todo, [paths[n] for n in todo])):
             print(f"{n}: {status}", file=sys.stderr)
-    rows = [row_of(n, paths[n]) for n in names]
+    rows = [] if args.deposits_only else [row_of(n, paths[n]) for n in names]
+    deposits = {m: deposit_row(m) for m in mats}
+    if rows:
+        print_cycles(rows)
+    print_deposits(deposits)
+    if args.json:
+        tmp = args.json + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump({"target_pa": TARGET_PA, "rows": rows, "deposits": deposits}, f, indent=1)
+        os.replace(tmp, args.json)
+
+
+def print_cycles(rows):
     header = f"{'variant':<16}{'Msteps':>8}{'unloaded SVF 1 -> 2':>22}{'change':>9}{'retrace rms':>13}{'max':>8}"
     print(header)
     print("-" * len(header))
@@ -220,25 +236,19 @@ def main():
               f"{100 * r['unloaded_svf_change']:>8.2f}%{100 * r['contacts_retrace_rms']:>12.1f}%"
               f"{100 * r['contacts_retrace_max_abs']:>7.1f}%")
     print("(issue 3: unloaded SVF change < 3 %; contacts on unloading within 10 % of loading at the same SVF)\n")
+
+
+def print_deposits(deposits):
     header = (f"{'deposit of':<22}{'fibres':>7}{'Msteps':>8}{'SVF':>8}{'bulk':>8}{'fibres':>8}{'points':>8}"
               f"{'sph.pairs':>10}{'Toll':>7}{'vs Toll':>9}")
     print(header)
     print("-" * len(header))
-    by_mat = {}
-    for r in rows:
-        by_mat.setdefault(VARIANTS[r["name"]].get("mat", "thesis-like"), r)
-    for name, r in by_mat.items():
-        d = r["deposit"]
-        print(f"{name:<22}{r['fibres']:>7}{d['steps'] / 1e6:>8.3f}{d['settled_svf']:>8.4f}{d['settled_bulk_svf']:>8.4f}"
+    for name, d in deposits.items():
+        print(f"{name:<22}{d['fibres']:>7}{d['steps'] / 1e6:>8.3f}{d['settled_svf']:>8.4f}{d['settled_bulk_svf']:>8.4f}"
               f"{d['fibres_touched']:>8.2f}{d['contact_points']:>8.2f}{d['sphere_pairs']:>10.2f}"
               f"{d['toll_contacts_per_fibre']:>7.2f}{100 * (d['fibres_touched'] / d['toll_contacts_per_fibre'] - 1):>8.1f}%")
-    print("(contacts per fibre: fibres touched (the thesis' definition), contact points, touching sphere pairs;"
-          " Toll with the measured f, g and the bulk SVF; issue 3: within 15 %)")
-    if args.json:
-        tmp = args.json + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump({"target_pa": TARGET_PA, "rows": rows}, f, indent=1)
-        os.replace(tmp, args.json)
+    print(" ".join(["(contacts per fibre: fibres touched (the thesis' definition), contact points, touching",
+                    "sphere pairs; Toll with the measured f, g and the bulk SVF; issue 3: within 15 %)"]))
 
 
 if __name__ == "__main__":
