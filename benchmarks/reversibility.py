@@ -163,7 +163,10 @@ def contact_counts(path):
         for ia, ib in sorted(members):
             run = next((r for r in runs if any(abs(ia - xa) <= POINT_GAP_SPHERES and abs(ib - xb) <= POINT_GAP_SPHERES
                                                for xa, xb in r)), None)
-            (run.append((ia, ib)) if run is not None else runs.append([(ia, ib)]))
+            if run is None:
+                runs.append([(ia, ib)])
+            else:
+                run.append((ia, ib))
         points += len(runs)
     return {"fibres_touched": 2.0 * len(by_fibre_pair) / n_fibres, "contact_points": 2.0 * points / n_fibres,
             "sphere_pairs": 2.0 * len(pairs) / n_fibres}
@@ -177,7 +180,8 @@ def deposit_row(mat):
     path = mat_deposit_path(mat)
     summary, _ = wall_speed.curve(path)
     final = next(s for s in summary["stages"] if s["kind"] == "deposit")["final"]
-    return {"fibres": MATS[mat]["count"], **contact_counts(path),"steps": summary["steps"], "settled_svf": summary["settled_svf"], "settled_bulk_svf": final["bulk_svf"],
+    return {"fibres": MATS[mat]["count"], **contact_counts(path), "steps": summary["steps"],
+            "settled_svf": summary["settled_svf"], "settled_bulk_svf": final["bulk_svf"],
             "contacts_per_fibre": summary["deposited_contacts_per_fibre"],
             "toll_contacts_per_fibre": summary["deposited_toll_contacts_per_fibre"],
             "toll_f": final["toll_f"], "toll_g": final["toll_g"]}
