@@ -61,6 +61,11 @@ VARIANTS = {
 }
 
 
+def mat_of(name):
+    """The mat (``MATS`` key) a variant's cycle starts from."""
+    return VARIANTS[name].get("mat", "thesis-like")
+
+
 def mat_deposit_spec(mat):
     """The thesis-like deposit spec with the box side scaled and the fibre count set (``MATS``)."""
     import wall_speed
@@ -99,7 +104,7 @@ def cycle_spec(overrides, deposit):
 
 def _deposit_and_cycle(name, path):
     """Make the variant's deposit if it is not there yet, then run its cycle (in a child process)."""
-    mat = VARIANTS[name].get("mat", "thesis-like")
+    mat = mat_of(name)
     deposit = mat_deposit_path(mat)
     if not os.path.exists(deposit):
         _run(mat_deposit_spec(mat), deposit)
@@ -111,7 +116,7 @@ def row_of(name, path):
     from engine.results import read_summary
 
     summary, _, _ = read_summary(path)
-    deposit_steps = wall_speed.curve(mat_deposit_path(VARIANTS[name].get("mat", "thesis-like")))[0]["steps"]
+    deposit_steps = wall_speed.curve(mat_deposit_path(mat_of(name)))[0]["steps"]
     unload = next(s for s in summary["stages"] if s["kind"] == "unload")
     return {"name": name, "overrides": VARIANTS[name], "status": summary["status"],
             "steps": summary["steps"] - deposit_steps,
@@ -204,18 +209,18 @@ def main():
     os.makedirs(os.path.dirname(mat_deposit_path("thesis-like")), exist_ok=True)
     paths = {n: os.path.join(CACHE, f"{n}.h5") for n in names}
     todo = [] if args.deposits_only else [n for n in names if args.fresh or not os.path.exists(paths[n])]
-    mats = sorted({VARIANTS[n].get("mat", "thesis-like") for n in names})
-    # A deposit that several variants start from is made first (every one, with --deposits-only); any
-    # other in its variant's own task.
-    mats_of_todo = [VARIANTS[n].get("mat", "thesis-like") for n in todo]
-    shared = sorted({m for m in (mats if args.deposits_only else mats_of_todo)
-                     if (args.deposits_only or mats_of_todo.count(m) > 1) and not os.path.exists(mat_deposit_path(m))})
+    mats = sorted({mat_of(n) for n in names})
+    # Deposits made first: every missing one with --deposits-only, else those that several variants to
+    # run start from; any other is made in its variant's own task.
+    mats_of_todo = [mat_of(n) for n in todo]
+    first = mats if args.deposits_only else [m for m in set(mats_of_todo) if mats_of_todo.count(m) > 1]
+    shared = sorted(m for m in first if not os.path.exists(mat_deposit_path(m)))
     with concurrent.futures.ProcessPoolExecutor(max_workers=max(args.jobs, 1)) as pool:
         for m, status in zip(shared, pool.map(_run, [mat_deposit_spec(m) for m in shared],
                                                [mat_deposit_path(m) for m in shared])):
             print(f"deposit {m}: {status}", file=sys.stderr)
         # widest mats first, so that the longest task does not start last
-        todo.sort(key=lambda n: -MATS[VARIANTS[n].get("mat", "thesis-like")]["count"])
+        todo.sort(key=lambda n: -MATS[mat_of(n)]["count"])
         for n, status in zip(todo, pool.map(_deposit_and_cycle, todo, [paths[n] for n in todo])):
             print(f"{n}: {status}", file=sys.stderr)
     rows = [] if args.deposits_only else [row_of(n, paths[n]) for n in names]
