@@ -4,7 +4,8 @@ A stage handler moves walls and changes body forces between chunks; the kernels 
 After every wall increment the network relaxes until it is quasi-static (thesis, section on numerics):
 
 * kinetic energy / elastic energy < ``ke_ratio`` (0.1, Abd El-Rahman & Tucker as cited by the thesis;
-  elastic energy = bonds + contacts + wall contacts), or the kinetic energy is below that of every
+  elastic energy = bonds + contacts + wall contacts; a compress or unload stage may set its own),
+  or the kinetic energy is below that of every
   sphere moving at ``rest_speed`` with its real-density mass (a motion's kinetic energy does not
   change with mass scaling, so the test does not either);
 * the top and bottom wall pressures agree: ``|P_top - (P_bottom - w)| <= tol max(P_top, P_bottom) +
@@ -150,6 +151,7 @@ class ProtocolRunner:
         self.recorder = recorder or Recorder()
         q = spec.numerics.quasi_static
         self.qs = q
+        self.ke_ratio = q.ke_ratio      # the running stage's (its own ke_ratio field, where it has one)
         self.geometry = Geometry(scene, sim, spec.outputs.bulk_margin * scene.radius.max() * 2.0)
         scale = spec.numerics.mass_scaling
         self.mass_scaling = scale
@@ -362,7 +364,7 @@ class ProtocolRunner:
         # when masses grow by s), so the rest threshold uses the real-density mass: with the scaled
         # mass a run at x100 would call a network at rest that moves 10 x rest_speed in real terms.
         resting = 0.5 * float(np.sum(sim.particles.mass)) / self.mass_scaling * q.rest_speed**2
-        calm = kinetic <= q.ke_ratio * self.elastic_energy(e) or kinetic <= resting
+        calm = kinetic <= self.ke_ratio * self.elastic_energy(e) or kinetic <= resting
         if not calm or not check_pressure or self.geometry.top is None:
             return calm
         top, bottom = self.pressures()
@@ -431,6 +433,8 @@ class ProtocolRunner:
                 first, started = self._resume_state["first_row"], self._resume_state["first_step"]
                 self.increment = self._resume_state["increment"]
             self._stage_first = (first, started)
+            own = getattr(stage, "ke_ratio", None)
+            self.ke_ratio = self.qs.ke_ratio if own is None else own
             outcome = {"interrupted": True}
             try:
                 self.tick(0.0, f"{stage.kind} started")

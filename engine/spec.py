@@ -227,6 +227,14 @@ _MAX_WALL_SPEED = Field(0.5, gt=0, le=50, description="cap on a sped-up wall, m/
                         "speed_up_to_inertial_number; at least wall_speed)")
 
 
+#: A compress or unload stage's own relaxation threshold, declared once.
+_STAGE_KE_RATIO = Field(
+    None, gt=0, le=10, description="this stage's relaxations end below this kinetic / elastic energy "
+    "instead of numerics.quasi_static.ke_ratio (null: that one). The loading curve is read off the "
+    "compression's relaxed states, the unloaded SVF off the unloading's: a preset can relax one more "
+    "strictly than the other (engine.presets, docs/performance.md)")
+
+
 def _check_speed_cap(stage):
     if stage.speed_up_to_inertial_number is not None and stage.max_wall_speed < stage.wall_speed:
         raise ValueError(f"max_wall_speed ({stage.max_wall_speed} m/s) must be at least wall_speed "
@@ -249,6 +257,7 @@ class CompressStage(_Strict):
                               "but 54 % off in pressure at matched SVF (docs/performance.md)")
     speed_up_to_inertial_number: float | None = _SPEED_UP
     max_wall_speed: float = _MAX_WALL_SPEED
+    ke_ratio: float | None = _STAGE_KE_RATIO
     max_svf: float = Field(0.6, gt=0, lt=1, description="never compress beyond this SVF")
     max_increments: int = Field(1000, ge=1, le=100_000)
 
@@ -271,6 +280,7 @@ class UnloadStage(_Strict):
                               "compression's default, for the same reason)")
     speed_up_to_inertial_number: float | None = _SPEED_UP
     max_wall_speed: float = _MAX_WALL_SPEED
+    ke_ratio: float | None = _STAGE_KE_RATIO
     max_increments: int = Field(1000, ge=1, le=100_000)
 
     @model_validator(mode="after")

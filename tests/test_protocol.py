@@ -313,6 +313,7 @@ def test_cli_run_stopped_by_sigterm_keeps_what_it_computed(tmp_path):
     ({"network": {"kind": "generated", "fibres": {"count": 10**6,
                                                     "length": {"kind": "fixed", "value": 0.1e-3}}},
       "numerics": {"max_spheres": 1000}}, "above numerics.max_spheres = 1000"),
+    ({"protocol": [{"kind": "unload", "ke_ratio": 0.0}]}, r"protocol\.0\.unload\.ke_ratio\n.*greater than 0"),
 ])
 def test_bad_protocol_and_network_specs_are_refused(change, message):
     with pytest.raises(ValidationError, match=message):
@@ -460,3 +461,32 @@ def test_result_files_get_the_mode_of_an_ordinary_file(tmp_path):
         assert stat.S_IMODE(out.stat().st_mode) == 0o600
     finally:
         os.umask(previous)
+
+
+def test_a_stage_ke_ratio_replaces_the_numerics_one_for_that_stage_only(tiny_run, tmp_path):
+    """A compress stage's own ke_ratio relaxes it exactly as the same global threshold would (rows
+    bitwise equal), while the unload stage without one goes back to numerics.quasi_static.ke_ratio
+    (fewer relaxation steps than under the strict global threshold). The rest test is off, so only
+    the KE ratio ends a relaxation."""
+    _, _, deposited = tiny_run
+    base = {k: v for k, v in TINY.items() if k not in ("network", "protocol", "numerics")}
+    base["network"] = {"kind": "result", "path": str(deposited)}
+    base["outputs"] = {"snapshot_every": 0, "plots": False}
+    compress = {"kind": "compress", "target_pressure": 3e4, "strain_increment": 0.02, "wall_speed": 0.5}
+    unload = {"kind": "unload", "strain_increment": 0.02, "wall_speed": 0.5}
+    qs = {"max_relax_steps": 20000, "rest_speed": 0.0}
+    runs = {
+        "global": {**base, "protocol": [compress, unload], "numerics": {"quasi_static": {**qs, "ke_ratio": 0.01}}},
+        "stage": {**base, "protocol": [{**compress, "ke_ratio": 0.01}, unload],
+                  "numerics": {"quasi_static": {**qs, "ke_ratio": 0.3}}},
+    }
+    cols = {}
+    for name, doc in runs.items():
+        out = tmp_path / f"{name}.h5"
+        run_spec(Spec.model_validate(doc), output=str(out), plots=False)
+        cols[name] = read_summary(out)[2]
+    load = {n: c["stage"] == 0 for n, c in cols.items()}
+    for column in ("step", "svf", "pressure_pa", "relax_steps"):
+        assert np.array_equal(cols["global"][column][load["global"]], cols["stage"][column][load["stage"]]), column
+    relax_unload = {n: c["relax_steps"][~load[n]].sum() for n, c in cols.items()}
+    assert relax_unload["stage"] < relax_unload["global"], relax_unload
