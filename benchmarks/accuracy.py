@@ -171,7 +171,29 @@ THESIS_LIKE_GRID = {
     # steps instead of 1,500: if anything stricter): how far the reference itself is reproducible on
     # this mat, which bounds the row error any setting can be shown to have against it.
     "reference-check-550": ({"safety_factor": 0.1}, {**STRICT, "check_every": 550}, 0.03125),
+    # The floor's relaxation and the speed-up changed together (2026-12-13, sixth session): the stricter
+    # KE test that brought the low rows closer with the slower speed-up for the high rows, and the
+    # same with the unloading (which only the unloaded SVF reads, 0.04 % off in `balanced`) moved
+    # faster to win back the steps.
+    "ke-0.03-inertial-0.005": ({"safety_factor": 0.9}, {"ke_ratio": 0.03},
+                               {"wall_speed": 0.03125, "speed_up_to_inertial_number": 0.005}),
+    "ke-0.03-inertial-0.005-unload-fast": ({"safety_factor": 0.9}, {"ke_ratio": 0.03},
+                                           {"wall_speed": 0.03125, "speed_up_to_inertial_number": 0.005,
+                                            "unload": {"wall_speed": 0.0625, "speed_up_to_inertial_number": 0.02}}),
 }
+#: The loading of "ke-0.03-inertial-0.005" (the compress stage's own ke_ratio) with the fast unloading
+#: at the default KE / elastic < 0.1: the unloaded mat creeps under its weight at a KE ratio near
+#: 0.05 for 10^5 steps, which a 0.03 test waits out on the last increment.
+LOAD_STRICT_UNLOAD_FAST = {"wall_speed": 0.03125, "speed_up_to_inertial_number": 0.005, "ke_ratio": 0.03,
+                           "unload": {"wall_speed": 0.0625, "speed_up_to_inertial_number": 0.02, "ke_ratio": None}}
+THESIS_LIKE_GRID["load-ke-0.03-inertial-0.005-unload-fast"] = ({"safety_factor": 0.9}, {}, LOAD_STRICT_UNLOAD_FAST)
+#: ... and path twins (checks every 450 and 550 steps), as for `balanced`.
+for _every in (450, 550):
+    THESIS_LIKE_GRID[f"ke-0.03-inertial-0.005-unload-fast-check-{_every}"] = (
+        {"safety_factor": 0.9}, {"ke_ratio": 0.03, "check_every": _every},
+        THESIS_LIKE_GRID["ke-0.03-inertial-0.005-unload-fast"][2])
+    THESIS_LIKE_GRID[f"load-ke-0.03-inertial-0.005-unload-fast-check-{_every}"] = (
+        {"safety_factor": 0.9}, {"check_every": _every}, LOAD_STRICT_UNLOAD_FAST)
 
 
 class Study:
@@ -250,11 +272,15 @@ def ensure_deposit(study, fresh=False):
     return path
 
 
-def moves_of(entry):
-    """The compress and unload stages' move fields of a grid entry (its third item: a wall speed in
-    m/s, or a dict of move fields such as ``speed_up_to_inertial_number``)."""
+def moves_of(entry, kind="compress"):
+    """The move fields of a grid entry's ``kind`` stage (compress or unload): its third item, a wall
+    speed in m/s or a dict of move fields such as ``speed_up_to_inertial_number``, whose ``unload``
+    key, if any, holds the unload stage's own fields over the rest."""
     speed = entry[2]
-    return dict(speed) if isinstance(speed, dict) else {"wall_speed": speed}
+    if not isinstance(speed, dict):
+        return {"wall_speed": speed}
+    moves = {k: v for k, v in speed.items() if k != "unload"}
+    return {**moves, **speed.get("unload", {})} if kind == "unload" else moves
 
 
 def spec_of(study, name):
@@ -265,7 +291,7 @@ def spec_of(study, name):
     doc = {k: study.network[k] for k in ("box", "material", "body", "outputs", "seed") if k in study.network}
     doc["network"] = {"kind": "result", "path": deposit_path(study) if perturbation is None
                       else ensure_perturbed_deposit(study, perturbation)}
-    doc["protocol"] = [dict(stage, **moves_of(study.grid[base])) for stage in study.protocol]
+    doc["protocol"] = [dict(stage, **moves_of(study.grid[base], stage["kind"])) for stage in study.protocol]
     doc["numerics"] = dict(study.base_numerics, **numerics, quasi_static=quasi_static)
     return Spec.model_validate(doc)
 
@@ -314,6 +340,9 @@ def errors(candidate, reference):
         out["pressure_max_rel_error"] = float(np.max(np.abs(rel)))
         out["pressure_rms_rel_error"] = float(np.sqrt(np.mean(rel**2)))
         out["contacts_rms_rel_error"] = float(np.sqrt(np.mean((c[k] / c_r[m] - 1.0) ** 2)))
+        # Row by row too: where on the curve the error sits says which knob it belongs to.
+        out["row_errors"] = [{"svf": float(phi_r[j]), "pressure_reference_pa": float(p_r[j]),
+                              "pressure_rel_error": float(e)} for j, e in zip(m, rel)]
     # The same curves read the other way: SVF at given pressures (what a designer reads off), which
     # stays meaningful where the loading curve is so steep that a tiny SVF shift is a large P error.
     svf_errors = []
@@ -417,6 +446,23 @@ def path_noise(study, reference_name):
     return {"twins": names, "pairs": pairs, "rows": rows}
 
 
+def print_row_errors(rows, against):
+    """Each run's pressure error on every matched row, a column per row of ``against``'s loading."""
+    ref_rows = next((r["row_errors"] for r in rows if r["name"] == against and "row_errors" in r), None)
+    if not ref_rows:
+        return
+    svfs = [e["svf"] for e in ref_rows]
+    print(f"\nP / P_{against} - 1 on the matched rows ({against}'s pressure in kPa over its SVF):")
+    print(f"{'run':<42}" + "".join(f"{e['pressure_reference_pa'] / 1e3:>7.2f}" for e in ref_rows))
+    print(f"{'':<42}" + "".join(f"{s:>7.4f}" for s in svfs))
+    for r in rows:
+        if r["name"] == against or "row_errors" not in r:
+            continue
+        by_svf = {round(e["svf"], 9): e["pressure_rel_error"] for e in r["row_errors"]}
+        cells = (by_svf.get(round(s, 9)) for s in svfs)
+        print(f"{r['name']:<42}" + "".join(f"{100 * c:>+6.1f}%" if c is not None else f"{'':>7}" for c in cells))
+
+
 def pareto(rows, key="worst_error"):
     """Names on the front: completed runs that no other completed run beats on both cost (sphere-steps)
     and worst error (``key``: of the SVF readings, or with pressure at matched SVF)."""
@@ -438,6 +484,8 @@ def main():
                         help="the run the errors are measured against (default: the reference)")
     parser.add_argument("--json", help="write the table as JSON here")
     parser.add_argument("--plot", help="write the run-time-vs-error plot here")
+    parser.add_argument("--rows", action="store_true",
+                        help="also print each run's pressure error row by row (matched SVF)")
     args = parser.parse_args()
     study = study_named(args.study)
     names = args.only.split(",") if args.only else list(study.grid) + list(study.perturbed)
@@ -461,6 +509,7 @@ def main():
         numerics, quasi_static, moves = entry[0], entry[1], moves_of(entry)
         row = {"name": name, "numerics": numerics, "quasi_static": quasi_static,
                "wall_speed_m_s": moves["wall_speed"], "moves": moves,
+               "unload_moves": moves_of(entry, "unload"),
                "status": summary["status"], "reason": summary["reason"], "wall_clock_s": summary["wall_clock_s"],
                "steps": summary["steps"] - deposit_steps,
                "sphere_steps": (summary["steps"] - deposit_steps) * summary["spheres"], "dt_s": summary["dt_s"],
@@ -483,6 +532,8 @@ def main():
               f"{r['speedup_steps']:>8.1f}x{_error_cells(r)}  {'*' if r['name'] in front else ''}")
     print(f"speedup: {args.against}'s steps over the run's (same network, so the same cost per step within "
           "the contact count's effect); wall-clock depends on the machine's load when each ran")
+    if args.rows:
+        print_row_errors(rows, args.against)
     if args.plot:
         import matplotlib
         matplotlib.use("Agg")
