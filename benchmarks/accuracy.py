@@ -129,7 +129,7 @@ PERTURBATION_M = 1e-12
 #: compress and unload stages' move fields), every point with
 #: THESIS_LIKE_NUMERICS under its own overrides. Names follow GRID's; the reference is slower.
 THESIS_LIKE_NUMERICS = {"max_overlap_ratio": 0.3}
-BALANCED_MOVES = {"wall_speed": 0.03125, "speed_up_to_inertial_number": 0.008}    # engine.presets
+BALANCED_MOVES = {"wall_speed": 0.03125, "speed_up_to_inertial_number": 0.008}  # `balanced` until 2026-12-13 (6th session)
 THESIS_LIKE_GRID = {
     "reference": ({"safety_factor": 0.1}, STRICT, 0.03125),
     "speed-0.5": ({}, {}, 0.5),           # the default until 2026-12-13; "speed-0.0625" is the default now

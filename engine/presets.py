@@ -1,7 +1,8 @@
 """Numerics presets: settings of the run-time-vs-error study, with the error each was measured at.
 
-``numerics.preset`` in a spec fills the numerics fields (and the move fields of compress and unload
-stages: ``wall_speed``, ``speed_up_to_inertial_number``) that the spec does not set itself; what the spec sets wins. The result file's ``parameters``
+``numerics.preset`` in a spec fills the numerics fields (and the fields of compress and unload stages:
+``moves`` for both, ``compress`` and ``unload`` for one) that the spec does not set itself; what the
+spec sets wins. The result file's ``parameters``
 hold the spec after defaults, so the preset's name and every value it filled are recorded.
 
 The numbers come from ``benchmarks/accuracy.py --study thesis-like`` (docs/performance.md, "The
@@ -18,16 +19,23 @@ the numerics', not chance.
 What sets the cost is the wall: the loading curve converges as the wall slows (halving 1/16 -> 1/32
 m/s moves it by 3 %, 0.5 -> 0.25 m/s by 53 %), and at a slow wall most steps are the wall's travel, so
 the presets differ in wall speed. What sets the error is the moves' inertial number, which falls as
-1 / sqrt(P) at a given speed: ``balanced`` and ``fast`` move the wall at 1/32 and 1/16 m/s where the
-mat is soft and speed it up where the pressure allows, to I = 0.008 and 0.01
-(``speed_up_to_inertial_number``, engine.protocol): ``balanced`` is then 1.2x cheaper than a uniform
-1/16 m/s wall at 2.6 % instead of 4.5 % (max; RMS 1.6 % against 2.2 %). The largest error, on the
-rows at 0.2-0.35 kPa, is about that of the uniform 1/32 m/s wall at dt 0.5 (2.5 %): no setting of the
-study is within 2 % on every row, tightening ``balanced``'s relaxation criteria or its dt does not
-bring it there, and twins of ``balanced`` whose relaxation checks fall 100 steps apart differ by up to
-1.9 % on a row (the path noise of a 150-fibre mat), while the reference's own twin agrees with it
-within 0.9 %: the twins' mean is off by +2.6 % at 0.33 kPa and -2.2 % at 2.4 kPa, a bias of
-``balanced``, not noise of the reference (docs/performance.md). dt at 0.9 x critical instead of
+1 / sqrt(P) at a given speed, and the relaxation of the first, softest increments: ``balanced`` and
+``fast`` move the wall at 1/32 and 1/16 m/s where the mat is soft and speed it up where the pressure
+allows (``speed_up_to_inertial_number``, engine.protocol). ``balanced`` (since the sixth session of
+2026-12-13) compresses to I = 0.005 and relaxes the compression to KE / elastic < 0.03 (the stage's
+own ``ke_ratio``), and unloads faster (1/16 m/s to I = 0.02) at the thesis' 0.1: the slower speed-up
+alone lifts the rows above 1 kPa to the reference, the stricter relaxation alone brings the rows at
+0.2-0.6 kPa down to it, and together every row but the one at 0.33 kPa is within 1.6 % (that one
++1.7 to +2.3 % over three twins whose relaxation checks fall 450-550 steps apart). The strict test is
+on the compression only because on the unloading it waits out the free-standing mat's creep under its
+weight after the wall lets go (KE / elastic ~0.05 for 10^5 steps); the unloaded SVF, the only thing
+the unloading is read for, moves by 0.1-0.3 % for it. The speed-ups are against the reference as
+run; 2.0 M of its 8.92 M steps are its last relaxation (the same creep, capped), which no error
+reads: without each run's last relaxation ``balanced`` is 19.0x (docs/performance.md, "The relaxation
+and the speed-up changed together"). The earlier ``balanced`` (1/32 m/s to I = 0.008 on both stages,
+KE < 0.1: 24.6x at 2.6 % max, 1.6 % RMS) was biased by +2.6 % on the row at 0.33 kPa and -2.0 % at
+2.4 kPa; its twins differed by up to 1.9 % on a row, while the reference's own twin agrees with it
+within 0.9 %. dt at 0.9 x critical instead of
 0.5 moves the curve by 1.5 % and saves 43 % of the steps. Mass scaling does not pay on this mat: x100 at 0.5 m/s took 1.08x the steps
 of the 1/16 m/s wall at real density (its unloading relaxations are long) and was 31 % off in
 pressure; and it cannot make a slow wall cheaper, because the moves' inertial number grows as
@@ -47,13 +55,16 @@ PRESETS = {
     },
     "balanced": {
         "numerics": {"safety_factor": 0.9, "mass_scaling": 1.0},
-        "moves": {"wall_speed": 0.03125, "speed_up_to_inertial_number": 0.008},
-        "measured": "362,000 steps for the study's cycle, 24.6x fewer than the study's conservative "
-                    "reference (dt 0.1 x critical, 1/32 m/s, strict relaxation; 8.92 M steps); against "
-                    "it: P at matched SVF max 2.6 %, RMS 1.6 % (over five twins whose relaxation "
-                    "checks fall 400-600 steps apart: max 2.5-3.9 %, RMS 1.5-2.1 %); SVF at 0.3-3 kPa "
-                    "0.13 %; unloaded SVF 0.04 %; contacts per fibre RMS 2.4 % (benchmarks/accuracy.py "
-                    "--study thesis-like, 2026-12-13)",
+        "moves": {"wall_speed": 0.03125, "speed_up_to_inertial_number": 0.005},
+        "compress": {"ke_ratio": 0.03},
+        "unload": {"wall_speed": 0.0625, "speed_up_to_inertial_number": 0.02},
+        "measured": "384,000 steps for the study's cycle, 23.2x fewer than the study's conservative "
+                    "reference (dt 0.1 x critical, 1/32 m/s, strict relaxation; 8.92 M steps, of which "
+                    "2.0 M are its last relaxation, capped, after the wall lost contact: without it "
+                    "19.0x); against it: P at matched SVF max 1.7 %, RMS 0.8 % (over three twins whose "
+                    "relaxation checks fall 450-550 steps apart: max 1.7-2.3 %, RMS 0.8-1.0 %); SVF at "
+                    "0.3-3 kPa 0.05 %; unloaded SVF 0.3 %; contacts per fibre RMS 2.3 % "
+                    "(benchmarks/accuracy.py --study thesis-like, 2026-12-13, sixth session)",
     },
     "fast": {
         "numerics": {"safety_factor": 0.9, "mass_scaling": 1.0},
@@ -64,6 +75,12 @@ PRESETS = {
                     "--study thesis-like, 2026-12-13)",
     },
 }
+
+
+def stage_fields(preset, kind):
+    """The fields a preset gives a ``kind`` stage (compress or unload) that does not set them: its
+    ``moves`` (both stages), then its ``kind`` entry's (that stage only)."""
+    return {**preset["moves"], **preset.get(kind, {})}
 
 
 def apply_preset(data):
@@ -83,6 +100,6 @@ def apply_preset(data):
     filled["quasi_static"] = quasi_static
     protocol = data.get("protocol")
     if isinstance(protocol, list):
-        protocol = [{**preset["moves"], **s} if isinstance(s, dict) and s.get("kind") in ("compress", "unload")
-                    else s for s in protocol]
+        protocol = [{**stage_fields(preset, s["kind"]), **s}
+                    if isinstance(s, dict) and s.get("kind") in ("compress", "unload") else s for s in protocol]
     return {**data, "numerics": filled, **({"protocol": protocol} if protocol is not None else {})}

@@ -116,6 +116,12 @@ def test_a_preset_sets_the_move_fields_of_stages_that_do_not_give_them():
     assert spec.protocol[1].wall_speed == moves["wall_speed"]
     assert spec.protocol[1].speed_up_to_inertial_number == moves["speed_up_to_inertial_number"] > 0
     assert spec.protocol[2].wall_speed == 0.1 and spec.protocol[2].speed_up_to_inertial_number is None
+    # A stage-only entry reaches that stage only: balanced relaxes the compression more strictly.
+    assert spec.protocol[1].ke_ratio == PRESETS["balanced"]["compress"]["ke_ratio"] < spec.numerics.quasi_static.ke_ratio
+    assert spec.protocol[2].ke_ratio is None
+    doc["protocol"][2] = {"kind": "unload"}
+    unload = Spec.model_validate(doc).protocol[2]
+    assert unload.wall_speed == PRESETS["balanced"]["unload"]["wall_speed"] != moves["wall_speed"]
 
 
 def test_a_speed_cap_below_the_wall_speed_is_refused_naming_both_fields():
