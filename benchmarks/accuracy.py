@@ -21,7 +21,9 @@ the reference:
   |P / P_ref - 1|; no interpolation, which on a steep curve sampled 2 % of strain apart is worth more
   than the error it would measure;
 * unloaded SVF: SVF at 0.1 kPa on the unloading curve (thesis, Paper III), relative error;
-* contacts per fibre at the same matched rows, RMS relative error.
+* contacts per fibre at the same matched rows, RMS relative error;
+* the unloading curve at the same wall gaps above ``P_FLOOR``: RMS relative error of the top pressure
+  (``unl P``) and of the contacts per fibre (``unl Nc``), the hysteresis a user reads off.
 
 **Noise floor**: a name with a ``~K`` suffix (``mass-100~1``) runs that point's numerics from the deposit
 with every sphere moved by a random 1e-12 m (seed K), far below anything a numerical setting changes.
@@ -187,6 +189,12 @@ THESIS_LIKE_GRID = {
 LOAD_STRICT_UNLOAD_FAST = {"wall_speed": 0.03125, "speed_up_to_inertial_number": 0.005, "ke_ratio": 0.03,
                            "unload": {"wall_speed": 0.0625, "speed_up_to_inertial_number": 0.02, "ke_ratio": None}}
 THESIS_LIKE_GRID["load-ke-0.03-inertial-0.005-unload-fast"] = ({"safety_factor": 0.9}, {}, LOAD_STRICT_UNLOAD_FAST)
+#: The same loading with the unloading of `balanced` until the sixth session (1/32 m/s to I = 0.008,
+#: KE < 0.1), `balanced` since: the fast unloading above is 4.8-7.6 % RMS off the reference's unloading
+#: pressure and 8.9-9.5 % in its contacts over three twins, this one 1.9-3.3 % and 5.0-5.5 %, for
+#: 52,000 steps more.
+LOAD_STRICT = {**LOAD_STRICT_UNLOAD_FAST, "unload": {"speed_up_to_inertial_number": 0.008, "ke_ratio": None}}
+THESIS_LIKE_GRID["load-ke-0.03-inertial-0.005"] = ({"safety_factor": 0.9}, {}, LOAD_STRICT)
 #: ... and path twins (checks every 450 and 550 steps), as for `balanced`.
 for _every in (450, 550):
     THESIS_LIKE_GRID[f"ke-0.03-inertial-0.005-unload-fast-check-{_every}"] = (
@@ -194,6 +202,8 @@ for _every in (450, 550):
         THESIS_LIKE_GRID["ke-0.03-inertial-0.005-unload-fast"][2])
     THESIS_LIKE_GRID[f"load-ke-0.03-inertial-0.005-unload-fast-check-{_every}"] = (
         {"safety_factor": 0.9}, {"check_every": _every}, LOAD_STRICT_UNLOAD_FAST)
+    THESIS_LIKE_GRID[f"load-ke-0.03-inertial-0.005-check-{_every}"] = (
+        {"safety_factor": 0.9}, {"check_every": _every}, LOAD_STRICT)
 
 
 class Study:
@@ -318,7 +328,7 @@ def curves(path):
     unload = cols["stage"] == 1
     return {
         "load": (cols["svf"][load], cols["pressure_pa"][load], cols["contacts_per_fibre"][load]),
-        "unload": (cols["svf"][unload], cols["pressure_top_pa"][unload]),
+        "unload": (cols["svf"][unload], cols["pressure_top_pa"][unload], cols["contacts_per_fibre"][unload]),
     }, summary
 
 
@@ -351,6 +361,19 @@ def errors(candidate, reference):
         if math.isfinite(a) and math.isfinite(b):
             svf_errors.append(abs(a / b - 1.0))
     out["svf_at_pressure_max_rel_error"] = max(svf_errors) if svf_errors else float("nan")
+    # The unloading curve too, at the same wall gaps (every run unloads by the same increments from the
+    # same end of loading unless a brake shortened a loading step): the hysteresis a user reads.
+    phi_u, p_u, c_u = candidate["unload"]
+    phi_ru, p_ru, c_ru = reference["unload"]
+    pairs = [(k, m) for k in range(phi_u.shape[0]) for m in range(phi_ru.shape[0])
+             if abs(phi_u[k] / phi_ru[m] - 1.0) < MATCH_SVF and p_u[k] > P_FLOOR and p_ru[m] > P_FLOOR]
+    out["unload_matched_rows"] = len(pairs)
+    if pairs:
+        k, m = (np.array(x) for x in zip(*pairs))
+        rel = p_u[k] / p_ru[m] - 1.0
+        out["unload_pressure_max_rel_error"] = float(np.max(np.abs(rel)))
+        out["unload_pressure_rms_rel_error"] = float(np.sqrt(np.mean(rel**2)))
+        out["unload_contacts_rms_rel_error"] = float(np.sqrt(np.mean((c_u[k] / c_ru[m] - 1.0) ** 2)))
     unloaded = [svf_at_pressure(u[0][::-1], u[1][::-1], READ_AT) for u in (candidate["unload"], reference["unload"])]
     out["unloaded_svf"] = unloaded[0]
     out["unloaded_svf_rel_error"] = abs(unloaded[0] / unloaded[1] - 1.0) if all(map(math.isfinite, unloaded)) \
@@ -363,13 +386,14 @@ def _pct(x):
 
 
 #: The error columns both tables print, and their cells for one row of ``errors``.
-ERROR_HEADER = f"{'P max':>9}{'P rms':>9}{'SVF@P':>9}{'unl SVF':>9}{'Nc rms':>9}"
+ERROR_HEADER = f"{'P max':>9}{'P rms':>9}{'SVF@P':>9}{'unl SVF':>9}{'Nc rms':>9}{'unl P':>9}{'unl Nc':>9}"
 
 
 def _error_cells(r):
     return (f"{_pct(r.get('pressure_max_rel_error'))}{_pct(r.get('pressure_rms_rel_error'))}"
             f"{_pct(r.get('svf_at_pressure_max_rel_error'))}{_pct(r['unloaded_svf_rel_error'])}"
-            f"{_pct(r.get('contacts_rms_rel_error'))}")
+            f"{_pct(r.get('contacts_rms_rel_error'))}{_pct(r.get('unload_pressure_rms_rel_error'))}"
+            f"{_pct(r.get('unload_contacts_rms_rel_error'))}")
 
 
 def _print_pairs(title, width, rows, label):

@@ -23,16 +23,16 @@ the presets differ in wall speed. What sets the error is the moves' inertial num
 ``fast`` move the wall at 1/32 and 1/16 m/s where the mat is soft and speed it up where the pressure
 allows (``speed_up_to_inertial_number``, engine.protocol). ``balanced`` (since the sixth session of
 2026-12-13) compresses to I = 0.005 and relaxes the compression to KE / elastic < 0.03 (the stage's
-own ``ke_ratio``), and unloads faster (1/16 m/s to I = 0.02) at the thesis' 0.1: the slower speed-up
-alone lifts the rows above 1 kPa to the reference, the stricter relaxation alone brings the rows at
-0.2-0.6 kPa down to it, and together every row but the one at 0.33 kPa is within 1.6 % (that one
-+1.7 to +2.3 % over three twins whose relaxation checks fall 450-550 steps apart). The strict test is
-on the compression only because on the unloading it waits out the free-standing mat's creep under its
-weight after the wall lets go (KE / elastic ~0.05 for 10^5 steps); the unloaded SVF, the only thing
-the unloading is read for, moves by 0.1-0.3 % for it. The speed-ups are against the reference as
-run; 2.0 M of its 8.92 M steps are its last relaxation (the same creep, capped), which no error
-reads: without each run's last relaxation ``balanced`` is 19.0x (docs/performance.md, "The relaxation
-and the speed-up changed together"). The earlier ``balanced`` (1/32 m/s to I = 0.008 on both stages,
+own ``ke_ratio``), and unloads to I = 0.008 at the thesis' 0.1: the slower speed-up alone lifts the
+rows above 1 kPa to the reference, the stricter relaxation alone brings the rows at 0.2-0.6 kPa down
+to it, and together every row but the one at 0.33 kPa is within 1.6 % (that one +1.7 to +2.3 % over
+three twins whose relaxation checks fall 450-550 steps apart). The strict test is on the compression
+only because on the unloading it waits out the free-standing mat's creep under its weight after the
+wall lets go (KE / elastic ~0.05 for 10^5 steps). A faster unloading (1/16 m/s to I = 0.02) was 23x
+but 5-8 % off on the unloading curve, which the hysteresis is read off. The speed-ups are against the
+reference as run; 2.0 M of its 8.92 M steps are its last relaxation (the same creep, capped), which
+no error reads: without each run's last relaxation ``balanced`` is 16.7x (docs/performance.md, "The
+relaxation and the speed-up changed together"). The earlier ``balanced`` (1/32 m/s to I = 0.008 on both stages,
 KE < 0.1: 24.6x at 2.6 % max, 1.6 % RMS) was biased by +2.6 % on the row at 0.33 kPa and -2.0 % at
 2.4 kPa; its twins differed by up to 1.9 % on a row, while the reference's own twin agrees with it
 within 0.9 %. dt at 0.9 x critical instead of
@@ -55,16 +55,17 @@ PRESETS = {
     },
     "balanced": {
         "numerics": {"safety_factor": 0.9, "mass_scaling": 1.0},
-        "moves": {"wall_speed": 0.03125, "speed_up_to_inertial_number": 0.005},
-        "compress": {"ke_ratio": 0.03},
-        "unload": {"wall_speed": 0.0625, "speed_up_to_inertial_number": 0.02},
-        "measured": "384,000 steps for the study's cycle, 23.2x fewer than the study's conservative "
+        "moves": {"wall_speed": 0.03125},
+        "compress": {"speed_up_to_inertial_number": 0.005, "ke_ratio": 0.03},
+        "unload": {"speed_up_to_inertial_number": 0.008},
+        "measured": "436,000 steps for the study's cycle, 20.5x fewer than the study's conservative "
                     "reference (dt 0.1 x critical, 1/32 m/s, strict relaxation; 8.92 M steps, of which "
                     "2.0 M are its last relaxation, capped, after the wall lost contact: without it "
-                    "19.0x); against it: P at matched SVF max 1.7 %, RMS 0.8 % (over three twins whose "
+                    "16.7x); against it: P at matched SVF max 1.7 %, RMS 0.8 % (over three twins whose "
                     "relaxation checks fall 450-550 steps apart: max 1.7-2.3 %, RMS 0.8-1.0 %); SVF at "
-                    "0.3-3 kPa 0.05 %; unloaded SVF 0.3 %; contacts per fibre RMS 2.3 % "
-                    "(benchmarks/accuracy.py --study thesis-like, 2026-12-13, sixth session)",
+                    "0.3-3 kPa 0.05 %; unloaded SVF 0.15 %; contacts per fibre RMS 2.3 %; unloading "
+                    "pressure RMS 3.3 % (benchmarks/accuracy.py --study thesis-like, 2026-12-13, sixth "
+                    "session)",
     },
     "fast": {
         "numerics": {"safety_factor": 0.9, "mass_scaling": 1.0},

@@ -105,14 +105,14 @@ def test_a_preset_fills_what_the_spec_leaves_unset_and_is_recorded(tmp_path):
 
 
 def test_a_preset_sets_the_move_fields_of_stages_that_do_not_give_them():
-    from engine.presets import PRESETS
+    from engine.presets import PRESETS, stage_fields
 
     doc = json.loads((ROOT / "examples" / "thesis_compression.json").read_text())
     doc["numerics"] = {"preset": "balanced"}
     doc["protocol"] = [{"kind": "deposit"}, {"kind": "compress", "target_svf": 0.2},
                        {"kind": "unload", "wall_speed": 0.1, "speed_up_to_inertial_number": None}]
     spec = Spec.model_validate(doc)
-    moves = PRESETS["balanced"]["moves"]
+    moves = stage_fields(PRESETS["balanced"], "compress")
     assert spec.protocol[1].wall_speed == moves["wall_speed"]
     assert spec.protocol[1].speed_up_to_inertial_number == moves["speed_up_to_inertial_number"] > 0
     assert spec.protocol[2].wall_speed == 0.1 and spec.protocol[2].speed_up_to_inertial_number is None
@@ -121,7 +121,9 @@ def test_a_preset_sets_the_move_fields_of_stages_that_do_not_give_them():
     assert spec.protocol[2].ke_ratio is None
     doc["protocol"][2] = {"kind": "unload"}
     unload = Spec.model_validate(doc).protocol[2]
-    assert unload.wall_speed == PRESETS["balanced"]["unload"]["wall_speed"] != moves["wall_speed"]
+    assert unload.wall_speed == moves["wall_speed"]          # from the preset's moves, both stages
+    assert unload.speed_up_to_inertial_number == PRESETS["balanced"]["unload"]["speed_up_to_inertial_number"] \
+        != moves["speed_up_to_inertial_number"]
 
 
 def test_a_speed_cap_below_the_wall_speed_is_refused_naming_both_fields():
