@@ -20,7 +20,10 @@ dt 0.1 x critical, 1/32 m/s and strict relaxation).
 Per variant: the unloaded SVF per loading (read at 0.1 kPa, ``engine.analysis.summarize``), its change,
 and the contacts retrace (RMS and largest relative difference on the unloading rows above 10 Pa); per
 deposit, its settled SVF and its contacts per fibre counted three ways (``contact_counts``) against
-Toll's equation (issue 3: within 15 %). Runs are cached in ``benchmarks/.cache/reversibility/``;
+Toll's equation (issue 3: within 15 %). (``balanced`` changed in the sixth session of 2026-12-13,
+engine.presets: results files written before it, ``reversibility.*``, ``reversibility_width.*``, are
+of the earlier preset; ``reversibility_balanced_ke.*`` is its ``balanced`` cycle rerun with the new.)
+Runs are cached in ``benchmarks/.cache/reversibility/``;
 ``--fresh`` reruns the cycles. About 5 minutes per variant on one core; the frictionless ones about 20
 (the mat sinks further and relaxes longer); the 2x box 4x as long, deposit included.
 """
