@@ -332,21 +332,29 @@ def curves(path):
     }, summary
 
 
+def matched_curve_errors(curve, reference_curve):
+    """Rows of two curves (svf, pressure, contacts) at the same wall gap, both above ``P_FLOOR``: the
+    matched (candidate, reference) row indices and the relative pressure errors; empty where none.
+
+    Every run steps the wall by the same increments from the same deposited state, so their rows
+    share SVF exactly (to rounding) unless a brake shortened a step. No interpolation: between two
+    rows a steep loading curve changes pressure many-fold."""
+    (phi, p, _), (phi_r, p_r, _) = curve, reference_curve
+    pairs = [(k, m) for k in range(phi.shape[0]) for m in range(phi_r.shape[0])
+             if abs(phi[k] / phi_r[m] - 1.0) < MATCH_SVF and p[k] > P_FLOOR and p_r[m] > P_FLOOR]
+    k, m = (np.array(x, dtype=int) for x in zip(*pairs)) if pairs else (np.zeros(0, int), np.zeros(0, int))
+    return k, m, p[k] / p_r[m] - 1.0
+
+
 def errors(candidate, reference):
     """Error measures of one run's curves against the reference's (see the module docstring)."""
     from engine.analysis import svf_at_pressure
 
     phi, p, c = candidate["load"]
     phi_r, p_r, c_r = reference["load"]
-    # Rows at the same wall gap: every run steps the wall by the same increments from the same
-    # deposited state, so their rows share SVF exactly (to rounding) unless a brake shortened a step.
-    # No interpolation: between two rows a steep loading curve changes pressure many-fold.
-    pairs = [(k, m) for k in range(phi.shape[0]) for m in range(phi_r.shape[0])
-             if abs(phi[k] / phi_r[m] - 1.0) < MATCH_SVF and p[k] > P_FLOOR and p_r[m] > P_FLOOR]
-    out = {"matched_rows": len(pairs)}
-    if pairs:
-        k, m = (np.array(x) for x in zip(*pairs))
-        rel = p[k] / p_r[m] - 1.0
+    k, m, rel = matched_curve_errors(candidate["load"], reference["load"])
+    out = {"matched_rows": len(k)}
+    if len(k):
         out["pressure_max_rel_error"] = float(np.max(np.abs(rel)))
         out["pressure_rms_rel_error"] = float(np.sqrt(np.mean(rel**2)))
         out["contacts_rms_rel_error"] = float(np.sqrt(np.mean((c[k] / c_r[m] - 1.0) ** 2)))
@@ -361,16 +369,12 @@ def errors(candidate, reference):
         if math.isfinite(a) and math.isfinite(b):
             svf_errors.append(abs(a / b - 1.0))
     out["svf_at_pressure_max_rel_error"] = max(svf_errors) if svf_errors else float("nan")
-    # The unloading curve too, at the same wall gaps (every run unloads by the same increments from the
-    # same end of loading unless a brake shortened a loading step): the hysteresis a user reads.
-    phi_u, p_u, c_u = candidate["unload"]
-    phi_ru, p_ru, c_ru = reference["unload"]
-    pairs = [(k, m) for k in range(phi_u.shape[0]) for m in range(phi_ru.shape[0])
-             if abs(phi_u[k] / phi_ru[m] - 1.0) < MATCH_SVF and p_u[k] > P_FLOOR and p_ru[m] > P_FLOOR]
-    out["unload_matched_rows"] = len(pairs)
-    if pairs:
-        k, m = (np.array(x) for x in zip(*pairs))
-        rel = p_u[k] / p_ru[m] - 1.0
+    # The unloading curve too (every run unloads by the same increments from the same end of loading
+    # unless a brake shortened a loading step): the hysteresis a user reads.
+    k, m, rel = matched_curve_errors(candidate["unload"], reference["unload"])
+    out["unload_matched_rows"] = len(k)
+    if len(k):
+        c_u, c_ru = candidate["unload"][2], reference["unload"][2]
         out["unload_pressure_max_rel_error"] = float(np.max(np.abs(rel)))
         out["unload_pressure_rms_rel_error"] = float(np.sqrt(np.mean(rel**2)))
         out["unload_contacts_rms_rel_error"] = float(np.sqrt(np.mean((c_u[k] / c_ru[m] - 1.0) ** 2)))
