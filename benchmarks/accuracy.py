@@ -43,7 +43,7 @@ core (2026-12-13). Points with a dict instead of a wall speed set the stages' mo
 ``speed_up_to_inertial_number`` (the wall sped up where the pressure allows). The ``balanced-*`` points
 are ``balanced`` with one relaxation criterion tightened or its dt halved, and ``balanced-check-*`` its
 twins whose relaxation checks fall every 400-600 steps instead of 500: the spread over those twins
-(``path_noise``, printed before the table and kept in the JSON) is the path noise of the mat, which
+(``path_noise``, per group of ``PATH_TWINS``, printed before the table and kept in the JSON) is the path noise of the mat, which
 the 1e-12 m twins of the noise floor, staying on one path, do not show.
 
 Runs are cached as their result files, ``benchmarks/.cache/accuracy/NAME.h5`` (``accuracy_thesis_like/``
@@ -202,6 +202,7 @@ for _every in (450, 550):
         THESIS_LIKE_GRID["ke-0.03-inertial-0.005-unload-fast"][2])
     THESIS_LIKE_GRID[f"load-ke-0.03-inertial-0.005-unload-fast-check-{_every}"] = (
         {"safety_factor": 0.9}, {"check_every": _every}, LOAD_STRICT_UNLOAD_FAST)
+for _every in (400, 450, 550, 600):      # `balanced` now: five twins, as for `balanced` before
     THESIS_LIKE_GRID[f"load-ke-0.03-inertial-0.005-check-{_every}"] = (
         {"safety_factor": 0.9}, {"check_every": _every}, LOAD_STRICT)
 
@@ -434,18 +435,23 @@ def noise_floor(study):
     return rows
 
 
-#: Twins of `balanced` that differ only in ``check_every`` (THESIS_LIKE_GRID): the first is the twin
-#: the others are compared with.
-PATH_TWINS = ("safety-0.9-speed-0.03125-inertial-0.008", "balanced-check-400", "balanced-check-450",
-              "balanced-check-550", "balanced-check-600")
+#: Twins that differ only in ``check_every`` (THESIS_LIKE_GRID), by group: the first of each is the
+#: twin the others are compared with. `balanced` until the sixth session of 2026-12-13, and since.
+PATH_TWINS = {
+    "balanced-until-2026-12-13": ("safety-0.9-speed-0.03125-inertial-0.008", "balanced-check-400",
+                                  "balanced-check-450", "balanced-check-550", "balanced-check-600"),
+    "balanced": ("load-ke-0.03-inertial-0.005", "load-ke-0.03-inertial-0.005-check-400",
+                 "load-ke-0.03-inertial-0.005-check-450", "load-ke-0.03-inertial-0.005-check-550",
+                 "load-ke-0.03-inertial-0.005-check-600"),
+}
 
 
-def path_noise(study, reference_name):
-    """The spread of the loading curve over PATH_TWINS (the cached ones, at least two): each twin
+def path_noise(study, reference_name, twins):
+    """The spread of the loading curve over ``twins`` (the cached ones, at least two): each twin
     against the first, and per matched row the standard deviation of the pressure over the twins
     (relative to their mean) and the twins' mean against ``reference_name``'s. Printed as a table;
     returned as JSON (None with fewer than two twins cached)."""
-    names = [n for n in PATH_TWINS if n in study.grid and os.path.exists(study.path(n))]
+    names = [n for n in twins if n in study.grid and os.path.exists(study.path(n))]
     if len(names) < 2 or not os.path.exists(study.path(reference_name)):
         return None
     loads = {n: curves(study.path(n))[0] for n in names}
@@ -525,7 +531,7 @@ def main():
     noise = noise_floor(study)
     if not os.path.exists(study.path(args.against)):
         raise SystemExit(f"no {args.against} run yet: run --only {args.against} to get the errors against it")
-    paths_noise = path_noise(study, args.against)
+    paths_noise = {group: path_noise(study, args.against, twins) for group, twins in PATH_TWINS.items()}
     ref_curves, ref_summary = curves(study.path(args.against))
     deposit_steps = curves(deposit_path(study))[1]["steps"]      # step counts go on from the deposit's
     ref_steps = ref_summary["steps"] - deposit_steps

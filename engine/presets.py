@@ -25,8 +25,8 @@ allows (``speed_up_to_inertial_number``, engine.protocol). ``balanced`` (since t
 2026-12-13) compresses to I = 0.005 and relaxes the compression to KE / elastic < 0.03 (the stage's
 own ``ke_ratio``), and unloads to I = 0.008 at the thesis' 0.1: the slower speed-up alone lifts the
 rows above 1 kPa to the reference, the stricter relaxation alone brings the rows at 0.2-0.6 kPa down
-to it, and together every row but the one at 0.33 kPa is within 1.6 % (that one +1.7 to +2.3 % over
-three twins whose relaxation checks fall 450-550 steps apart). The strict test is on the compression
+to it, and together every row but the one at 0.33 kPa is within 1.6 % (that one +1.1 to +2.3 % over
+five twins whose relaxation checks fall 400-600 steps apart). The strict test is on the compression
 only because on the unloading it waits out the free-standing mat's creep under its weight after the
 wall lets go (KE / elastic ~0.05 for 10^5 steps). A faster unloading (1/16 m/s to I = 0.02) was 23x
 but 5-8 % off on the unloading curve, which the hysteresis is read off. The speed-ups are against the
@@ -61,8 +61,9 @@ PRESETS = {
         "measured": "436,000 steps for the study's cycle, 20.5x fewer than the study's conservative "
                     "reference (dt 0.1 x critical, 1/32 m/s, strict relaxation; 8.92 M steps, of which "
                     "2.0 M are its last relaxation, capped, after the wall lost contact: without it "
-                    "16.7x); against it: P at matched SVF max 1.7 %, RMS 0.8 % (over three twins whose "
-                    "relaxation checks fall 450-550 steps apart: max 1.7-2.3 %, RMS 0.8-1.0 %); SVF at "
+                    "16.7x); against it: P at matched SVF max 1.7 %, RMS 0.8 % (over five twins whose "
+                    "relaxation checks fall 400-600 steps apart: 19.9-21.2x, max 1.2-2.3 %, RMS "
+                    "0.8-1.0 %, their mean within 1.7 % on every row); SVF at "
                     "0.3-3 kPa 0.05 %; unloaded SVF 0.15 %; contacts per fibre RMS 2.3 %; unloading "
                     "pressure RMS 3.3 % (benchmarks/accuracy.py --study thesis-like, 2026-12-13, sixth "
                     "session)",
