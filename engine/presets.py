@@ -2,7 +2,8 @@
 
 ``numerics.preset`` in a spec fills the numerics fields (and the fields of compress and unload stages:
 ``moves`` for both, ``compress`` and ``unload`` for one) that the spec does not set itself; what the
-spec sets wins. The result file's ``parameters``
+spec sets wins (a ``numerics.quasi_static.ke_ratio`` of the spec's own keeps the preset's stage
+``ke_ratio`` out, so every stage relaxes to it). The result file's ``parameters``
 hold the spec after defaults, so the preset's name and every value it filled are recorded.
 
 The numbers come from ``benchmarks/accuracy.py --study thesis-like`` (docs/performance.md, "The
@@ -100,8 +101,12 @@ def apply_preset(data):
     if isinstance(given, dict):
         quasi_static.update(given)
     filled["quasi_static"] = quasi_static
+    # A stage's ke_ratio from the preset stands in for the global one; where the spec gives the global
+    # one itself, that is what the spec set, and it wins over the preset here too.
+    own_ke_ratio = isinstance(given, dict) and "ke_ratio" in given
     protocol = data.get("protocol")
     if isinstance(protocol, list):
-        protocol = [{**stage_fields(preset, s["kind"]), **s}
+        protocol = [{**{k: v for k, v in stage_fields(preset, s["kind"]).items()
+                        if not (own_ke_ratio and k == "ke_ratio")}, **s}
                     if isinstance(s, dict) and s.get("kind") in ("compress", "unload") else s for s in protocol]
     return {**data, "numerics": filled, **({"protocol": protocol} if protocol is not None else {})}

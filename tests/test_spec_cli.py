@@ -119,6 +119,9 @@ def test_a_preset_sets_the_move_fields_of_stages_that_do_not_give_them():
     # A stage-only entry reaches that stage only: balanced relaxes the compression more strictly.
     assert spec.protocol[1].ke_ratio == PRESETS["balanced"]["compress"]["ke_ratio"] < spec.numerics.quasi_static.ke_ratio
     assert spec.protocol[2].ke_ratio is None
+    # A global ke_ratio the spec gives itself wins over the preset's stage one.
+    strict = dict(doc, numerics={"preset": "balanced", "quasi_static": {"ke_ratio": 0.01}})
+    assert Spec.model_validate(strict).protocol[1].ke_ratio is None
     doc["protocol"][2] = {"kind": "unload"}
     unload = Spec.model_validate(doc).protocol[2]
     assert unload.wall_speed == moves["wall_speed"]          # from the preset's moves, both stages
