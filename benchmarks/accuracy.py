@@ -202,7 +202,8 @@ for _every in (450, 550):
         THESIS_LIKE_GRID["ke-0.03-inertial-0.005-unload-fast"][2])
     THESIS_LIKE_GRID[f"load-ke-0.03-inertial-0.005-unload-fast-check-{_every}"] = (
         {"safety_factor": 0.9}, {"check_every": _every}, LOAD_STRICT_UNLOAD_FAST)
-for _every in (400, 450, 550, 600):      # `balanced` now: five twins, as for `balanced` before
+TWIN_CHECKS = (400, 450, 550, 600)      # check_every of path twins (the default is 500)
+for _every in TWIN_CHECKS:               # `balanced` now: five twins, as for `balanced` before (PATH_TWINS)
     THESIS_LIKE_GRID[f"load-ke-0.03-inertial-0.005-check-{_every}"] = (
         {"safety_factor": 0.9}, {"check_every": _every}, LOAD_STRICT)
 
@@ -438,11 +439,9 @@ def noise_floor(study):
 #: Twins that differ only in ``check_every`` (THESIS_LIKE_GRID), by group: the first of each is the
 #: twin the others are compared with. `balanced` until the sixth session of 2026-12-13, and since.
 PATH_TWINS = {
-    "balanced-until-2026-12-13": ("safety-0.9-speed-0.03125-inertial-0.008", "balanced-check-400",
-                                  "balanced-check-450", "balanced-check-550", "balanced-check-600"),
-    "balanced": ("load-ke-0.03-inertial-0.005", "load-ke-0.03-inertial-0.005-check-400",
-                 "load-ke-0.03-inertial-0.005-check-450", "load-ke-0.03-inertial-0.005-check-550",
-                 "load-ke-0.03-inertial-0.005-check-600"),
+    "balanced-until-2026-12-13": ("safety-0.9-speed-0.03125-inertial-0.008",
+                                  *(f"balanced-check-{e}" for e in TWIN_CHECKS)),
+    "balanced": ("load-ke-0.03-inertial-0.005", *(f"load-ke-0.03-inertial-0.005-check-{e}" for e in TWIN_CHECKS)),
 }
 
 
