@@ -163,3 +163,70 @@ def test_contacts_per_fibre_counts_fibres_not_sphere_pairs():
     assert sphere_contacts == 5
     directions = fibre_directions(position, pairs_b, fid, box, periodic)
     assert np.allclose(directions[2], [0.0, 1.0, 0.0])
+
+
+def _bead_crossing_factor(theta, phases=48, images=12):
+    """beta(theta): the chance that two long straight chains of spheres (diameter D, one D apart) whose
+    axes cross at angle theta, a distance d apart (uniform in [-D, D]), touch, over the chains' phases
+    along their axes (uniform). Cylinders always touch there (beta = 1): the beads' roughness."""
+    grid = (np.arange(phases) + 0.5) / phases
+    shift = np.arange(-images, images + 1, dtype=float)
+    s = (grid[:, None] + shift[None, :])[:, None, :, None]
+    t = (grid[:, None] + shift[None, :])[None, :, None, :]
+    q = (s * s + t * t - 2.0 * s * t * math.cos(theta)).reshape(phases, phases, -1).min(axis=-1)
+    return float(np.mean(np.sqrt(np.clip(1.0 - q, 0.0, None))))
+
+
+@pytest.mark.parametrize("orientation", ["isotropic", "planar"])
+def test_sphere_chains_placed_at_random_touch_as_toll_counts(orientation):
+    """The ensemble Toll's equation describes (Toll 1993, Polym. Eng. Sci. 33:1214; thesis Eq. 2):
+    straight fibres placed at random, overlaps allowed, here 5,000 chains of 40 spheres at SVF 0.1 in
+    a periodic cube, counted by the engine's own pair list and contacts per fibre.
+
+    Expected, exactly for such chains: rho * V_ex, with rho = phi / (pi D^2 L / 4) and V_ex the
+    excluded volume of two spherocylinders of cylinder length L_c = (n - 1) D, the chain's axis
+    (Onsager 1949, Ann. N. Y. Acad. Sci. 51:627): 2 L_c^2 D |sin theta| + 2 pi D^2 L_c + 4/3 pi D^3,
+    the crossing term times the beads' ``_bead_crossing_factor`` (0.91 at right angles) averaged over
+    the pair angles (density sin theta in 3D, uniform in plane). The end terms are left uncorrected for
+    the beads (they are 10 % of the count; their own bead factor, 0.92 for parallel chains, moves it
+    by about 1 %), and the crossing picture is least exact for the near-parallel pairs that planar
+    fibres have more of: over four seeds the count is 0.9 % (3D) and 2.5 % (planar) below this, and one
+    sample scatters by 0.7 %: tolerance 4 %.
+
+    Against Toll's own equation with the measured f and g, such chains have 8-10 % fewer contacts
+    (the beads, and the spherical ends that make the chain's axis a diameter shorter than L): within
+    the 15 % of issue 3, where a sedimented mat of the same chains falls 37 % short
+    (docs/validation.md)."""
+    n, phi, count = 40, 0.1, 5000
+    rng = np.random.default_rng(11)
+    length = n * D
+    side = (count * math.pi / 4 * D**2 * length / phi) ** (1.0 / 3.0)
+    if orientation == "isotropic":
+        u = rng.normal(size=(count, 3))
+        u /= np.linalg.norm(u, axis=1)[:, None]
+        theta = np.linspace(0.0, math.pi, 91)[1:-1]
+        weight = np.sin(theta)
+    else:
+        a = rng.uniform(0.0, 2.0 * math.pi, count)
+        u = np.stack([np.cos(a), np.sin(a), np.zeros(count)], axis=1)
+        theta = np.linspace(0.0, math.pi, 91)[1:-1]
+        weight = np.ones_like(theta)
+    along = (np.arange(n) - (n - 1) / 2.0) * D
+    position = (rng.uniform(0.0, side, (count, 1, 3)) + along[None, :, None] * u[:, None, :]).reshape(-1, 3)
+    box = np.full(3, side)
+    position = np.ascontiguousarray(position % side)
+    radius = np.full(position.shape[0], 0.5 * D)
+    fibre_id = np.repeat(np.arange(count), n)
+    pairs = build_pairs(position, radius, 0.05 * D, None, box, np.ones(3, dtype=np.uint8))
+    per_fibre, _ = fibre_contacts(position, radius, pairs, box, fibre_id)
+    measured = per_fibre.mean()
+
+    beta_sin = np.sum(weight * np.sin(theta) * [_bead_crossing_factor(x) for x in theta]) / np.sum(weight)
+    rho = phi / (math.pi / 4 * D**2 * length)
+    l_c = (n - 1) * D
+    expected = rho * (2 * l_c**2 * D * beta_sin + 2 * math.pi * D**2 * l_c + 4 / 3 * math.pi * D**3)
+    assert measured == pytest.approx(expected, rel=0.04)
+
+    f, g = orientation_scalars(u)
+    toll = toll_contacts(phi, n, f, g)
+    assert 0.85 < measured / toll < 0.95
