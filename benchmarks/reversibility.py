@@ -30,6 +30,7 @@ Runs are cached in ``benchmarks/.cache/reversibility/``;
 import argparse
 import concurrent.futures
 import json
+import math
 import os
 import sys
 
@@ -61,7 +62,11 @@ VARIANTS = {
     "box-1.41x": {"mat": "box-1.41x"},
     "box-2x": {"mat": "box-2x"},
     "frictionless-deposit": {"mat": "frictionless-deposit", "material": {"friction": 0.0}},
+    # A third loading: does the second cycle, of a mat the first one has already pressed, retrace?
+    "three-loadings": {"loadings": 3},
 }
+#: variant keys that are not spec blocks
+NOT_BLOCKS = ("mat", "loadings")
 
 
 def mat_of(name):
@@ -94,12 +99,13 @@ def cycle_spec(overrides, deposit):
     spec = mat_deposit_spec(overrides.get("mat", "thesis-like"))
     spec["network"] = {"kind": "result", "path": deposit}
     spec["numerics"] = {"max_overlap_ratio": 0.3, "preset": "balanced"}
-    spec["protocol"] = [
-        {"kind": "compress", "target_pressure": TARGET_PA, "strain_increment": 0.02},
-        {"kind": "unload", "strain_increment": 0.01},
-        {"kind": "compress", "target_pressure": TARGET_PA, "strain_increment": 0.02}]
+    compress = {"kind": "compress", "target_pressure": TARGET_PA, "strain_increment": 0.02}
+    unload = {"kind": "unload", "strain_increment": 0.01}
+    spec["protocol"] = [compress]
+    for _ in range(overrides.get("loadings", 2) - 1):
+        spec["protocol"] += [dict(unload), dict(compress)]
     for block, fields in overrides.items():
-        if block == "mat":
+        if block in NOT_BLOCKS:
             continue
         spec[block] = {**spec.get(block, {}), **fields}
     return spec
@@ -118,16 +124,28 @@ def row_of(name, path):
     import wall_speed
     from engine.results import read_summary
 
-    summary, _, _ = read_summary(path)
+    from engine.analysis import svf_at_pressure, unloaded_svf_change
+
+    summary, _, columns = read_summary(path)
     deposit_steps = wall_speed.curve(mat_deposit_path(mat_of(name)))[0]["steps"]
-    unload = next(s for s in summary["stages"] if s["kind"] == "unload")
+    unloads = [s for s in summary["stages"] if s["kind"] == "unload"]
+    # The same reading on the bulk SVF (a 2 D layer left out at each wall): if the cycle only
+    # flattened the mat's faces, the bulk's unloaded SVF would not move.
+    bulk = [svf_at_pressure(columns["bulk_svf"][columns["stage"] == s["index"]],
+                            columns["pressure_pa"][columns["stage"] == s["index"]], summary["read_pressure_pa"])
+            for s in summary["stages"] if s["kind"] == "compress"]
     return {"name": name, "overrides": VARIANTS[name], "status": summary["status"],
             "steps": summary["steps"] - deposit_steps,
             "unloaded_svf_per_loading": summary["unloaded_svf_per_loading"],
             "unloaded_svf_change": summary["unloaded_svf_change"][0] if summary["unloaded_svf_change"] else None,
-            "contacts_retrace_rows": unload.get("contacts_retrace_rows"),
-            "contacts_retrace_rms": unload.get("contacts_retrace_rms"),
-            "contacts_retrace_max_abs": unload.get("contacts_retrace_max_abs")}
+            "unloaded_svf_changes": summary["unloaded_svf_change"],
+            "unloaded_bulk_svf_per_loading": bulk,
+            "unloaded_bulk_svf_changes": unloaded_svf_change(bulk),
+            "contacts_retrace_rows": unloads[0].get("contacts_retrace_rows"),
+            "contacts_retrace_rms": unloads[0].get("contacts_retrace_rms"),
+            "contacts_retrace_max_abs": unloads[0].get("contacts_retrace_max_abs"),
+            "contacts_retrace_per_unloading": [{k: u.get(k) for k in (
+                "contacts_retrace_rows", "contacts_retrace_rms", "contacts_retrace_max_abs")} for u in unloads]}
 
 
 #: Two touching sphere pairs of the same two fibres belong to one contact point when their indices
@@ -180,6 +198,45 @@ def contact_counts(path):
             "sphere_pairs": 2.0 * len(pairs) / n_fibres}
 
 
+def random_placement_contacts(path, bulk_svf, copies=8, seed=0):
+    """Contacts per fibre (fibres touched) of the deposit's own fibres, shapes and orientations kept,
+    moved to random positions in a cube periodic in all three axes at the deposit's bulk SVF: the
+    ensemble of Toll's equation, with the deposit's fibres. ``copies`` of each fibre, each placed
+    independently, so that the cube is wider than a fibre is long."""
+    import numpy as np
+
+    from engine.analysis import fibre_contacts
+    from engine.neighbors import build_pairs
+    from engine.results import read_final_state
+
+    state, scene = read_final_state(path)
+    box = np.asarray(scene["box_length"], dtype=float)
+    periodic = np.asarray(scene["periodic"], dtype=bool)
+    pos = state["particles/position"]
+    radius, fibre, index = scene["radius"], scene["fibre_id"], scene["index_in_fibre"]
+    n_fibres = int(fibre.max()) + 1
+    shapes = []
+    for k in range(n_fibres):
+        members = np.nonzero(fibre == k)[0]
+        chain = pos[members[np.argsort(index[members])]].copy()
+        step = np.diff(chain, axis=0)          # unwrap the chain across the periodic faces
+        step[:, periodic] -= box[periodic] * np.round(step[:, periodic] / box[periodic])
+        chain = np.concatenate([chain[:1], chain[0] + np.cumsum(step, axis=0)])
+        shapes.append(chain - chain.mean(axis=0))
+    d = 2.0 * radius.max()
+    fibre_volume = sum(np.pi / 4 * d**2 * len(c) * d for c in shapes)     # cross-section x length
+    side = (copies * fibre_volume / bulk_svf) ** (1.0 / 3.0)
+    rng = np.random.default_rng(seed)
+    placed = [c + rng.uniform(0.0, side, 3) for _ in range(copies) for c in shapes]
+    ids = np.concatenate([np.full(len(c), k) for k, c in enumerate(placed)])
+    cube = np.full(3, side)
+    position = np.ascontiguousarray(np.concatenate(placed) % side)
+    radii = np.full(position.shape[0], 0.5 * d)
+    pairs = build_pairs(position, radii, 0.05 * d, None, cube, np.ones(3, dtype=np.uint8))
+    per_fibre, _ = fibre_contacts(position, radii, pairs, cube, ids)
+    return float(per_fibre.mean())
+
+
 def deposit_row(mat):
     """The mat's settled deposit: fibres, steps, SVF (and bulk SVF), contacts per fibre
     (``contact_counts``) against Toll's count."""
@@ -189,6 +246,7 @@ def deposit_row(mat):
     summary, _ = wall_speed.curve(path)
     final = next(s for s in summary["stages"] if s["kind"] == "deposit")["final"]
     return {"fibres": MATS[mat]["count"], **contact_counts(path), "steps": summary["steps"],
+            "random_placement": random_placement_contacts(path, final["bulk_svf"]),
             "settled_svf": summary["settled_svf"], "settled_bulk_svf": final["bulk_svf"],
             "contacts_per_fibre": summary["deposited_contacts_per_fibre"],
             "toll_contacts_per_fibre": summary["deposited_toll_contacts_per_fibre"],
@@ -239,28 +297,43 @@ def main():
 
 
 def print_cycles(rows):
-    header = f"{'variant':<16}{'Msteps':>8}{'unloaded SVF 1 -> 2':>22}{'change':>9}{'retrace rms':>13}{'max':>8}"
+    """One line per cycle of each variant: loading k -> k + 1 and the unloading between them."""
+    header = (f"{'variant':<16}{'Msteps':>8}{'loadings':>9}{'unloaded SVF':>20}{'change':>9}{'bulk':>8}"
+              f"{'retrace rms':>13}{'max':>8}")
     print(header)
     print("-" * len(header))
+    pct = lambda x: f"{100 * x:.2f}%" if x is not None and math.isfinite(x) else "-"  # noqa: E731
     for r in rows:
         phi = r["unloaded_svf_per_loading"]
-        print(f"{r['name']:<16}{r['steps'] / 1e6:>8.3f}{f'{phi[0]:.5f} -> {phi[1]:.5f}':>22}"
-              f"{100 * r['unloaded_svf_change']:>8.2f}%{100 * r['contacts_retrace_rms']:>12.1f}%"
-              f"{100 * r['contacts_retrace_max_abs']:>7.1f}%")
-    print("(issue 3: unloaded SVF change < 3 %; contacts on unloading within 10 % of loading at the same SVF)\n")
+        changes = r.get("unloaded_svf_changes", [r["unloaded_svf_change"]])
+        bulk = r.get("unloaded_bulk_svf_changes", [None] * len(changes))
+        retrace = r.get("contacts_retrace_per_unloading", [r])
+        for k, change in enumerate(changes):
+            name, steps = (r["name"], f"{r['steps'] / 1e6:.3f}") if k == 0 else ("", "")
+            back = retrace[k] if k < len(retrace) else {}
+            rms, worst = back.get("contacts_retrace_rms"), back.get("contacts_retrace_max_abs")
+            print(f"{name:<16}{steps:>8}{f'{k + 1} -> {k + 2}':>9}{f'{phi[k]:.5f} -> {phi[k + 1]:.5f}':>20}"
+                  f"{pct(change):>9}{pct(bulk[k]):>8}"
+                  f"{(f'{100 * rms:.1f}%' if rms is not None else '-'):>13}"
+                  f"{(f'{100 * worst:.1f}%' if worst is not None else '-'):>8}")
+    print("(issue 3: unloaded SVF change < 3 %; contacts on unloading within 10 % of loading at the same SVF;"
+          " bulk: the change of the bulk SVF, 2 D left out at each wall, at the same 0.1 kPa)\n")
 
 
 def print_deposits(deposits):
     header = (f"{'deposit of':<22}{'fibres':>7}{'Msteps':>8}{'SVF':>8}{'bulk':>8}{'fibres':>8}{'points':>8}"
-              f"{'sph.pairs':>10}{'Toll':>7}{'vs Toll':>9}")
+              f"{'sph.pairs':>10}{'random':>8}{'Toll':>7}{'vs Toll':>9}")
     print(header)
     print("-" * len(header))
     for name, d in deposits.items():
         print(f"{name:<22}{d['fibres']:>7}{d['steps'] / 1e6:>8.3f}{d['settled_svf']:>8.4f}{d['settled_bulk_svf']:>8.4f}"
               f"{d['fibres_touched']:>8.2f}{d['contact_points']:>8.2f}{d['sphere_pairs']:>10.2f}"
+              f"{d.get('random_placement', math.nan):>8.2f}"
               f"{d['toll_contacts_per_fibre']:>7.2f}{100 * (d['fibres_touched'] / d['toll_contacts_per_fibre'] - 1):>8.1f}%")
     print(" ".join(["(contacts per fibre: fibres touched (the thesis' definition), contact points, touching",
-                    "sphere pairs; Toll with the measured f, g and the bulk SVF; issue 3: within 15 %)"]))
+                    "sphere pairs; random: fibres touched by the same fibres placed at random at the bulk SVF",
+                    "(random_placement_contacts); Toll with the measured f, g and the bulk SVF; issue 3:",
+                    "within 15 %)"]))
 
 
 if __name__ == "__main__":
