@@ -130,7 +130,8 @@ def row_of(name, path):
     deposit_steps = wall_speed.curve(mat_deposit_path(mat_of(name)))[0]["steps"]
     unloads = [s for s in summary["stages"] if s["kind"] == "unload"]
     # The same reading on the bulk SVF (a 2 D layer left out at each wall): if the cycle only
-    # flattened the mat's faces, the bulk's unloaded SVF would not move.
+    # flattened the mat's faces, the bulk's unloaded SVF would not move. Read off the rows here, as
+    # engine.analysis does since the seventh session, so that runs cached before it have it too.
     bulk = [svf_at_pressure(columns["bulk_svf"][columns["stage"] == s["index"]],
                             columns["pressure_pa"][columns["stage"] == s["index"]], summary["read_pressure_pa"])
             for s in summary["stages"] if s["kind"] == "compress"]

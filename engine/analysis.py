@@ -19,7 +19,9 @@
 * Cycle checks (thesis Paper III, case i: with elastic contacts the second loading starts at the
   first one's SVF and the contacts on unloading retrace those of loading): ``contacts_retrace``
   compares each unloading row with the loading curve interpolated at the same SVF;
-  ``unloaded_svf_change`` is the relative change of the unloaded SVF from one loading to the next.
+  ``unloaded_svf_change`` is the relative change of the unloaded SVF from one loading to the next;
+  ``unloaded_bulk_svf_change`` the same on the bulk SVF (a layer left out at each wall), which tells a
+  bulk rearrangement from a flattening of the mat's faces.
 """
 import math
 
@@ -236,6 +238,9 @@ def summarize(columns, stages, aspect_ratio, read_at=100.0):
             fit = van_wyk_fit(phi, p, p_min=read_at)
             entry["van_wyk"] = fit
             entry["svf_at_read_pressure"] = _finite(svf_at_pressure(phi, p, read_at))
+            # The same reading on the bulk SVF: a cycle that only flattened the mat's faces moves the
+            # first and not this one (docs/validation.md).
+            entry["bulk_svf_at_read_pressure"] = _finite(svf_at_pressure(rows["bulk_svf"], p, read_at))
             entry["max_pressure_pa"] = _finite(np.max(p))
             # The fastest move that counts: where the network carries load (read_at and above).
             inertial = rows["inertial_number"][(p >= read_at) & np.isfinite(rows["inertial_number"])] \
@@ -261,6 +266,8 @@ def summarize(columns, stages, aspect_ratio, read_at=100.0):
     out["read_pressure_pa"] = read_at
     out["unloaded_svf_per_loading"] = [e["svf_at_read_pressure"] for e in loadings]
     out["unloaded_svf_change"] = [_finite(c) for c in unloaded_svf_change(out["unloaded_svf_per_loading"])]
+    out["unloaded_bulk_svf_per_loading"] = [e["bulk_svf_at_read_pressure"] for e in loadings]
+    out["unloaded_bulk_svf_change"] = [_finite(c) for c in unloaded_svf_change(out["unloaded_bulk_svf_per_loading"])]
     if loadings and loadings[0].get("van_wyk"):
         fit = loadings[0]["van_wyk"]
         out["van_wyk_n"] = fit["n"]
