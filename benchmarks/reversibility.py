@@ -13,14 +13,18 @@ wall loses contact and compresses to 5 kPa again, under the ``balanced`` preset 
 ``max_overlap_ratio`` 0.3, changing one thing against ``balanced``: the amplified deposit gravity
 (x20) replaced by real gravity for the cycle, the fibre-fibre friction switched off for the cycle, or
 the deposit itself (``MATS``): the same fibres at the same areal density in a box 1.41x or 2x as wide
-(the thesis-like box is 1.25 fibre lengths wide, the thesis' 5), or deposited without friction. The
+(the thesis-like box is 1.25 fibre lengths wide, the thesis' 5), or deposited without friction; or a
+third loading (``three-loadings``: does a mat one cycle has pressed retrace?). The
 numerics' share is read off the accuracy study instead (its reference's own loading and unloading, at
 dt 0.1 x critical, 1/32 m/s and strict relaxation).
 
-Per variant: the unloaded SVF per loading (read at 0.1 kPa, ``engine.analysis.summarize``), its change,
-and the contacts retrace (RMS and largest relative difference on the unloading rows above 10 Pa); per
-deposit, its settled SVF and its contacts per fibre counted three ways (``contact_counts``) against
-Toll's equation (issue 3: within 15 %). (``balanced`` changed in the sixth session of 2026-12-13,
+Per variant and cycle: the unloaded SVF per loading (read at 0.1 kPa, ``engine.analysis.summarize``),
+its change, the same change on the bulk SVF (2 D left out at each wall: a flattening of the faces does
+not move it), and the contacts retrace (RMS and largest relative difference on the unloading rows
+above 10 Pa); per
+deposit, its settled SVF and its contacts per fibre counted three ways (``contact_counts``) and as
+the same fibres placed at random would have them (``random_placement_contacts``), against Toll's
+equation (issue 3: within 15 %). (``balanced`` changed in the sixth session of 2026-12-13,
 engine.presets: results files written before it, ``reversibility.*``, ``reversibility_width.*``, are
 of the earlier preset; ``reversibility_balanced_ke.*`` is its ``balanced`` cycle rerun with the new.)
 Runs are cached in ``benchmarks/.cache/reversibility/``;
