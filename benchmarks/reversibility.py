@@ -13,7 +13,8 @@ wall loses contact and compresses to 5 kPa again, under the ``balanced`` preset 
 ``max_overlap_ratio`` 0.3, changing one thing against ``balanced``: the amplified deposit gravity
 (x20) replaced by real gravity for the cycle, the fibre-fibre friction switched off for the cycle, or
 the deposit itself (``MATS``): the same fibres at the same areal density in a box 1.41x or 2x as wide
-(the thesis-like box is 1.25 fibre lengths wide, the thesis' 5), or deposited without friction; or a
+(the thesis-like box is 1.25 fibre lengths wide, the thesis' 5), deposited without friction, or
+spawned in 3D random orientations instead of in plane; or a
 third loading (``three-loadings``: does a mat one cycle has pressed retrace?). The
 numerics' share is read off the accuracy study instead (its reference's own loading and unloading, at
 dt 0.1 x critical, 1/32 m/s and strict relaxation).
@@ -56,6 +57,11 @@ MATS = {
     "box-1.41x": {"scale": 2.0**0.5, "count": 300},
     "box-2x": {"scale": 2.0, "count": 600},
     "frictionless-deposit": {"scale": 1.0, "count": 150, "material": {"friction": 0.0}},
+    # twice the fibres in the same box: a mat twice as thick, so its faces are half the share of it
+    # (the thesis measured thick samples for that reason, its section 3.1); the box made taller to spawn them
+    "thick-2x": {"scale": 1.0, "count": 300, "height": 4.5e-3},
+    # spawned in 3D random orientations instead of in plane (tilt spread 0.2 rad)
+    "isotropic-spawn": {"scale": 1.0, "count": 150, "orientation": {"kind": "isotropic"}},
 }
 #: name -> overrides of spec blocks (merged into the block), on top of the balanced cycle; the key "mat"
 #: names the deposit (default thesis-like)
@@ -68,6 +74,8 @@ VARIANTS = {
     "frictionless-deposit": {"mat": "frictionless-deposit", "material": {"friction": 0.0}},
     # A third loading: does the second cycle, of a mat the first one has already pressed, retrace?
     "three-loadings": {"loadings": 3},
+    "isotropic-spawn": {"mat": "isotropic-spawn"},
+    "thick-2x": {"mat": "thick-2x"},
 }
 #: variant keys that are not spec blocks
 NOT_BLOCKS = ("mat", "loadings")
@@ -85,8 +93,10 @@ def mat_deposit_spec(mat):
     mat = MATS[mat]
     spec = wall_speed.deposit_spec()
     lx, ly, lz = spec["box"]["length"]
-    spec["box"] = {**spec["box"], "length": [lx * mat["scale"], ly * mat["scale"], lz]}
+    spec["box"] = {**spec["box"], "length": [lx * mat["scale"], ly * mat["scale"], mat.get("height", lz)]}
     spec["network"]["fibres"]["count"] = mat["count"]
+    if "orientation" in mat:
+        spec["network"]["fibres"]["orientation"] = mat["orientation"]
     spec["material"] = {**spec.get("material", {}), **mat.get("material", {})}
     return spec
 
