@@ -62,6 +62,8 @@ MATS = {
     "thick-2x": {"scale": 1.0, "count": 300, "height": 4.5e-3},
     # spawned in 3D random orientations instead of in plane (tilt spread 0.2 rad)
     "isotropic-spawn": {"scale": 1.0, "count": 150, "orientation": {"kind": "isotropic"}},
+    # ... and its twin from another seed (other fibre shapes and spawn positions)
+    "isotropic-spawn-seed-22": {"scale": 1.0, "count": 150, "orientation": {"kind": "isotropic"}, "seed": 22},
 }
 #: name -> overrides of spec blocks (merged into the block), on top of the balanced cycle; the key "mat"
 #: names the deposit (default thesis-like)
@@ -74,7 +76,11 @@ VARIANTS = {
     "frictionless-deposit": {"mat": "frictionless-deposit", "material": {"friction": 0.0}},
     # A third loading: does the second cycle, of a mat the first one has already pressed, retrace?
     "three-loadings": {"loadings": 3},
+    # the same cycle as balanced (the bulk SVF is an observable, not dynamics), read with 4 D left out
+    # at each wall instead of 2: does the bulk's unloaded SVF depend on where the faces are cut off?
+    "bulk-margin-4": {"outputs": {"bulk_margin": 4.0}},
     "isotropic-spawn": {"mat": "isotropic-spawn"},
+    "isotropic-spawn-seed-22": {"mat": "isotropic-spawn-seed-22"},
     "thick-2x": {"mat": "thick-2x"},
 }
 #: variant keys that are not spec blocks
@@ -97,6 +103,7 @@ def mat_deposit_spec(mat):
     spec["network"]["fibres"]["count"] = mat["count"]
     if "orientation" in mat:
         spec["network"]["fibres"]["orientation"] = mat["orientation"]
+    spec["seed"] = mat.get("seed", spec["seed"])
     spec["material"] = {**spec.get("material", {}), **mat.get("material", {})}
     return spec
 
