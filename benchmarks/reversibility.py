@@ -339,7 +339,8 @@ def print_cycles(rows):
                   f"{(f'{100 * rms:.1f}%' if rms is not None else '-'):>13}"
                   f"{(f'{100 * worst:.1f}%' if worst is not None else '-'):>8}")
     print("(issue 3: unloaded SVF change < 3 %; contacts on unloading within 10 % of loading at the same SVF;"
-          " bulk: the change of the bulk SVF, 2 D left out at each wall, at the same 0.1 kPa)\n")
+          " bulk: the change of the bulk SVF, outputs.bulk_margin (2 D unless the variant sets it) left out"
+          " at each wall, at the same 0.1 kPa)\n")
 
 
 def print_deposits(deposits):
