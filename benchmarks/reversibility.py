@@ -344,12 +344,12 @@ def print_cycles(rows):
 
 
 def print_deposits(deposits):
-    header = (f"{'deposit of':<22}{'fibres':>7}{'Msteps':>8}{'SVF':>8}{'bulk':>8}{'fibres':>8}{'points':>8}"
+    header = (f"{'deposit of':<25}{'fibres':>7}{'Msteps':>8}{'SVF':>8}{'bulk':>8}{'fibres':>8}{'points':>8}"
               f"{'sph.pairs':>10}{'random':>8}{'Toll':>7}{'vs Toll':>9}")
     print(header)
     print("-" * len(header))
     for name, d in deposits.items():
-        print(f"{name:<22}{d['fibres']:>7}{d['steps'] / 1e6:>8.3f}{d['settled_svf']:>8.4f}{d['settled_bulk_svf']:>8.4f}"
+        print(f"{name:<25}{d['fibres']:>7}{d['steps'] / 1e6:>8.3f}{d['settled_svf']:>8.4f}{d['settled_bulk_svf']:>8.4f}"
               f"{d['fibres_touched']:>8.2f}{d['contact_points']:>8.2f}{d['sphere_pairs']:>10.2f}"
               f"{d.get('random_placement', math.nan):>8.2f}"
               f"{d['toll_contacts_per_fibre']:>7.2f}{100 * (d['fibres_touched'] / d['toll_contacts_per_fibre'] - 1):>8.1f}%")
