@@ -280,6 +280,7 @@ def main():
     parser.add_argument("--only", help="comma-separated variants (default: all)")
     parser.add_argument("--fresh", action="store_true", help="rerun even if cached")
     parser.add_argument("--jobs", type=int, default=1, help="runs at once (one core each)")
+    parser.add_argument("--deposits", help="comma-separated mats (MATS) whose deposits the table shows too")
     parser.add_argument("--deposits-only", action="store_true",
                         help="make and report the named variants' deposits, no cycles")
     parser.add_argument("--json", help="write the table as JSON here")
@@ -292,12 +293,16 @@ def main():
     os.makedirs(os.path.dirname(mat_deposit_path("thesis-like")), exist_ok=True)
     paths = {n: os.path.join(CACHE, f"{n}.h5") for n in names}
     todo = [] if args.deposits_only else [n for n in names if args.fresh or not os.path.exists(paths[n])]
-    mats = sorted({mat_of(n) for n in names})
+    extra = args.deposits.split(",") if args.deposits else []
+    unknown = [m for m in extra if m not in MATS]
+    if unknown:
+        raise SystemExit(f"unknown mat(s) {', '.join(unknown)}; known: {', '.join(MATS)}")
+    mats = sorted({mat_of(n) for n in names} | set(extra))
     # Deposits made first: every missing one with --deposits-only, else those that several variants to
     # run start from; any other is made in its variant's own task.
     mats_of_todo = [mat_of(n) for n in todo]
-    first = mats if args.deposits_only else [m for m in set(mats_of_todo) if mats_of_todo.count(m) > 1]
-    shared = sorted(m for m in first if not os.path.exists(mat_deposit_path(m)))
+    first = mats if args.deposits_only else [m for m in set(mats_of_todo) if mats_of_todo.count(m) > 1] + extra
+    shared = sorted({m for m in first if not os.path.exists(mat_deposit_path(m))})
     with concurrent.futures.ProcessPoolExecutor(max_workers=max(args.jobs, 1)) as pool:
         for m, status in zip(shared, pool.map(_run, [mat_deposit_spec(m) for m in shared],
                                                [mat_deposit_path(m) for m in shared])):
