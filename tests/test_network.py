@@ -200,21 +200,20 @@ def test_sphere_chains_placed_at_random_touch_as_toll_counts(orientation):
 
     Against Toll's own equation with the measured f and g, such chains have 8-10 % fewer contacts
     (the beads, and the spherical ends that make the chain's axis a diameter shorter than L): within
-    the 15 % of issue 3, where a sedimented mat of the same chains falls 37 % short
-    (docs/validation.md)."""
+    the 15 % of issue 3, where mats sedimented from a planar spawn fall 37 % short and from a 3D spawn
+    14-17 % (docs/validation.md)."""
     n, phi, count = 40, 0.1, 5000
     rng = np.random.default_rng(11)
     length = n * D
     side = (count * math.pi / 4 * D**2 * length / phi) ** (1.0 / 3.0)
+    theta = np.linspace(0.0, math.pi, 91)[1:-1]      # pair angles, for the expected count
     if orientation == "isotropic":
         u = rng.normal(size=(count, 3))
         u /= np.linalg.norm(u, axis=1)[:, None]
-        theta = np.linspace(0.0, math.pi, 91)[1:-1]
         weight = np.sin(theta)
     else:
         a = rng.uniform(0.0, 2.0 * math.pi, count)
         u = np.stack([np.cos(a), np.sin(a), np.zeros(count)], axis=1)
-        theta = np.linspace(0.0, math.pi, 91)[1:-1]
         weight = np.ones_like(theta)
     along = (np.arange(n) - (n - 1) / 2.0) * D
     position = (rng.uniform(0.0, side, (count, 1, 3)) + along[None, :, None] * u[:, None, :]).reshape(-1, 3)
