@@ -13,24 +13,24 @@ wall loses contact and compresses to 5 kPa again, under the ``balanced`` preset 
 ``max_overlap_ratio`` 0.3, changing one thing against ``balanced``: the amplified deposit gravity
 (x20) replaced by real gravity for the cycle, the fibre-fibre friction switched off for the cycle, or
 the deposit itself (``MATS``): the same fibres at the same areal density in a box 1.41x or 2x as wide
-(the thesis-like box is 1.25 fibre lengths wide, the thesis' 5), deposited without friction, or
-spawned in 3D random orientations instead of in plane; or a
-third loading (``three-loadings``: does a mat one cycle has pressed retrace?). The
-numerics' share is read off the accuracy study instead (its reference's own loading and unloading, at
-dt 0.1 x critical, 1/32 m/s and strict relaxation).
+(the thesis-like box is 1.25 fibre lengths wide, the thesis' 5), twice as thick, deposited without
+friction, or spawned in 3D random orientations instead of in plane; or a third loading
+(``three-loadings``: does a mat one cycle has pressed retrace?). The numerics' share is read off the
+accuracy study instead (its reference's own loading and unloading, at dt 0.1 x critical, 1/32 m/s and
+strict relaxation).
 
 Per variant and cycle: the unloaded SVF per loading (read at 0.1 kPa, ``engine.analysis.summarize``),
-its change, the same change on the bulk SVF (2 D left out at each wall: a flattening of the faces does
-not move it), and the contacts retrace (RMS and largest relative difference on the unloading rows
-above 10 Pa); per
-deposit, its settled SVF and its contacts per fibre counted three ways (``contact_counts``) and as
-the same fibres placed at random would have them (``random_placement_contacts``), against Toll's
-equation (issue 3: within 15 %). (``balanced`` changed in the sixth session of 2026-12-13,
+its change, the same change on the bulk SVF (``outputs.bulk_margin``, 2 D, left out at each wall: a
+flattening of the faces does not move it), and the contacts retrace (RMS and largest relative
+difference on the unloading rows above 10 Pa); per deposit, its settled SVF and its contacts per
+fibre counted three ways (``contact_counts``) and as the same fibres placed at random would have them
+(``random_placement_contacts``), against Toll's equation (issue 3: within 15 %). (``balanced`` changed in the sixth session of 2026-12-13,
 engine.presets: results files written before it, ``reversibility.*``, ``reversibility_width.*``, are
 of the earlier preset; ``reversibility_balanced_ke.*`` is its ``balanced`` cycle rerun with the new.)
 Runs are cached in ``benchmarks/.cache/reversibility/``;
 ``--fresh`` reruns the cycles. About 5 minutes per variant on one core; the frictionless ones about 20
-(the mat sinks further and relaxes longer); the 2x box 4x as long, deposit included.
+(the mat sinks further and relaxes longer); the 2x box 4x as long, deposit included; the 3D-spawned
+mat about 25 minutes for its cycle (it compresses from SVF 0.07).
 """
 import argparse
 import concurrent.futures
@@ -58,7 +58,7 @@ MATS = {
     "box-2x": {"scale": 2.0, "count": 600},
     "frictionless-deposit": {"scale": 1.0, "count": 150, "material": {"friction": 0.0}},
     # twice the fibres in the same box: a mat twice as thick, so its faces are half the share of it
-    # (the thesis measured thick samples for that reason, its section 3.1); the box made taller to spawn them
+    # (the thesis measured thick samples for that reason, its section 4.1); the box made taller to spawn them
     "thick-2x": {"scale": 1.0, "count": 300, "height": 4.5e-3},
     # spawned in 3D random orientations instead of in plane (tilt spread 0.2 rad)
     "isotropic-spawn": {"scale": 1.0, "count": 150, "orientation": {"kind": "isotropic"}},
