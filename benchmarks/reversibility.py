@@ -21,16 +21,16 @@ strict relaxation).
 
 Per variant and cycle: the unloaded SVF per loading (read at 0.1 kPa, ``engine.analysis.summarize``),
 its change, the same change on the bulk SVF (``outputs.bulk_margin``, 2 D, left out at each wall: a
-flattening of the faces does not move it), and the contacts retrace (RMS and largest relative
-difference on the unloading rows above 10 Pa); per deposit, its settled SVF and its contacts per
-fibre counted three ways (``contact_counts``) and as the same fibres placed at random would have them
-(``random_placement_contacts``), against Toll's equation (issue 3: within 15 %). (``balanced``
-changed in the sixth session of 2026-12-13, engine.presets: results files written before it, ``reversibility.*``, ``reversibility_width.*``, are
-of the earlier preset; ``reversibility_balanced_ke.*`` is its ``balanced`` cycle rerun with the new.)
-Runs are cached in ``benchmarks/.cache/reversibility/``;
-``--fresh`` reruns the cycles. About 5 minutes per variant on one core; the frictionless ones about 20
-(the mat sinks further and relaxes longer); the 2x box 4x as long, deposit included; the 3D-spawned
-mat about 25 minutes for its cycle (it compresses from SVF 0.07).
+flattening of the faces does not move it), and the contacts retrace (RMS and largest relative difference
+on the unloading rows above 10 Pa); per deposit, its settled SVF and its contacts per fibre counted
+three ways (``contact_counts``) and as the same fibres placed at random would have them
+(``random_placement_contacts``), against Toll's equation (issue 3: within 15 %). (``balanced`` changed
+in the sixth session of 2026-12-13, engine.presets: results files written before it,
+``reversibility.*``, ``reversibility_width.*``, are of the earlier preset;
+``reversibility_balanced_ke.*`` is its ``balanced`` cycle rerun with the new.) Runs are cached in
+``benchmarks/.cache/reversibility/``; ``--fresh`` reruns the cycles. About 5 minutes per variant on one
+core; the frictionless ones about 20 (the mat sinks further and relaxes longer); the 2x box 4x as long,
+deposit included; the 3D-spawned mat about 25 minutes for its cycle (it compresses from SVF 0.07).
 """
 import argparse
 import concurrent.futures
