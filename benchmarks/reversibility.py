@@ -143,26 +143,23 @@ def _deposit_and_cycle(name, path):
 
 def row_of(name, path):
     import wall_speed
-    from engine.results import read_summary
+    from engine.analysis import summarize
+    from engine.results import read_stages, read_summary
 
-    from engine.analysis import svf_at_pressure, unloaded_svf_change
-
-    summary, _, columns = read_summary(path)
+    stored, _, columns = read_summary(path)
+    # Summarized again from the stored rows with the current engine.analysis, so that runs cached before
+    # the summary read the bulk SVF (seventh session) have the same readings as new ones.
+    summary = {**stored, **summarize(columns, read_stages(path), stored["aspect_ratio"],
+                                     stored["read_pressure_pa"])}
     deposit_steps = wall_speed.curve(mat_deposit_path(mat_of(name)))[0]["steps"]
     unloads = [s for s in summary["stages"] if s["kind"] == "unload"]
-    # The same reading on the bulk SVF (a 2 D layer left out at each wall): if the cycle only
-    # flattened the mat's faces, the bulk's unloaded SVF would not move. Read off the rows here, as
-    # engine.analysis does since the seventh session, so that runs cached before it have it too.
-    bulk = [svf_at_pressure(columns["bulk_svf"][columns["stage"] == s["index"]],
-                            columns["pressure_pa"][columns["stage"] == s["index"]], summary["read_pressure_pa"])
-            for s in summary["stages"] if s["kind"] == "compress"]
     return {"name": name, "overrides": VARIANTS[name], "status": summary["status"],
             "steps": summary["steps"] - deposit_steps,
             "unloaded_svf_per_loading": summary["unloaded_svf_per_loading"],
             "unloaded_svf_change": summary["unloaded_svf_change"][0] if summary["unloaded_svf_change"] else None,
             "unloaded_svf_changes": summary["unloaded_svf_change"],
-            "unloaded_bulk_svf_per_loading": bulk,
-            "unloaded_bulk_svf_changes": unloaded_svf_change(bulk),
+            "unloaded_bulk_svf_per_loading": summary["unloaded_bulk_svf_per_loading"],
+            "unloaded_bulk_svf_changes": summary["unloaded_bulk_svf_change"],
             "contacts_retrace_rows": unloads[0].get("contacts_retrace_rows"),
             "contacts_retrace_rms": unloads[0].get("contacts_retrace_rms"),
             "contacts_retrace_max_abs": unloads[0].get("contacts_retrace_max_abs"),
