@@ -22,9 +22,11 @@ strict relaxation).
 Per variant and cycle: the unloaded SVF per loading (read at 0.1 kPa, ``engine.analysis.summarize``),
 its change, the same change on the bulk SVF (``outputs.bulk_margin``, 2 D, left out at each wall: a
 flattening of the faces does not move it), and the contacts retrace (RMS and largest relative difference
-on the unloading rows above 10 Pa); per deposit, its settled SVF and its contacts per fibre counted
-three ways (``contact_counts``) and as the same fibres placed at random would have them
-(``random_placement_contacts``), against Toll's equation (issue 3: within 15 %). (``balanced`` changed
+on the unloading rows above 10 Pa); per deposit, its settled SVF, bulk SVF and SVF around the fibres
+(``engine.analysis.svf_around_fibres``, which fibres standing above a 3D-spawned mat do not dilute), its
+contacts per fibre counted three ways (``contact_counts``) and as the same fibres placed at random at
+the SVF around them would have them (``random_placement_contacts``), against Toll's equation at the
+bulk SVF and at the SVF around the fibres (issue 3: within 15 %). (``balanced`` changed
 in the sixth session of 2026-12-13, engine.presets: results files written before it,
 ``reversibility.*``, ``reversibility_width.*``, are of the earlier preset;
 ``reversibility_balanced_ke.*`` is its ``balanced`` cycle rerun with the new.) Runs are cached in
@@ -256,19 +258,40 @@ def random_placement_contacts(path, bulk_svf, copies=8, seed=0):
     return float(per_fibre.mean())
 
 
+def svf_around(path):
+    """``engine.analysis.svf_around_fibres`` of a result's final state (computed here, not read from its
+    rows, so that deposits written before the column existed are read alike)."""
+    import numpy as np
+
+    from engine.analysis import svf_around_fibres
+    from engine.results import read_final_state
+
+    state, scene = read_final_state(path)
+    radius, box = scene["radius"], scene["box_length"]
+    return svf_around_fibres(state["particles/position"][:, 2], np.pi * radius**2 * 2.0 * radius,
+                             scene["fibre_id"], float(box[0] * box[1]), 2.0 * float(radius.max()))
+
+
 def deposit_row(mat):
-    """The mat's settled deposit: fibres, steps, SVF (and bulk SVF), contacts per fibre
-    (``contact_counts``) against Toll's count."""
+    """The mat's settled deposit: fibres, steps, SVF (and bulk SVF, and the SVF around the fibres),
+    contacts per fibre (``contact_counts``) against Toll's count at the bulk SVF and at the SVF around
+    the fibres, and as the same fibres placed at random at the latter would have them."""
     import wall_speed
+    from engine.analysis import toll_contacts
 
     path = mat_deposit_path(mat)
     summary, _ = wall_speed.curve(path)
     final = next(s for s in summary["stages"] if s["kind"] == "deposit")["final"]
+    around = svf_around(path)
     return {"fibres": MATS[mat]["count"], **contact_counts(path), "steps": summary["steps"],
-            "random_placement": random_placement_contacts(path, final["bulk_svf"]),
+            "random_placement_bulk": random_placement_contacts(path, final["bulk_svf"]),
+            "random_placement": random_placement_contacts(path, around),
             "settled_svf": summary["settled_svf"], "settled_bulk_svf": final["bulk_svf"],
+            "svf_around_fibres": around,
             "contacts_per_fibre": summary["deposited_contacts_per_fibre"],
             "toll_contacts_per_fibre": summary["deposited_toll_contacts_per_fibre"],
+            "toll_contacts_per_fibre_around": toll_contacts(around, summary["aspect_ratio"], final["toll_f"],
+                                                            final["toll_g"]),
             "toll_f": final["toll_f"], "toll_g": final["toll_g"]}
 
 
@@ -346,19 +369,25 @@ def print_cycles(rows):
 
 
 def print_deposits(deposits):
-    header = (f"{'deposit of':<25}{'fibres':>7}{'Msteps':>8}{'SVF':>8}{'bulk':>8}{'fibres':>8}{'points':>8}"
-              f"{'sph.pairs':>10}{'random':>8}{'Toll':>7}{'vs Toll':>9}")
+    header = (f"{'deposit of':<25}{'fibres':>7}{'Msteps':>8}{'SVF':>8}{'bulk':>8}{'around':>8}{'fibres':>8}"
+              f"{'points':>8}{'sph.pairs':>10}{'Toll':>7}{'vs':>8}{'random':>8}{'Toll':>7}{'vs':>8}")
     print(header)
+    print(f"{'':<90}{'(bulk SVF)':>15}{'(around the fibres)':>23}")
     print("-" * len(header))
+    pct = lambda a, b: f"{100 * (a / b - 1):>7.1f}%"  # noqa: E731
     for name, d in deposits.items():
-        print(f"{name:<25}{d['fibres']:>7}{d['steps'] / 1e6:>8.3f}{d['settled_svf']:>8.4f}{d['settled_bulk_svf']:>8.4f}"
+        print(f"{name:<25}{d['fibres']:>7}{d['steps'] / 1e6:>8.3f}{d['settled_svf']:>8.4f}"
+              f"{d['settled_bulk_svf']:>8.4f}{d['svf_around_fibres']:>8.4f}"
               f"{d['fibres_touched']:>8.2f}{d['contact_points']:>8.2f}{d['sphere_pairs']:>10.2f}"
-              f"{d.get('random_placement', math.nan):>8.2f}"
-              f"{d['toll_contacts_per_fibre']:>7.2f}{100 * (d['fibres_touched'] / d['toll_contacts_per_fibre'] - 1):>8.1f}%")
-    print(" ".join(["(contacts per fibre: fibres touched (the thesis' definition), contact points, touching",
-                    "sphere pairs; random: fibres touched by the same fibres placed at random at the bulk SVF",
-                    "(random_placement_contacts); Toll with the measured f, g and the bulk SVF; issue 3:",
-                    "within 15 %)"]))
+              f"{d['toll_contacts_per_fibre']:>7.2f}{pct(d['fibres_touched'], d['toll_contacts_per_fibre'])}"
+              f"{d['random_placement']:>8.2f}{d['toll_contacts_per_fibre_around']:>7.2f}"
+              f"{pct(d['fibres_touched'], d['toll_contacts_per_fibre_around'])}")
+    print("\n".join(["(contacts per fibre: fibres touched (the thesis' definition), contact points, touching sphere",
+                     "pairs; around: engine.analysis.svf_around_fibres, the SVF of the other fibres within one D",
+                     "in height of each sphere, which a sparse halo of standing fibres does not dilute as it",
+                     "dilutes the SVF and bulk SVF over the mat's 99th-percentile height; random: fibres touched",
+                     "by the same fibres placed at random at that SVF (random_placement_contacts); Toll with the",
+                     "measured f, g; vs: fibres touched against it; issue 3: within 15 %)"]))
 
 
 if __name__ == "__main__":

@@ -109,6 +109,58 @@ def orientation_scalars(directions):
     return float(f), float(g)
 
 
+@njit(cache=True)
+def _svf_around_spheres(z, segment_volume, fibre_id, half_window):
+    """Per sphere: the volume of other fibres' segments whose centres lie within ``half_window`` of its
+    height (z sorted by prefix sums, its own fibre's segments in the window taken off)."""
+    n = z.shape[0]
+    order = np.argsort(z)
+    zs = z[order]
+    prefix = np.zeros(n + 1)
+    for k in range(n):
+        prefix[k + 1] = prefix[k] + segment_volume[order[k]]
+    around = np.empty(n)
+    for k in range(n):
+        lo = np.searchsorted(zs, z[k] - half_window, side="left")
+        hi = np.searchsorted(zs, z[k] + half_window, side="right")
+        around[k] = prefix[hi] - prefix[lo]
+    # own fibre: spheres grouped by fibre (a stable sort keeps each fibre's spheres together)
+    by_fibre = np.argsort(fibre_id, kind="mergesort")
+    start = 0
+    while start < n:
+        stop = start
+        while stop < n and fibre_id[by_fibre[stop]] == fibre_id[by_fibre[start]]:
+            stop += 1
+        for a in range(start, stop):
+            ia = by_fibre[a]
+            for b in range(start, stop):
+                ib = by_fibre[b]
+                if abs(z[ib] - z[ia]) <= half_window:
+                    around[ia] -= segment_volume[ib]
+        start = stop
+    return around
+
+
+def svf_around_fibres(z, segment_volume, fibre_id, area, half_window):
+    """The SVF a mat's fibres see: for each sphere, the volume of the *other* fibres' segments centred
+    within ``half_window`` above or below it, over ``area x 2 half_window``, averaged first over each
+    fibre's spheres and then over the fibres. With ``half_window`` = D it is the density of the heights
+    from which another sphere can touch: the density that Toll's count, derived locally (contacts of a
+    segment = number density of other fibres x excluded volume), needs in a mat whose density varies
+    with height. In a homogeneous layer of thickness H it is the SVF times 1 - half_window / (2 H) (the
+    window reaches out of the layer near its faces); in a mat with a sparse halo of standing fibres it
+    is the dense part's SVF, where the whole-mat and bulk SVF (over the 99th-percentile height) are
+    diluted by the halo. NaN without spheres."""
+    z = np.ascontiguousarray(z, dtype=np.float64)
+    fibre_id = np.ascontiguousarray(fibre_id, dtype=np.int64)
+    if z.size == 0 or area <= 0.0 or half_window <= 0.0:
+        return float("nan")
+    around = _svf_around_spheres(z, np.ascontiguousarray(segment_volume, dtype=np.float64), fibre_id,
+                                 float(half_window)) / (area * 2.0 * half_window)
+    per_fibre = np.bincount(fibre_id, around) / np.maximum(np.bincount(fibre_id), 1)
+    return float(per_fibre[np.bincount(fibre_id) > 0].mean())
+
+
 def toll_contacts(svf, aspect_ratio, f, g):
     """Toll's mean number of contacts per fibre, N_c = (8/pi) phi r f + 4 phi (g + 1)."""
     return 8.0 / math.pi * svf * aspect_ratio * f + 4.0 * svf * (g + 1.0)
@@ -227,12 +279,16 @@ def summarize(columns, stages, aspect_ratio, read_at=100.0):
             last = {k: v[-1] for k, v in rows.items()}
             entry["final"] = {k: _finite(last[k]) for k in (
                 "svf", "bulk_svf", "pressure_pa", "pressure_top_pa", "pressure_bottom_pa", "contacts_per_fibre",
-                "toll_contacts_per_fibre", "toll_f", "toll_g", "wall_gap_m")}
+                "toll_contacts_per_fibre", "toll_f", "toll_g", "svf_around_fibres", "toll_contacts_per_fibre_around",
+                "wall_gap_m") if k in last}     # (files written before a column was added lack it)
             entry["unconverged_increments"] = int(np.sum(rows["converged"] == 0.0))
         if s["kind"] == "deposit" and s["rows"]:
             out["settled_svf"] = _finite(rows["svf"][-1])
             out["deposited_contacts_per_fibre"] = _finite(rows["contacts_per_fibre"][-1])
             out["deposited_toll_contacts_per_fibre"] = _finite(rows["toll_contacts_per_fibre"][-1])
+            if "toll_contacts_per_fibre_around" in rows:
+                out["deposited_svf_around_fibres"] = _finite(rows["svf_around_fibres"][-1])
+                out["deposited_toll_contacts_per_fibre_around"] = _finite(rows["toll_contacts_per_fibre_around"][-1])
         if s["kind"] == "compress" and s["rows"]:
             phi, p = rows["svf"], rows["pressure_pa"]
             fit = van_wyk_fit(phi, p, p_min=read_at)

@@ -103,8 +103,9 @@ def _print_summary(summary, paths=None, as_json=False):
         return
     keys = ("status", "reason", "spheres", "fibres", "steps", "simulated_time_s", "dt_s", "wall_clock_s",
             "sphere_steps_per_s", "settled_svf", "deposited_contacts_per_fibre",
-            "deposited_toll_contacts_per_fibre", "unloaded_svf", "unloaded_svf_per_loading", "unloaded_svf_change",
-            "unloaded_bulk_svf_per_loading", "unloaded_bulk_svf_change",
+            "deposited_toll_contacts_per_fibre", "deposited_svf_around_fibres",
+            "deposited_toll_contacts_per_fibre_around", "unloaded_svf", "unloaded_svf_per_loading",
+            "unloaded_svf_change", "unloaded_bulk_svf_per_loading", "unloaded_bulk_svf_change",
             "threshold_svf", "van_wyk_n", "van_wyk_k_pa", "van_wyk_r2", "max_pressure_pa", "final_svf",
             "final_contacts_per_fibre")
     for k in keys:
@@ -113,18 +114,18 @@ def _print_summary(summary, paths=None, as_json=False):
             continue
         if isinstance(v, float):
             v = f"{v:.6g}" if math.isfinite(v) else str(v)
-        print(f"{k:>36}: {v}")
+        print(f"{k:>40}: {v}")
     for stage in summary.get("stages", []):
         final = stage.get("final") or {}
         svf = final.get("svf")
         p = final.get("pressure_pa")
-        print(f"{'stage ' + str(stage['index']):>36}: {stage['kind']}, {stage['rows']} rows, {stage['steps']} "
+        print(f"{'stage ' + str(stage['index']):>40}: {stage['kind']}, {stage['rows']} rows, {stage['steps']} "
               f"steps" + (f", final SVF {svf:.4g}" if svf else "") + (f", P {p:.4g} Pa" if p else "")
               + (f", contacts retrace loading within {100 * stage['contacts_retrace_max_abs']:.3g} % "
                  f"(RMS {100 * stage['contacts_retrace_rms']:.3g} %, {stage['contacts_retrace_rows']} rows)"
                  if stage.get("contacts_retrace_rms") is not None else ""))
     for k, v in (paths or {}).items():
-        print(f"{k:>36}: {', '.join(v) if isinstance(v, list) else v}")
+        print(f"{k:>40}: {', '.join(v) if isinstance(v, list) else v}")
 
 
 def _show(args):

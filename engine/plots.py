@@ -71,7 +71,10 @@ def write_plots(h5_path, columns, summary, stages):
 
     fig, ax = plt.subplots(figsize=(6, 4.5))
     ax.plot(columns["svf"], columns["contacts_per_fibre"], "o", ms=3, label="simulated")
-    ax.plot(columns["svf"], columns["toll_contacts_per_fibre"], "-", label="Toll (measured f, g)")
+    ax.plot(columns["svf"], columns["toll_contacts_per_fibre"], "-", label="Toll (measured f, g; bulk SVF)")
+    if "toll_contacts_per_fibre_around" in columns:     # (not in files written before it was recorded)
+        ax.plot(columns["svf"], columns["toll_contacts_per_fibre_around"], "--",
+                label="Toll (measured f, g; SVF around the fibres)")
     paths.append(_finish(plt, fig, ax, "contacts per fibre", base + "_contacts.png"))
 
     fig, ax = plt.subplots(figsize=(6, 4.5))

@@ -31,7 +31,7 @@ import time
 import numpy as np
 
 from . import integrator as itg
-from .analysis import fibre_contacts, orientation_scalars, toll_contacts
+from .analysis import fibre_contacts, orientation_scalars, svf_around_fibres, toll_contacts
 from .contact_hertz_mindlin import max_overlap_ratio, pair_overlaps
 from .network import fibre_directions
 
@@ -81,17 +81,20 @@ SUSPEND_NOW = "suspend now"
 ROW_FIELDS = (
     "stage", "increment", "step", "time_s", "wall_gap_m", "svf", "bulk_svf", "pressure_top_pa",
     "pressure_bottom_pa", "pressure_pa", "contacts_per_fibre", "sphere_contacts", "toll_contacts_per_fibre",
-    "toll_f", "toll_g", "energy_bond_normal_j", "energy_bond_shear_j", "energy_bond_twist_j",
-    "energy_bond_bending_j", "energy_contact_j", "energy_wall_contact_j", "energy_kinetic_j",
-    "ke_ratio", "wall_speed_m_s", "inertial_number", "relax_steps", "converged",
+    "toll_f", "toll_g", "svf_around_fibres", "toll_contacts_per_fibre_around", "energy_bond_normal_j",
+    "energy_bond_shear_j", "energy_bond_twist_j", "energy_bond_bending_j", "energy_contact_j",
+    "energy_wall_contact_j", "energy_kinetic_j", "ke_ratio", "wall_speed_m_s", "inertial_number",
+    "relax_steps", "converged",
 )
 #: Columns that are not defined for every scene or row and hold NaN there ("not applicable", never a
 #: value of the dynamics): pressures without that wall, SVF without a wall gap, bulk SVF of a mat
-#: thinner than its margins, Toll's terms without fibre directions, the KE ratio without elastic energy,
-#: the wall speed outside wall moves, the inertial number there too or without pressure on the top wall.
+#: thinner than its margins, Toll's terms without fibre directions (or, around the fibres, without
+#: spheres), the KE ratio without elastic energy, the wall speed outside wall moves, the inertial
+#: number there too or without pressure on the top wall.
 MAY_BE_UNDEFINED = (
     "wall_gap_m", "svf", "bulk_svf", "pressure_top_pa", "pressure_bottom_pa", "pressure_pa",
-    "toll_contacts_per_fibre", "toll_f", "toll_g", "ke_ratio", "inertial_number", "wall_speed_m_s",
+    "toll_contacts_per_fibre", "toll_f", "toll_g", "svf_around_fibres", "toll_contacts_per_fibre_around",
+    "ke_ratio", "inertial_number", "wall_speed_m_s",
 )
 
 
@@ -319,6 +322,10 @@ class ProtocolRunner:
                                       sim.periodic)
         f, g = orientation_scalars(directions)
         phi_for_toll = bulk if math.isfinite(bulk) else svf
+        # The density the fibres themselves see (other fibres within one D in height: where a touching
+        # sphere can be), for Toll's count in a mat whose density varies with height (analysis).
+        around = svf_around_fibres(ps.position[:, 2], geo.segment_volume, geo.fibre_id, geo.area,
+                                   2.0 * float(ps.radius.max()) if ps.radius.size else 0.0)
         p_top, p_bottom = self.pressures()
         row = {
             "stage": self.stage_index, "increment": self.increment, "step": sim.step, "time_s": sim.time,
@@ -327,7 +334,8 @@ class ProtocolRunner:
             "contacts_per_fibre": float(per_fibre.mean()) if per_fibre.size else 0.0,
             "sphere_contacts": sphere_contacts,
             "toll_contacts_per_fibre": toll_contacts(phi_for_toll, geo.aspect_ratio, f, g),
-            "toll_f": f, "toll_g": g,
+            "toll_f": f, "toll_g": g, "svf_around_fibres": around,
+            "toll_contacts_per_fibre_around": toll_contacts(around, geo.aspect_ratio, f, g),
             "energy_bond_normal_j": e["bond_normal"], "energy_bond_shear_j": e["bond_shear"],
             "energy_bond_twist_j": e["bond_twist"], "energy_bond_bending_j": e["bond_bending"],
             "energy_contact_j": e["contact"], "energy_wall_contact_j": e["wall_contact"],

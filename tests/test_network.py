@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from engine.analysis import (contacts_retrace, fibre_contacts, max_unforced_packing, orientation_scalars,
-                             svf_at_pressure, toll_contacts, unloaded_svf_change, van_wyk_fit)
+                             svf_around_fibres, svf_at_pressure, toll_contacts, unloaded_svf_change, van_wyk_fit)
 from engine.neighbors import build_pairs
 from engine.network import draw_lengths, fibre_directions, place_fibres, spheres_per_fibre
 from engine.spec import FibresSpec, LognormalLength, NormalLength, ShapeSpec, TableLength
@@ -146,6 +146,42 @@ def test_toll_and_caging_formulas():
     assert toll_contacts(0.1, 50, 2 / math.pi, 2 / math.pi) == pytest.approx(
         8 / math.pi * 0.1 * 50 * 2 / math.pi + 4 * 0.1 * (2 / math.pi + 1))
     assert max_unforced_packing(37.0, 8.0) == pytest.approx(math.pi / 8 * 8 / 37)
+
+
+def test_svf_around_fibres_of_a_layered_stack_by_hand():
+    """Straight fibres lying in five layers 0.7 D apart, four fibres of 10 spheres per layer: a sphere's
+    window (one D above and below) holds its own layer and the adjacent ones (1.4 D is out), less its
+    own fibre. By hand, with V the segment volume and the window 2 D high over the area A:
+    inner layers (3 x 40 - 10) V / (2 D A), the two outer layers (2 x 40 - 10) V / (2 D A); the mean
+    over the fibres weighs the five layers alike."""
+    layers, per_layer, n = 5, 4, 10
+    z = np.repeat(0.7 * D * np.arange(layers), per_layer * n).astype(float)
+    fibre_id = np.repeat(np.arange(layers * per_layer), n)
+    volume = np.full(z.size, math.pi / 4 * D**3)
+    area = (60 * D) ** 2
+    inner = (3 * per_layer * n - n) * volume[0] / (2 * D * area)
+    outer = (2 * per_layer * n - n) * volume[0] / (2 * D * area)
+    expected = (3 * inner + 2 * outer) / 5
+    rng = np.random.default_rng(3)
+    shuffle = rng.permutation(z.size)       # the order of the spheres must not matter
+    assert svf_around_fibres(z[shuffle], volume[shuffle], fibre_id[shuffle], area, D) == pytest.approx(
+        expected, rel=1e-12)
+
+
+def test_svf_around_fibres_of_a_uniform_layer():
+    """Segments at heights uniform in [0, H] with SVF phi, fibres of one segment each (nothing of the own
+    fibre but the sphere itself to take off): the window of half-height w holds on average the SVF times
+    its share inside the layer, 1 - w / (2 H) (the integral of the overlap of [z - w, z + w] with
+    [0, H] over z, for w < H), less the sphere itself. 200,000 segments: the sampling error is about
+    0.1 %; tolerance 0.5 %."""
+    rng = np.random.default_rng(5)
+    count, height, w = 200_000, 50 * D, D
+    area = 4e-6
+    volume = np.full(count, math.pi / 4 * D**3)
+    phi = count * volume[0] / (area * height)
+    z = rng.uniform(0.0, height, count)
+    measured = svf_around_fibres(z, volume, np.arange(count), area, w)
+    assert measured == pytest.approx(phi * (1.0 - w / (2.0 * height)), rel=5e-3)
 
 
 def test_contacts_per_fibre_counts_fibres_not_sphere_pairs():

@@ -73,6 +73,30 @@ def test_recorded_svf_is_fibre_volume_over_box_volume(tiny_run):
     assert np.all(np.abs(top - bottom) <= 0.1 * np.maximum(top, bottom) + 5.0 + 1.0)
 
 
+def test_svf_around_fibres_and_its_toll_count_are_recorded(tiny_run):
+    """The last row's SVF around the fibres is ``engine.analysis.svf_around_fibres`` of the final state
+    (the window one D high on each side), Toll's count at it uses the row's own f and g, and the
+    summary's deposited values are the deposit row's."""
+    from engine.analysis import svf_around_fibres, toll_contacts
+    from engine.results import read_final_state
+
+    spec, outcome, out = tiny_run
+    summary, _, curves = read_summary(out)
+    state, scene = read_final_state(out)
+    r = scene["radius"]
+    area = spec.box.length[0] * spec.box.length[1]
+    expected = svf_around_fibres(state["particles/position"][:, 2], math.pi * r**2 * 2 * r, scene["fibre_id"],
+                                 area, spec.material.diameter)
+    assert curves["svf_around_fibres"][-1] == pytest.approx(expected, rel=1e-12)
+    assert 0.0 < expected < 1.0
+    toll = toll_contacts(curves["svf_around_fibres"], summary["aspect_ratio"], curves["toll_f"], curves["toll_g"])
+    assert np.allclose(curves["toll_contacts_per_fibre_around"], toll, rtol=1e-12)
+    deposit = curves["stage"] == 0
+    assert summary["deposited_svf_around_fibres"] == pytest.approx(curves["svf_around_fibres"][deposit][-1])
+    assert summary["deposited_toll_contacts_per_fibre_around"] == pytest.approx(
+        curves["toll_contacts_per_fibre_around"][deposit][-1])
+
+
 def test_inertial_number_of_each_wall_move(tiny_run):
     """I = (v / gap) D sqrt(rho / P_top) on compression and unloading rows (GDR MiDi 2004, Eur. Phys. J.
     E 14:341), rho with mass scaling; NaN (not applicable) on the deposit row and where the top wall
