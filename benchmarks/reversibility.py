@@ -160,6 +160,8 @@ def row_of(name, path):
             "unloaded_svf_per_loading": summary["unloaded_svf_per_loading"],
             "unloaded_svf_change": summary["unloaded_svf_change"][0] if summary["unloaded_svf_change"] else None,
             "unloaded_svf_changes": summary["unloaded_svf_change"],
+            "unloaded_svf_sustained_per_loading": summary["unloaded_svf_sustained_per_loading"],
+            "unloaded_svf_sustained_changes": summary["unloaded_svf_sustained_change"],
             "unloaded_bulk_svf_per_loading": summary["unloaded_bulk_svf_per_loading"],
             "unloaded_bulk_svf_changes": summary["unloaded_bulk_svf_change"],
             "contacts_retrace_rows": unloads[0].get("contacts_retrace_rows"),
@@ -346,7 +348,7 @@ def main():
 def print_cycles(rows):
     """One line per cycle of each variant: loading k -> k + 1 and the unloading between them."""
     header = (f"{'variant':<16}{'Msteps':>8}{'loadings':>9}{'unloaded SVF':>20}{'change':>9}{'bulk':>8}"
-              f"{'retrace rms':>13}{'max':>8}")
+              f"{'for good':>10}{'retrace rms':>13}{'max':>8}")
     print(header)
     print("-" * len(header))
     pct = lambda x: f"{100 * x:.2f}%" if x is not None and math.isfinite(x) else "-"  # noqa: E731
@@ -354,18 +356,20 @@ def print_cycles(rows):
         phi = r["unloaded_svf_per_loading"]
         changes = r.get("unloaded_svf_changes", [r["unloaded_svf_change"]])
         bulk = r.get("unloaded_bulk_svf_changes", [None] * len(changes))
+        held = r.get("unloaded_svf_sustained_changes", [None] * len(changes))
         retrace = r.get("contacts_retrace_per_unloading", [r])
         for k, change in enumerate(changes):
             name, steps = (r["name"], f"{r['steps'] / 1e6:.3f}") if k == 0 else ("", "")
             back = retrace[k] if k < len(retrace) else {}
             rms, worst = back.get("contacts_retrace_rms"), back.get("contacts_retrace_max_abs")
             print(f"{name:<16}{steps:>8}{f'{k + 1} -> {k + 2}':>9}{f'{phi[k]:.5f} -> {phi[k + 1]:.5f}':>20}"
-                  f"{pct(change):>9}{pct(bulk[k]):>8}"
+                  f"{pct(change):>9}{pct(bulk[k]):>8}{pct(held[k]):>10}"
                   f"{(f'{100 * rms:.1f}%' if rms is not None else '-'):>13}"
                   f"{(f'{100 * worst:.1f}%' if worst is not None else '-'):>8}")
     print("(issue 3: unloaded SVF change < 3 %; contacts on unloading within 10 % of loading at the same SVF;"
           " bulk: the change of the bulk SVF, outputs.bulk_margin (2 D unless the variant sets it) left out"
-          " at each wall, at the same 0.1 kPa)\n")
+          " at each wall, at the same 0.1 kPa; for good: the change of the SVF from which each loading stays at"
+          " or above 0.1 kPa, svf_at_pressure(sustained=True))\n")
 
 
 def print_deposits(deposits):

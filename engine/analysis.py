@@ -15,7 +15,8 @@
   f = pi/4, g = 1/2 for 3D random; f = g = 2/pi for planar random; f = 0, g = 1 for aligned fibres.
 * Maximum unforced packing (thesis Eq. 4): phi_max = (pi/8) gamma / r with the caging number gamma.
 * Unloaded SVF: the SVF where a loading curve first reaches 0.1 kPa (thesis, Paper III), interpolated
-  in log P.
+  in log P; and, as ``*_sustained``, where it reaches 0.1 kPa for good (the two differ only where a
+  loading's pressure rises through 0.1 kPa and falls back, as on fibres standing above a mat).
 * Cycle checks (thesis Paper III, case i: with elastic contacts the second loading starts at the
   first one's SVF and the contacts on unloading retrace those of loading): ``contacts_retrace``
   compares each unloading row with the loading curve interpolated at the same SVF;
@@ -171,14 +172,28 @@ def max_unforced_packing(aspect_ratio, caging_number=8.0):
     return math.pi / 8.0 * caging_number / aspect_ratio
 
 
-def svf_at_pressure(svf, pressure, target=100.0):
-    """SVF where the curve first reaches ``target`` (Pa), interpolated in log P; NaN if it never does."""
+def svf_at_pressure(svf, pressure, target=100.0, sustained=False):
+    """SVF where the curve first reaches ``target`` (Pa), interpolated in log P; NaN if it never does.
+
+    With ``sustained``, where it reaches ``target`` for good: the first row from which every later row
+    is at or above it (interpolated with the row before; NaN if the curve ends below ``target``). The
+    two agree on a curve that rises through ``target`` once; they differ where a loading carries the
+    target pressure on a few fibres standing above the mat before they fold and the pressure falls
+    back (docs/validation.md: a 3D-spawned mat), where the first reading is that spike's and the
+    sustained one the mat's."""
     phi = np.asarray(svf, dtype=float)
     p = np.asarray(pressure, dtype=float)
-    above = np.nonzero(p >= target)[0]
-    if above.size == 0:
-        return float("nan")
-    k = int(above[0])
+    above = p >= target
+    if sustained:
+        below = np.nonzero(~above)[0]
+        if above.size == 0 or not above[-1]:
+            return float("nan")
+        k = int(below[-1]) + 1 if below.size else 0
+    else:
+        hits = np.nonzero(above)[0]
+        if hits.size == 0:
+            return float("nan")
+        k = int(hits[0])
     if k == 0:
         return float(phi[0])
     p0 = max(float(p[k - 1]), 1e-300)
@@ -294,6 +309,7 @@ def summarize(columns, stages, aspect_ratio, read_at=100.0):
             fit = van_wyk_fit(phi, p, p_min=read_at)
             entry["van_wyk"] = fit
             entry["svf_at_read_pressure"] = _finite(svf_at_pressure(phi, p, read_at))
+            entry["svf_at_read_pressure_sustained"] = _finite(svf_at_pressure(phi, p, read_at, sustained=True))
             # The same reading on the bulk SVF: a cycle that only flattened the mat's faces moves the
             # first and not this one (docs/validation.md).
             entry["bulk_svf_at_read_pressure"] = _finite(svf_at_pressure(rows["bulk_svf"], p, read_at))
@@ -322,6 +338,9 @@ def summarize(columns, stages, aspect_ratio, read_at=100.0):
     out["read_pressure_pa"] = read_at
     out["unloaded_svf_per_loading"] = [e["svf_at_read_pressure"] for e in loadings]
     out["unloaded_svf_change"] = [_finite(c) for c in unloaded_svf_change(out["unloaded_svf_per_loading"])]
+    out["unloaded_svf_sustained_per_loading"] = [e["svf_at_read_pressure_sustained"] for e in loadings]
+    out["unloaded_svf_sustained_change"] = [
+        _finite(c) for c in unloaded_svf_change(out["unloaded_svf_sustained_per_loading"])]
     out["unloaded_bulk_svf_per_loading"] = [e["bulk_svf_at_read_pressure"] for e in loadings]
     out["unloaded_bulk_svf_change"] = [_finite(c) for c in unloaded_svf_change(out["unloaded_bulk_svf_per_loading"])]
     if loadings and loadings[0].get("van_wyk"):

@@ -79,6 +79,21 @@ def test_svf_at_pressure_interpolates_in_log_pressure():
     p = np.array([10.0, 1000.0, 1e5])
     assert svf_at_pressure(phi, p, 100.0) == pytest.approx(0.055, rel=1e-12)
     assert math.isnan(svf_at_pressure(phi, p, 1e6))
+    # a rise that holds: the sustained reading is the first one
+    assert svf_at_pressure(phi, p, 100.0, sustained=True) == pytest.approx(0.055, rel=1e-12)
+
+
+def test_sustained_svf_at_pressure_skips_a_spike():
+    """A loading that carries 400 Pa on a few standing fibres, falls to 10 Pa when they fold, and then
+    rises through 100 Pa for good between SVF 0.08 (10 Pa) and 0.09 (1000 Pa): the first reading is on
+    the spike's rise (from 0.05 at 10 Pa to 0.06 at 400 Pa, log-interpolated: 0.05 + 0.01 ln 10 /
+    ln 40), the sustained one on the mat's (0.085); a curve that ends below the target has none."""
+    phi = np.array([0.05, 0.06, 0.07, 0.08, 0.09, 0.10])
+    p = np.array([10.0, 400.0, 10.0, 10.0, 1000.0, 5000.0])
+    assert svf_at_pressure(phi, p, 100.0) == pytest.approx(0.05 + 0.01 * math.log(10) / math.log(40), rel=1e-12)
+    assert svf_at_pressure(phi, p, 100.0, sustained=True) == pytest.approx(0.085, rel=1e-12)
+    assert math.isnan(svf_at_pressure(phi[:4], p[:4], 100.0, sustained=True))
+    assert svf_at_pressure(phi[4:], p[4:], 100.0, sustained=True) == pytest.approx(0.09)   # from the first row
 
 
 def test_contacts_retrace_compares_unloading_with_loading_at_the_same_svf():
@@ -139,6 +154,9 @@ def test_summary_carries_the_cycle_checks_of_each_unloading():
     bulk = [1.1 * 0.125, 1.1 * 0.127 - 0.001]
     assert out["unloaded_bulk_svf_per_loading"] == pytest.approx(bulk, rel=1e-9)
     assert out["unloaded_bulk_svf_change"] == pytest.approx([bulk[1] / bulk[0] - 1], rel=1e-9)
+    # these loadings rise through 0.1 kPa once: the sustained reading is the same
+    assert out["unloaded_svf_sustained_per_loading"] == pytest.approx([0.125, 0.127], rel=1e-9)
+    assert out["unloaded_svf_sustained_change"] == pytest.approx([0.002 / 0.125], rel=1e-9)
 
 
 def test_toll_and_caging_formulas():
