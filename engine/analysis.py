@@ -113,7 +113,8 @@ def orientation_scalars(directions):
 @njit(cache=True)
 def _svf_around_spheres(z, segment_volume, fibre_id, half_window):
     """Per sphere: the volume of other fibres' segments whose centres lie within ``half_window`` of its
-    height (z sorted by prefix sums, its own fibre's segments in the window taken off)."""
+    height, both ends included (a prefix sum over the sorted heights, less its own fibre's segments in
+    the same window)."""
     n = z.shape[0]
     order = np.argsort(z)
     zs = z[order]
