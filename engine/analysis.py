@@ -159,8 +159,9 @@ def svf_around_fibres(z, segment_volume, fibre_id, area, half_window):
         return float("nan")
     around = _svf_around_spheres(z, np.ascontiguousarray(segment_volume, dtype=np.float64), fibre_id,
                                  float(half_window)) / (area * 2.0 * half_window)
-    per_fibre = np.bincount(fibre_id, around) / np.maximum(np.bincount(fibre_id), 1)
-    return float(per_fibre[np.bincount(fibre_id) > 0].mean())
+    spheres = np.bincount(fibre_id)
+    per_fibre = np.bincount(fibre_id, around)[spheres > 0] / spheres[spheres > 0]
+    return float(per_fibre.mean())
 
 
 def toll_contacts(svf, aspect_ratio, f, g):
