@@ -254,8 +254,8 @@ def test_sphere_chains_placed_at_random_touch_as_toll_counts(orientation):
 
     Against Toll's own equation with the measured f and g, such chains have 8-10 % fewer contacts
     (the beads, and the spherical ends that make the chain's axis a diameter shorter than L): within
-    the 15 % of issue 3, where mats sedimented from a planar spawn fall 37 % short and from a 3D spawn
-    14-17 % (docs/validation.md)."""
+    the 15 % of issue 3, where mats sedimented from a planar or a 3D spawn fall 32-41 % short at the SVF
+    around their fibres (docs/validation.md)."""
     n, phi, count = 40, 0.1, 5000
     rng = np.random.default_rng(11)
     length = n * D
