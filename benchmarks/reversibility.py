@@ -286,7 +286,6 @@ def deposit_row(mat):
     final = next(s for s in summary["stages"] if s["kind"] == "deposit")["final"]
     around = svf_around(path)
     return {"fibres": MATS[mat]["count"], **contact_counts(path), "steps": summary["steps"],
-            "random_placement_bulk": random_placement_contacts(path, final["bulk_svf"]),
             "random_placement": random_placement_contacts(path, around),
             "settled_svf": summary["settled_svf"], "settled_bulk_svf": final["bulk_svf"],
             "svf_around_fibres": around,
