@@ -18,6 +18,8 @@ import math
 
 import numpy as np
 from numba import njit
+from numba.core import types
+from numba.extending import intrinsic
 
 
 def spheres_per_fibre(lengths, diameter):
@@ -44,18 +46,6 @@ def draw_lengths(distribution, count, rng):
     return np.clip(out, distribution.min, distribution.max)
 
 
-def _unit_normal_to(t, rng):
-    a = rng.normal(size=3)
-    a -= (a @ t) * t
-    return a / np.linalg.norm(a)
-
-
-def _rotate(v, axis, angle):
-    """Rodrigues rotation of v about a unit axis."""
-    return (v * math.cos(angle) + np.cross(axis, v) * math.sin(angle)
-            + axis * (axis @ v) * (1.0 - math.cos(angle)))
-
-
 def first_direction(orientation, rng):
     if orientation.kind == "isotropic":
         v = rng.normal(size=3)
@@ -66,18 +56,98 @@ def first_direction(orientation, rng):
 
 
 def fibre_shape(k, diameter, direction, shape, rng):
-    """Centres [k, 3] of a fibre with its centroid at the origin."""
+    """Centres [k, 3] of a fibre with its centroid at the origin.
+
+    The random turns are drawn first, in the order a sphere-by-sphere walk draws them (at each inner
+    sphere: the curl turn, the kink draw, then the turn axis: three normals), and the chain is then
+    built by a compiled kernel (``_chain``): the placement's tries (54,000 for the 188 fibres of
+    ``examples/thesis_patch_mat.json``) cost 26 us each instead of 2.7 ms in numpy. Where only curl
+    turns (no kinks), the draws are one call for the whole fibre, the same stream (``normal(0, s)``
+    is ``s`` times a standard normal).
+    """
     t = direction / np.linalg.norm(direction)
-    centres = np.zeros((k, 3))
-    for s in range(1, k):
-        if s > 1:
-            turn = abs(rng.normal(0.0, shape.curl)) if shape.curl > 0.0 else 0.0
-            if shape.kink_probability > 0.0 and rng.uniform() < shape.kink_probability:
-                turn += shape.kink_angle
-            if turn > 0.0:
-                t = _rotate(t, _unit_normal_to(t, rng), turn)
-        centres[s] = centres[s - 1] + diameter * t
+    turns, axes = _turn_draws(k, shape, rng)
+    centres = _chain(t, diameter, turns, axes)
     return centres - centres.mean(axis=0)
+
+
+def _turn_draws(k, shape, rng):
+    """Turn angle (rad) at each sphere ([k], 0 where none) and the raw normal draws of its axis
+    ([k, 3])."""
+    turns = np.zeros(k)
+    axes = np.zeros((k, 3))
+    if k <= 2 or not (shape.curl > 0.0 or shape.kink_probability > 0.0):
+        return turns, axes
+    if shape.kink_probability == 0.0:
+        state = rng.bit_generator.state
+        z = rng.standard_normal(4 * (k - 2)).reshape(k - 2, 4)
+        curl_turns = np.abs(shape.curl * z[:, 0])
+        if np.all(curl_turns > 0.0):
+            turns[2:] = curl_turns
+            axes[2:] = z[:, 1:]
+            return turns, axes
+        # A turn of exactly zero draws no axis: the batch would run ahead of the walk's stream.
+        rng.bit_generator.state = state
+    for s in range(2, k):
+        turn = abs(rng.normal(0.0, shape.curl)) if shape.curl > 0.0 else 0.0
+        if shape.kink_probability > 0.0 and rng.uniform() < shape.kink_probability:
+            turn += shape.kink_angle
+        if turn > 0.0:
+            axes[s] = rng.normal(size=3)
+        turns[s] = turn
+    return turns, axes
+
+
+@intrinsic
+def _fma(typingctx, a, b, c):
+    """a b + c rounded once (LLVM's fma: exact on every machine, in hardware or libm)."""
+    def codegen(context, builder, signature, args):
+        return builder.fma(*args)
+    return types.float64(types.float64, types.float64, types.float64), codegen
+
+
+@njit(cache=True, inline="always")
+def _dot3(ax, ay, az, bx, by, bz):
+    # The fused order of numpy's 3-vector dot (OpenBLAS ddot on x86-64 with FMA), so networks are
+    # bitwise those that this module built with numpy before the kernel, and the same on any machine.
+    return _fma(az, bz, _fma(ay, by, ax * bx))
+
+
+@njit(cache=True)
+def _chain(t0, diameter, turns, axes):
+    """Centres [k, 3] of a chain from the origin, bonds of length ``diameter``: the tangent starts at
+    the unit vector ``t0`` and at sphere s > 1 turns by ``turns[s]`` about ``axes[s]`` made normal to
+    it and unit (Rodrigues' rotation)."""
+    k = turns.shape[0]
+    centres = np.zeros((k, 3))
+    tx, ty, tz = t0[0], t0[1], t0[2]
+    for s in range(1, k):
+        angle = turns[s]
+        if s > 1 and angle > 0.0:
+            ax, ay, az = axes[s, 0], axes[s, 1], axes[s, 2]
+            along = _dot3(ax, ay, az, tx, ty, tz)
+            ax = ax - along * tx
+            ay = ay - along * ty
+            az = az - along * tz
+            norm = math.sqrt(_dot3(ax, ay, az, ax, ay, az))
+            ax = ax / norm
+            ay = ay / norm
+            az = az / norm
+            cos = math.cos(angle)
+            sin = math.sin(angle)
+            # v cos + (a x v) sin + a (a . v)(1 - cos), evaluated in that order.
+            cx = ay * tz - az * ty
+            cy = az * tx - ax * tz
+            cz = ax * ty - ay * tx
+            a_dot_t = _dot3(ax, ay, az, tx, ty, tz)
+            rest = 1.0 - cos
+            tx, ty, tz = (tx * cos + cx * sin + ax * a_dot_t * rest,
+                          ty * cos + cy * sin + ay * a_dot_t * rest,
+                          tz * cos + cz * sin + az * a_dot_t * rest)
+        centres[s, 0] = centres[s - 1, 0] + diameter * tx
+        centres[s, 1] = centres[s - 1, 1] + diameter * ty
+        centres[s, 2] = centres[s - 1, 2] + diameter * tz
+    return centres
 
 
 class _HashGrid:

@@ -44,6 +44,62 @@ def test_orientation_scalars_match_toll(orientation, f, g):
     assert orientation_scalars(aligned) == pytest.approx((0.0, 1.0))
 
 
+def _numpy_walk(k, diameter, direction, shape, rng):
+    """The sphere-by-sphere numpy walk that ``fibre_shape`` replaced (its draws in this order)."""
+    def unit_normal_to(t):
+        a = rng.normal(size=3)
+        a -= (a @ t) * t
+        return a / np.linalg.norm(a)
+
+    def rotate(v, axis, angle):
+        return (v * math.cos(angle) + np.cross(axis, v) * math.sin(angle)
+                + axis * (axis @ v) * (1.0 - math.cos(angle)))
+
+    t = direction / np.linalg.norm(direction)
+    centres = np.zeros((k, 3))
+    for s in range(1, k):
+        if s > 1:
+            turn = abs(rng.normal(0.0, shape.curl)) if shape.curl > 0.0 else 0.0
+            if shape.kink_probability > 0.0 and rng.uniform() < shape.kink_probability:
+                turn += shape.kink_angle
+            if turn > 0.0:
+                t = rotate(t, unit_normal_to(t), turn)
+        centres[s] = centres[s - 1] + diameter * t
+    return centres - centres.mean(axis=0)
+
+
+@pytest.mark.parametrize("curl, kink_probability, kink_angle", [
+    (0.0, 0.0, 0.0), (0.05, 0.0, 0.0), (0.4, 0.0, 0.0), (0.0, 0.2, 0.3), (0.1, 0.1, 0.5)])
+def test_compiled_fibre_shape_is_the_numpy_walk_and_draws_the_same_stream(curl, kink_probability, kink_angle):
+    """The compiled chain against the numpy walk it replaced, same seed: the same centres (to 1e-16 m,
+    1e-11 D: bitwise where numpy's dot is fused, as on x86-64 with FMA) and the generator left in the
+    same state, so every later draw (the fibre's offset, the next fibre) is the same; and each turn
+    is the drawn angle between consecutive bonds."""
+    from engine.network import fibre_shape, first_direction
+    shape = ShapeSpec(curl=curl, kink_probability=kink_probability, kink_angle=kink_angle)
+    orientation = FibresSpec(orientation={"kind": "planar", "tilt": 0.2}).orientation
+    for k in (2, 3, 110):
+        ours, walk = np.random.default_rng(7), np.random.default_rng(7)
+        for _ in range(50):
+            a = fibre_shape(k, D, first_direction(orientation, ours), shape, ours)
+            b = _numpy_walk(k, D, first_direction(orientation, walk), shape, walk)
+            np.testing.assert_allclose(a, b, rtol=0.0, atol=1e-16)
+            assert np.allclose(np.linalg.norm(np.diff(a, axis=0), axis=1), D, rtol=1e-12)
+        assert ours.bit_generator.state == walk.bit_generator.state
+
+
+def test_a_zero_curl_turn_keeps_the_walk_stream():
+    """A curl draw of exactly 0 draws no axis in the walk; the one-call draw must not run ahead (the
+    generator is forced to give a 0 by a curl whose product with the first draw underflows)."""
+    from engine.network import fibre_shape
+    shape = ShapeSpec(curl=5e-324, kink_probability=0.0, kink_angle=0.0)
+    ours, walk = np.random.default_rng(3), np.random.default_rng(3)
+    a = fibre_shape(40, D, np.array([1.0, 0.0, 0.0]), shape, ours)
+    b = _numpy_walk(40, D, np.array([1.0, 0.0, 0.0]), shape, walk)
+    np.testing.assert_allclose(a, b, rtol=0.0, atol=1e-16)
+    assert ours.bit_generator.state == walk.bit_generator.state
+
+
 def test_placed_fibres_do_not_overlap_and_keep_their_bond_length():
     rng = np.random.default_rng(2)
     shape = ShapeSpec(curl=0.2, kink_probability=0.1, kink_angle=0.8)
