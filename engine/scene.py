@@ -66,6 +66,8 @@ class Scene:
     applied_force: np.ndarray = None          # [n, 3] N
     applied_torque: np.ndarray = None         # [n, 3] N m
     initial_state: dict = None                # a Simulation.state() to start from (an earlier result)
+    bond_rest_length: np.ndarray = None       # [nb] rest length of each bond (m) where the positions are
+                                              # not the rest state (an earlier result's deformed network)
 
     @classmethod
     def from_fibres(cls, fibres, diameter=18e-6, **kwargs):

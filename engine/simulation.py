@@ -82,7 +82,15 @@ class Simulation:
             r_bond = np.minimum(radius[pairs[:, 0]], radius[pairs[:, 1]])
             self.bonds = make_bonds(pairs, position, orientation, np.zeros((len(pairs), 4)), box_length,
                                     periodic)
-            # Stiffness from the rest length, which make_bonds measures by minimum image.
+            if scene.bond_rest_length is not None:
+                # The positions are a deformed state (an earlier result): k = E A / l_0 and the critical
+                # step need the rest lengths, not the stretched ones.
+                rest = np.asarray(scene.bond_rest_length, dtype=np.float64).reshape(-1)
+                if rest.shape[0] != len(pairs) or not np.all(rest > 0.0):
+                    raise ValueError(f"scene.bond_rest_length: {rest.shape[0]} values for {len(pairs)} "
+                                     f"bonds, each must be a positive length (m)")
+                self.bonds.length0[:] = rest
+            # Stiffness from the rest length (make_bonds measures it by minimum image, or the scene's).
             for b, (r, l) in enumerate(zip(r_bond, self.bonds.length0)):
                 self.bonds.stiffness[b] = section_stiffness(r, l, mat.bond_modulus, mat.poisson_ratio)
             if mat.bond_damping_ratio > 0.0:

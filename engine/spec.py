@@ -467,6 +467,8 @@ def _result_scene(spec):
                   walls=walls, **_body(spec))
     scene.velocity = np.zeros((n, 3))
     scene.initial_state = state
+    if "bonds/length0" in state:
+        scene.bond_rest_length = np.array(state["bonds/length0"])
     return scene
 
 

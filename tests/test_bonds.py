@@ -261,3 +261,22 @@ def test_bond_strain_of_a_rotated_end_is_exact_on_both_sides_of_the_small_angle_
         for mode, amplitude in expected.items():
             measured = math.sqrt(2.0 * energies[mode] / stiffness[mode])
             assert measured == pytest.approx(amplitude, rel=1e-12, abs=1e-15 * scale), (axis, mode)
+
+
+def test_a_scene_with_rest_lengths_takes_its_stiffness_and_rest_state_from_them():
+    """A deformed network (an earlier result's final state) gives its bonds' rest lengths: stiffness
+    k = E A / l_0 (thesis Appendix I) is of the rest length, and the stretch is measured from it, so a
+    chain stretched by 1 % starts loaded (force k_n 0.01 l_0 on each end). A wrong count is refused."""
+    stretched = np.array([[0.0, 0.0, 0.0], [1.01 * D, 0.0, 0.0]])
+    scene = engine.Scene.from_fibres([stretched], diameter=D, gravity=(0.0, 0.0, 0.0))
+    scene.bond_rest_length = np.array([D])
+    sim = engine.Simulation(scene)
+    k = engine.bonds.section_stiffness(R, D, scene.material.bond_modulus, scene.material.poisson_ratio)
+    assert np.array_equal(sim.bonds.stiffness[0], k)
+    sim.run(0)      # the loads of the initial state, no step
+    # Pulled back towards each other: the force on sphere 1 is -k_n x 0.01 D along x.
+    assert sim.particles.force[1, 0] == pytest.approx(-k[0] * 0.01 * D, rel=1e-9)
+    assert sim.particles.force[0, 0] == pytest.approx(k[0] * 0.01 * D, rel=1e-9)
+    scene.bond_rest_length = np.array([D, D])
+    with pytest.raises(ValueError, match="bond_rest_length"):
+        engine.Simulation(scene)

@@ -238,6 +238,12 @@ def test_a_result_network_starts_from_the_final_state(tiny_run, tmp_path):
     assert np.array_equal(sim.particles.position, outcome.sim.particles.position)
     # Bond rest frames come along: the bonds carry the same elastic energy as at the end of the run.
     assert sim.energies()["bond_bending"] == pytest.approx(outcome.sim.energies()["bond_bending"], rel=1e-12)
+    # Stiffness k = E A / l_0 and the critical step come from the bonds' rest lengths, not from the
+    # stretched bonds of the final state (with those, every bond of a deformed network was a distinct
+    # case for the critical step: 64 s at 20,000 bonds before the run started).
+    assert np.array_equal(sim.bonds.stiffness, outcome.sim.bonds.stiffness)
+    assert np.array_equal(sim.bonds.length0, outcome.sim.bonds.length0)
+    assert sim.critical_dt == outcome.sim.critical_dt
 
 
 def test_a_result_network_takes_this_specs_material_and_mass_scaling(tiny_run):
