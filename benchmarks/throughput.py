@@ -13,6 +13,9 @@ Cases (each in its own process, so that peak memory and the thread count are cle
   scale-N       N / 56 fibres of 56 spheres (scale-10080, scale-50400, scale-201600), box grown to keep
                 the layer as dilute: how time and memory grow with size.
   thesis-330000 the thesis' network size, 3000 fibres x 110 spheres (1.98 mm), same areal density.
+  result:PATH   the final state of a result file, under the spec that wrote it (its parameters): a real
+                run's deposit or compressed mat, e.g. ``result:benchmarks/.cache/thesis_patch.h5`` (the
+                thesis patch at 10 kPa after its second loading). Its walls hold still; no "+" toggles.
 A case name may carry feature toggles after "+" (OPTIONS), e.g. ``dilute-11200+nofriction``: the cost of
 a feature is the difference to the plain case measured in the same invocation.
 Prints a table, then one JSON line per case. Medians of ``--repeats`` timed windows; larger cases run
@@ -63,9 +66,38 @@ def layout(case):
     return n_fibres, per, 1.512e-3 * math.sqrt(n_fibres * per / 11200)
 
 
+def case_spheres(case):
+    """Sphere count of a case (read from the file for result:PATH)."""
+    if case.startswith("result:"):
+        import h5py
+        with h5py.File(case[len("result:"):], "r") as f:
+            return int(f["particles/fibres/radius"].shape[0])
+    return math.prod(layout(case.split("+")[0])[:2])
+
+
+def _result_simulation(path):
+    """The final state of a result as a simulation, under the spec in the file's parameters (material,
+    body forces, numerics), as a ``network: {kind: result}`` run starts."""
+    from engine.results import read_summary
+    from engine.runner import make_simulation
+    from engine.spec import Spec
+
+    _, parameters, _ = read_summary(path)
+    doc = json.loads(parameters["spec"])
+    doc["network"] = {"kind": "result", "path": path}
+    doc["protocol"] = [{"kind": "hold", "steps": 1}]
+    _, sim = make_simulation(Spec.model_validate(doc))
+    sim.options = ()
+    return sim
+
+
 def build(case, friction=0.3, top_wall=None):
     import engine
 
+    if case.startswith("result:"):
+        if "+" in case:
+            raise SystemExit("result:PATH takes no '+' toggles (the state is the file's, physics its spec's)")
+        return _result_simulation(case[len("result:"):])
     case, *options = case.split("+")
     for o in options:
         if o not in OPTIONS:
@@ -237,7 +269,7 @@ def main():
     results = []
     for case in args.cases.split(","):
         # About the same work per window whatever the size.
-        spheres = math.prod(layout(case.split("+")[0])[:2])
+        spheres = case_spheres(case)
         steps = max(int(args.steps * 11200 / spheres), 50) if spheres > 11200 else args.steps
         for threads in (int(t) for t in args.threads.split(",")):
             env = dict(os.environ, NUMBA_NUM_THREADS=str(threads))
