@@ -109,7 +109,8 @@ def _fma(typingctx, a, b, c):
 @njit(cache=True, inline="always")
 def _dot3(ax, ay, az, bx, by, bz):
     # The fused order of numpy's 3-vector dot (OpenBLAS ddot on x86-64 with FMA), so networks are
-    # bitwise those that this module built with numpy before the kernel, and the same on any machine.
+    # bitwise those that this module built with numpy before the kernel; the chain itself no longer
+    # depends on which BLAS kernel a machine picks (the first direction's norm still does).
     return _fma(az, bz, _fma(ay, by, ax * bx))
 
 
