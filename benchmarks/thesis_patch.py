@@ -1,6 +1,6 @@
 """A patch of the thesis' network: what a deposit and load cycle on the thesis' own fibres costs and gives.
 
-    python benchmarks/thesis_patch.py                       # runs the example (about 2 h on 2 threads), reports
+    python benchmarks/thesis_patch.py                       # runs the example (48 min to 1 h 50 min on 2 threads), reports
     python benchmarks/thesis_patch.py --result OUT.h5       # reports on a result file already written
     python benchmarks/thesis_patch.py --json benchmarks/results/thesis_patch_breakdown.json
 
