@@ -21,7 +21,7 @@ from .bonds import bond_damping, bond_energies, make_bonds, section_stiffness
 from .contact_hertz_mindlin import contact_energy, contact_law
 from .errors import StabilityError, TimeStepError
 from .neighbors import build_pairs, carry_history, refresh_bond_images, wrap_positions
-from .timestep import (bond_critical_time_step, critical_time_step, damping_factor, hertz_time_step,
+from .timestep import (bond_critical_time_steps, critical_time_step, damping_factor, hertz_time_step,
                        rayleigh_time_step)
 from .walls import make_walls, wall_contact_energy, wall_totals
 
@@ -166,9 +166,10 @@ class Simulation:
                 key = (min(ps.mass[i], ps.mass[j]), min(ps.inertia[i], ps.inertia[j]),
                        round(self.bonds.length0[b], 15), tuple(self.bonds.stiffness[b]), c)
                 keys[key] = True
-            candidates["bonds (chain modes)"] = min(
-                bond_critical_time_step(m, I, l, k, c, self.body.damping, self.body.angular_damping)
-                for (m, I, l, k, c) in keys)
+            # All distinct bonds in one batched call (the same numbers as one call per bond).
+            m, inertia, length, stiffness, dashpots = (np.array(column) for column in zip(*keys))
+            candidates["bonds (chain modes)"] = float(bond_critical_time_steps(
+                m, inertia, length, stiffness, dashpots, self.body.damping, self.body.angular_damping).min())
         r_min = float(ps.radius.min())
         # Damping ratio of a Hertz contact with the calibrated dashpot, as of a linear spring with the
         # same restitution: -ln e / sqrt(pi^2 + ln^2 e).

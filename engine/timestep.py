@@ -124,3 +124,96 @@ def critical_time_step(candidates):
     """Smallest of a dict of named limits; returns (dt, name of the binding limit)."""
     name = min(candidates, key=candidates.get)
     return candidates[name], name
+
+
+def chain_omega_max_many(mass, inertia, length, stiffness):
+    """``chain_omega_max`` of K chains at once (arrays of K masses, inertias, lengths and a (K, 4)
+    stiffness array), to the same last bit: the same operations per chain in the same order, with
+    the 2x2 eigenvalue problems of each Bloch wave number stacked into one LAPACK call (numpy runs
+    the same routine on each matrix). A network of K distinct bonds (explicit fibres with measured
+    centres) then costs K small eigenproblems per wave number, not K Python loops."""
+    mass, inertia, length = (np.asarray(a, dtype=np.float64) for a in (mass, inertia, length))
+    stiffness = np.asarray(stiffness, dtype=np.float64).reshape(-1, 4)
+    k_n, k_s, k_t, k_b = stiffness.T
+    omega2 = np.maximum(4.0 * k_n / mass, 4.0 * k_t / inertia)
+    minv = np.zeros((mass.shape[0], 2, 2))
+    minv[:, 0, 0] = 1.0 / np.sqrt(mass)
+    minv[:, 1, 1] = 1.0 / np.sqrt(inertia)
+    for kappa in np.linspace(0.0, math.pi, 181):
+        z = np.exp(1j * kappa)
+        shear = np.empty((mass.shape[0], 2), dtype=complex)
+        shear[:, 0] = z - 1.0
+        shear[:, 1] = -length * (1.0 + z) / 2.0
+        bend = np.array([0.0, z - 1.0])
+        k = (k_s[:, None, None] * (shear.conj()[:, :, None] * shear[:, None, :])
+             + k_b[:, None, None] * np.outer(bend.conj(), bend)[None])
+        omega2 = np.maximum(omega2, np.linalg.eigvalsh(minv @ k @ minv).max(axis=1))
+    return np.sqrt(omega2)
+
+
+def _bloch_matrices_many(length, coefficients, kappa):
+    """``_bloch_matrices`` of K chains: (K, 4, 4), summed in the same order."""
+    coefficients = np.asarray(coefficients, dtype=np.float64).reshape(-1, 4)
+    n = coefficients.shape[0]
+    z = np.exp(1j * kappa)
+    mat = np.zeros((n, 4, 4), dtype=complex)
+    axial = np.array([z - 1.0, 0, 0, 0])
+    shear = np.zeros((n, 4), dtype=complex)
+    shear[:, 1] = z - 1.0
+    shear[:, 2] = -np.asarray(length) * (1.0 + z) / 2.0
+    bend = np.array([0, 0, z - 1.0, 0])
+    twist = np.array([0, 0, 0, z - 1.0])
+    for column, a in ((0, axial), (1, shear), (3, bend), (2, twist)):
+        outer = (a.conj()[:, :, None] * a[:, None, :]) if a.ndim == 2 else np.outer(a.conj(), a)[None]
+        mat += coefficients[:, column, None, None] * outer
+    return mat
+
+
+def _verlet_stable_many(kt, ct, dt):
+    """``_verlet_stable`` of K systems (kt, ct: (K, n, n); dt: K steps): a boolean per system."""
+    n = kt.shape[1]
+    eye = np.eye(n)
+    d = dt[:, None, None]
+    amp = np.empty((kt.shape[0], 2 * n, 2 * n), dtype=np.result_type(kt, ct))
+    amp[:, :n, :n] = eye
+    amp[:, :n, n:] = eye
+    amp[:, n:, :n] = -d * d * kt
+    amp[:, n:, n:] = eye - d * ct - d * d * kt
+    return np.abs(np.linalg.eigvals(amp)).max(axis=1) <= 1.0 + 1e-9
+
+
+def bond_critical_time_steps(mass, inertia, length, stiffness, bond_damping=None, damping=0.0,
+                             angular_damping=0.0):
+    """``bond_critical_time_step`` of K bonds at once, the same to the last bit (tests/test_timestep.py):
+    arrays of K masses, inertias, rest lengths, (K, 4) stiffnesses and (K, 4) dashpots (None: none)."""
+    mass, inertia, length = (np.asarray(a, dtype=np.float64).reshape(-1) for a in (mass, inertia, length))
+    stiffness = np.asarray(stiffness, dtype=np.float64).reshape(-1, 4)
+    bond_damping = (np.zeros_like(stiffness) if bond_damping is None
+                    else np.asarray(bond_damping, dtype=np.float64).reshape(-1, 4))
+    limit = 2.0 / chain_omega_max_many(mass, inertia, length, stiffness)
+    damped = np.any(bond_damping != 0.0, axis=1) | (damping != 0.0) | (angular_damping != 0.0)
+    if not damped.any():
+        return limit
+    idx = np.flatnonzero(damped)
+    m, inert = mass[idx], inertia[idx]
+    m_inv = np.zeros((idx.shape[0], 4, 4))
+    m_inv[:, 0, 0] = m_inv[:, 1, 1] = 1.0 / m
+    m_inv[:, 2, 2] = m_inv[:, 3, 3] = 1.0 / inert
+    body = np.diag([damping, damping, angular_damping, angular_damping])
+    sub = limit[idx].copy()
+    for kappa in np.linspace(0.0, math.pi, 61):
+        kt = m_inv @ _bloch_matrices_many(length[idx], stiffness[idx], kappa)
+        ct = m_inv @ (_bloch_matrices_many(length[idx], bond_damping[idx], kappa) + body)
+        unstable = ~_verlet_stable_many(kt, ct, sub)
+        if not unstable.any():
+            continue
+        u = np.flatnonzero(unstable)
+        lo, hi = np.zeros(u.shape[0]), sub[u].copy()
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            ok = _verlet_stable_many(kt[u], ct[u], mid)
+            lo = np.where(ok, mid, lo)
+            hi = np.where(ok, hi, mid)
+        sub[u] = lo
+    limit[idx] = sub
+    return limit

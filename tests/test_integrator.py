@@ -77,6 +77,41 @@ def test_critical_time_step_is_conservative_and_tight(zeta):
     assert not run(1.1)
 
 
+def test_the_batched_bond_step_is_the_per_bond_step_to_the_last_bit():
+    """bond_critical_time_steps (one call for every distinct bond of a network) returns exactly what
+    bond_critical_time_step returns bond by bond: undamped, with body damping, and with dashpots strong
+    enough that the damped chain's bisection runs; a recorded result's dt, and so its run, do not
+    change with the batching. And an explicit network whose bonds all differ gets its critical step
+    from the same per-bond minimum."""
+    from engine.timestep import bond_critical_time_step, bond_critical_time_steps
+
+    rng = np.random.default_rng(7)
+    k = 24
+    mass = 3.05e-12 * (1 + 0.5 * rng.random(k))
+    inertia = 9.9e-23 * (1 + 0.5 * rng.random(k))
+    length = D * (1 + 0.1 * rng.standard_normal(k))
+    stiffness = np.column_stack([5e4 * (1 + rng.random(k)), 1.9e4 * (1 + rng.random(k)),
+                                 1e-6 * (1 + rng.random(k)), 1e-6 * (1 + rng.random(k))])
+    for dashpot_scale, body in ((0.0, (0.0, 0.0)), (0.0, (1.5e-7, 1e-18)), (3e-6, (3e-5, 3e-16))):
+        dashpots = dashpot_scale * rng.random((k, 4)) * np.array([1.0, 1.0, 0.0, 1e-10])
+        one_by_one = [bond_critical_time_step(mass[b], inertia[b], length[b], tuple(stiffness[b]),
+                                              tuple(dashpots[b]), *body) for b in range(k)]
+        assert np.array_equal(bond_critical_time_steps(mass, inertia, length, stiffness, dashpots, *body),
+                              one_by_one)
+    # An explicit fibre with every segment a little different: one distinct bond each.
+    centres = np.cumsum(np.column_stack([D * (1 + 0.01 * rng.random(20)), np.zeros(20), np.zeros(20)]), axis=0)
+    scene = engine.Scene.from_fibres([centres + 1e-4], gravity=(0, 0, 0),
+                                     material=engine.FibreMaterial(bond_damping_ratio=0.2))
+    sim = engine.Simulation(scene)
+    ps, bonds = sim.particles, sim.bonds
+    # (Simulation keys the bonds by their rest length to 1e-15 m, so that bonds of one fibre share one.)
+    per_bond = min(bond_critical_time_step(
+        min(ps.mass[i], ps.mass[j]), min(ps.inertia[i], ps.inertia[j]), round(bonds.length0[b], 15),
+        tuple(bonds.stiffness[b]), tuple(sim.bond_damping[b]), sim.body.damping, sim.body.angular_damping)
+        for b, (i, j) in enumerate(zip(bonds.i, bonds.j)))
+    assert sim.critical_dt_limit == "bonds (chain modes)" and sim.critical_dt == per_bond
+
+
 def test_a_dt_above_the_limit_is_refused_with_the_limit_named():
     scene = _two_fibres()
     critical = engine.Simulation(scene).critical_dt
