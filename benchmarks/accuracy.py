@@ -206,6 +206,23 @@ TWIN_CHECKS = (400, 450, 550, 600)      # check_every of path twins (the default
 for _every in TWIN_CHECKS:               # `balanced` now: five twins, as for `balanced` before (PATH_TWINS)
     THESIS_LIKE_GRID[f"load-ke-0.03-inertial-0.005-check-{_every}"] = (
         {"safety_factor": 0.9}, {"check_every": _every}, LOAD_STRICT)
+#: `balanced` with a faster floor (2026-12-14, eleventh session): the wall's floor speed, where the
+#: pressure is too low for the speed-up, sets most steps of a deep mat's first increments (993,000 of
+#: the thesis patch's 1.73 M first-compression steps are 19 wall steps at 1/32 m/s below 10 Pa).
+FLOOR_GRID = {
+    "balanced-floor-0.0625": {**LOAD_STRICT, "wall_speed": 0.0625, "unload": {**LOAD_STRICT["unload"], "wall_speed": 0.03125}},
+    "balanced-floors-0.0625": {**LOAD_STRICT, "wall_speed": 0.0625},
+}
+#: ... and `balanced` with the floor kept but a faster wall only where a move starts below 10 Pa
+#: (``low_pressure_wall_speed``, both stages): on this mat the first two moves of the loading and the
+#: last of the unloading, on the thesis patch the 19 rows.
+for _speed in (0.0625, 0.125):
+    FLOOR_GRID[f"balanced-low-{_speed}"] = {**LOAD_STRICT, "low_pressure_wall_speed": _speed}
+for _name, _moves in FLOOR_GRID.items():
+    THESIS_LIKE_GRID[_name] = ({"safety_factor": 0.9}, {}, _moves)
+for _every in (450, 550):
+    THESIS_LIKE_GRID[f"balanced-floor-0.0625-check-{_every}"] = (
+        {"safety_factor": 0.9}, {"check_every": _every}, FLOOR_GRID["balanced-floor-0.0625"])
 
 
 class Study:
@@ -442,6 +459,7 @@ PATH_TWINS = {
     "balanced-until-2026-12-13": ("safety-0.9-speed-0.03125-inertial-0.008",
                                   *(f"balanced-check-{e}" for e in TWIN_CHECKS)),
     "balanced": ("load-ke-0.03-inertial-0.005", *(f"load-ke-0.03-inertial-0.005-check-{e}" for e in TWIN_CHECKS)),
+    "balanced-floor-0.0625": ("balanced-floor-0.0625", *(f"balanced-floor-0.0625-check-{e}" for e in (450, 550))),
 }
 
 

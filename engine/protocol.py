@@ -56,9 +56,13 @@ def wall_speed_at_inertial_number(inertial_number, gap, diameter, density, press
     return inertial_number * gap * math.sqrt(pressure / density) / diameter
 
 
-def wall_move_speed(wall_speed, max_wall_speed, inertial_number, gap, diameter, density, pressure):
+def wall_move_speed(wall_speed, max_wall_speed, inertial_number, gap, diameter, density, pressure,
+                    low_pressure_wall_speed=None, low_pressure=0.0):
     """``wall_speed``, or with an ``inertial_number`` and a positive ``pressure`` the speed at that
-    inertial number where it is faster, never above ``max_wall_speed`` (nor below ``wall_speed``)."""
+    inertial number where it is faster, never above ``max_wall_speed`` (nor below ``wall_speed``);
+    with a ``low_pressure_wall_speed``, that speed wherever ``pressure`` is below ``low_pressure``."""
+    if low_pressure_wall_speed is not None and not pressure >= low_pressure:
+        return low_pressure_wall_speed
     if inertial_number is None or not pressure > 0:
         return wall_speed
     faster = wall_speed_at_inertial_number(inertial_number, gap, diameter, density, pressure)
@@ -284,9 +288,16 @@ class ProtocolRunner:
         enough where the mat is soft is needlessly slow at high pressure. On the thesis-like mat a
         1/32 m/s wall sped up to I = 0.008 took fewer steps than a uniform 1/16 m/s wall (24.6x
         against 20.8x fewer than the conservative reference) at 2.6 % instead of 4.5 % in pressure
-        at matched SVF (docs/performance.md)."""
+        at matched SVF (docs/performance.md).
+
+        ``low_pressure_wall_speed`` (off by default and in every preset) replaces both where the move
+        starts below ``low_pressure``: the sparse top of a deep mat, which the floor crosses in most
+        of a first compression's steps. It is not free: on the thesis-like mat, where it changes only
+        the first two moves of the loading, 1/16 and 1/8 m/s there moved the loading rows by up to
+        4.2 and 5.1 % against `balanced` (docs/performance.md, "The floor and the sparse top")."""
         return wall_move_speed(stage.wall_speed, stage.max_wall_speed, stage.speed_up_to_inertial_number,
-                               gap, *self._inertia_scales(), self.pressures()[0])
+                               gap, *self._inertia_scales(), self.pressures()[0],
+                               stage.low_pressure_wall_speed, stage.low_pressure)
 
     def _inertia_scales(self):
         """(D, rho) of the inertial number: the largest sphere's diameter and the density the dynamics

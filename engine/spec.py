@@ -227,6 +227,16 @@ _MAX_WALL_SPEED = Field(0.5, gt=0, le=50, description="cap on a sped-up wall, m/
                         "speed_up_to_inertial_number; at least wall_speed)")
 
 
+#: The light-load speed of compress and unload stages (engine.protocol.wall_move_speed), declared once.
+_LOW_PRESSURE_WALL_SPEED = Field(
+    None, gt=0, le=50, description="null: no special case. A speed, m/s: each move that starts with "
+    "the top pressure below low_pressure goes at this speed instead of wall_speed and the speed-up "
+    "(the sparse top of a deep mat, where a few standing fibres carry the wall at about the mat's own "
+    "weight; engine.protocol, docs/performance.md)")
+_LOW_PRESSURE = Field(10.0, gt=0, le=1e9, description="top pressure, Pa, below which a move goes at "
+                      "low_pressure_wall_speed (with that field set)")
+
+
 #: A compress or unload stage's own relaxation threshold, declared once.
 _STAGE_KE_RATIO = Field(
     None, gt=0, le=10, description="this stage's relaxations end below this kinetic / elastic energy "
@@ -257,6 +267,8 @@ class CompressStage(_Strict):
                               "but 54 % off in pressure at matched SVF (docs/performance.md)")
     speed_up_to_inertial_number: float | None = _SPEED_UP
     max_wall_speed: float = _MAX_WALL_SPEED
+    low_pressure_wall_speed: float | None = _LOW_PRESSURE_WALL_SPEED
+    low_pressure: float = _LOW_PRESSURE
     ke_ratio: float | None = _STAGE_KE_RATIO
     max_svf: float = Field(0.6, gt=0, lt=1, description="never compress beyond this SVF")
     max_increments: int = Field(1000, ge=1, le=100_000)
@@ -280,6 +292,8 @@ class UnloadStage(_Strict):
                               "compression's default, for the same reason)")
     speed_up_to_inertial_number: float | None = _SPEED_UP
     max_wall_speed: float = _MAX_WALL_SPEED
+    low_pressure_wall_speed: float | None = _LOW_PRESSURE_WALL_SPEED
+    low_pressure: float = _LOW_PRESSURE
     ke_ratio: float | None = _STAGE_KE_RATIO
     max_increments: int = Field(1000, ge=1, le=100_000)
 

@@ -136,6 +136,23 @@ def test_the_wall_speed_at_an_inertial_number_inverts_it():
     assert wall_move_speed(0.03125, 0.1, 0.005, gap, d, rho, 4000.0) == 0.1       # capped
 
 
+def test_a_light_load_wall_speed_holds_only_below_its_pressure():
+    """low_pressure_wall_speed replaces the floor and the speed-up for moves that start below
+    low_pressure (a pressure of 0, the wall placed on the mat, included), and nowhere else."""
+    from engine.protocol import wall_move_speed
+
+    gap, d, rho = 3e-4, 18e-6, 1000.0
+    sped = wall_move_speed(0.03125, 0.5, 0.005, gap, d, rho, 4000.0)
+    for p in (0.0, 3.0, 9.999):
+        assert wall_move_speed(0.03125, 0.5, 0.005, gap, d, rho, p, 0.125, 10.0) == 0.125
+    assert wall_move_speed(0.03125, 0.5, 0.005, gap, d, rho, 10.0, 0.125, 10.0) == 0.03125
+    assert wall_move_speed(0.03125, 0.5, 0.005, gap, d, rho, 4000.0, 0.125, 10.0) == sped
+    assert wall_move_speed(0.03125, 0.5, 0.005, gap, d, rho, 3.0, None, 10.0) == 0.03125   # not asked
+    with pytest.raises(ValidationError, match="low_pressure_wall_speed"):
+        Spec.model_validate({**TINY, "protocol": [{"kind": "compress", "target_pressure": 1e3,
+                                                   "low_pressure_wall_speed": -1.0}]})
+
+
 def test_a_sped_up_wall_moves_at_the_inertial_number_of_the_pressure_it_starts_from(tiny_run, tmp_path):
     """With speed_up_to_inertial_number each move's recorded speed is wall_move_speed of the gap and
     top pressure the move starts from (the previous row's), and where the mat carries the wall the
@@ -146,7 +163,8 @@ def test_a_sped_up_wall_moves_at_the_inertial_number_of_the_pressure_it_starts_f
     doc = {k: v for k, v in TINY.items() if k not in ("network", "protocol")}
     doc["network"] = {"kind": "result", "path": str(deposited)}
     doc["protocol"] = [{"kind": "compress", "target_pressure": 3e4, "strain_increment": 0.02,
-                        "wall_speed": 0.1, "speed_up_to_inertial_number": 0.01, "max_wall_speed": 5.0},
+                        "wall_speed": 0.1, "speed_up_to_inertial_number": 0.01, "max_wall_speed": 5.0,
+                        "low_pressure_wall_speed": 0.2, "low_pressure": 1.0},
                        {"kind": "unload", "strain_increment": 0.02, "wall_speed": 0.1,
                         "speed_up_to_inertial_number": 0.01, "max_wall_speed": 5.0}]
     doc["outputs"] = {"snapshot_every": 0, "plots": False}
@@ -155,10 +173,13 @@ def test_a_sped_up_wall_moves_at_the_inertial_number_of_the_pressure_it_starts_f
     run_spec(sped, output=str(out), plots=False)
     _, _, c = read_summary(out)
     rho, d = sped.material.density * sped.numerics.mass_scaling, sped.material.diameter
-    expected = [wall_move_speed(0.1, 5.0, 0.01, c["wall_gap_m"][k - 1], d, rho, c["pressure_top_pa"][k - 1])
+    compressing = c["stage"][1:] == 0
+    expected = [wall_move_speed(0.1, 5.0, 0.01, c["wall_gap_m"][k - 1], d, rho, c["pressure_top_pa"][k - 1],
+                                0.2 if compressing[k - 1] else None, 1.0)
                 for k in range(1, len(c["step"]))]
     assert np.allclose(c["wall_speed_m_s"][1:], expected, rtol=1e-12)
-    assert c["wall_speed_m_s"].max() > 0.1 * 1.5       # some move started under load and sped up
+    assert c["wall_speed_m_s"].max() > 0.2 * 1.5       # some move started under load and sped up
+    assert c["wall_speed_m_s"][0] == 0.2               # the first starts from the wall placed on the mat
 
     """The deposit ends only when the mat is at rest: holding it under gravity for another 2e-4 s of
     quasi-static damping (4 holds, ~8 x the settling drag time) moves its SVF by < 0.1 % and its
