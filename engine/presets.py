@@ -42,7 +42,12 @@ of the 1/16 m/s wall at real density (its unloading relaxations are long) and wa
 pressure; and it cannot make a slow wall cheaper, because the moves' inertial number grows as
 sqrt(mass) while dt grows only as fast. (Until 2026-12-13 the presets came from a mat of short fibres,
 aspect ratio 20, whose loading curve was too steep for a pressure comparison; ``balanced`` and ``fast``
-were mass scaling x100 at 0.5 m/s: docs/performance.md keeps that study.)
+were mass scaling x100 at 0.5 m/s: docs/performance.md keeps that study.) Rerun on 2026-12-14
+(eleventh session) with the reference rerun too: ``balanced`` 20.9x at 1.58 % max, 0.78 % RMS,
+unloaded SVF 0.16 %; a faster floor (1/16 m/s) or a faster wall below 10 Pa only
+(``low_pressure_wall_speed``), which would shorten the crossing of a deep mat's sparse top, were
+3.4-6.8 % off, so every preset keeps the 1/32 m/s floor (docs/performance.md, "The floor and the
+sparse top").
 """
 
 PRESETS = {
