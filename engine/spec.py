@@ -232,7 +232,8 @@ _LOW_PRESSURE_WALL_SPEED = Field(
     None, gt=0, le=50, description="null: no special case. A speed, m/s: each move that starts with "
     "the top pressure below low_pressure goes at this speed instead of wall_speed and the speed-up "
     "(the sparse top of a deep mat, where a few standing fibres carry the wall at about the mat's own "
-    "weight; engine.protocol, docs/performance.md)")
+    "weight). Not free: 1/16 and 1/8 m/s there put the thesis-like study's loading 4.7 and 6.8 % off "
+    "in pressure, so no preset sets it (engine.protocol, docs/performance.md)")
 _LOW_PRESSURE = Field(10.0, gt=0, le=1e9, description="top pressure, Pa, below which a move goes at "
                       "low_pressure_wall_speed (with that field set)")
 
