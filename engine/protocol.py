@@ -293,8 +293,9 @@ class ProtocolRunner:
         ``low_pressure_wall_speed`` (off by default and in every preset) replaces both where the move
         starts below ``low_pressure``: the sparse top of a deep mat, which the floor crosses in most
         of a first compression's steps. It is not free: on the thesis-like mat, where it changes only
-        the first two moves of the loading, 1/16 and 1/8 m/s there moved the loading rows by up to
-        4.2 and 5.1 % against `balanced` (docs/performance.md, "The floor and the sparse top")."""
+        the first two moves of the loading, 1/16 and 1/8 m/s there put the loading rows up to 4.7
+        and 6.8 % off the conservative reference, against 1.6 % for `balanced` (docs/performance.md,
+        "The floor and the sparse top")."""
         return wall_move_speed(stage.wall_speed, stage.max_wall_speed, stage.speed_up_to_inertial_number,
                                gap, *self._inertia_scales(), self.pressures()[0],
                                stage.low_pressure_wall_speed, stage.low_pressure)

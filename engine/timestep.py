@@ -84,6 +84,9 @@ def bond_critical_time_step(mass, inertia, length, stiffness, bond_damping=(0.0,
     Undamped this is 2 / omega_max; with damping the amplification matrix of the scheme is checked per
     Bloch wave number (the lagged-velocity dashpot lowers the limit as (2/omega)(sqrt(1+zeta^2) - zeta)
     for a single mode: Belytschko, Liu & Moran 2000, eq. 6.3.29).
+
+    The readable one-bond form; ``Simulation`` calls the batched ``bond_critical_time_steps``, which
+    the tests hold to this one bit for bit.
     """
     omega = chain_omega_max(mass, inertia, length, stiffness)
     undamped = 2.0 / omega
@@ -184,7 +187,7 @@ def _verlet_stable_many(kt, ct, dt):
 
 def bond_critical_time_steps(mass, inertia, length, stiffness, bond_damping=None, damping=0.0,
                              angular_damping=0.0):
-    """``bond_critical_time_step`` of K bonds at once, the same to the last bit (tests/test_timestep.py):
+    """``bond_critical_time_step`` of K bonds at once, the same to the last bit (tests/test_integrator.py):
     arrays of K masses, inertias, rest lengths, (K, 4) stiffnesses and (K, 4) dashpots (None: none)."""
     mass, inertia, length = (np.asarray(a, dtype=np.float64).reshape(-1) for a in (mass, inertia, length))
     stiffness = np.asarray(stiffness, dtype=np.float64).reshape(-1, 4)
