@@ -7,10 +7,12 @@ A generated network has one bond case (every bond the same sphere pair at the sa
 its critical step is one chain problem. An explicit network of measured sphere centres has as many
 cases as bonds: each is the chain's Bloch-wave eigenproblems of ``engine.timestep`` (181 undamped,
 61 damped wave numbers). ``Simulation`` evaluates them in one batched call
-(``bond_critical_time_steps``); this times that call against the loop of one call per bond that it
-replaced (``bond_critical_time_step``, run on the first ``--loop-bonds`` bonds and scaled), and
-checks on those bonds that both give the same steps to the last bit (np.round to 1e-15 m, as
-``Simulation`` keys its bonds, is Python's round for these lengths). Medians of ``--repeats``.
+(``bond_critical_time_steps``); this times its setup against one call per bond, as it was made
+until 2026-12-14 (``bond_critical_time_step``, run on the first ``--loop-bonds`` bonds and scaled),
+and checks on those bonds that both give the same steps to the last bit (np.round to 1e-15 m, as
+``Simulation`` keys its bonds, is Python's round for these lengths). The one-bond code that the
+batched one replaced is kept as ``tests/test_integrator.py``'s reference; per call it cost about
+the same (3.0 ms a bond in the loop before, 2026-12-14). Medians of ``--repeats``.
 Prints a table, then one JSON line per size.
 """
 import argparse

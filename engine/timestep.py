@@ -33,108 +33,18 @@ import math
 import numpy as np
 
 
-def chain_omega_max(mass, inertia, length, stiffness):
-    """Highest angular frequency (rad/s) of an infinite chain of spheres (mass, inertia) joined by bonds
-    of rest length ``length`` and stiffness ``[k_n, k_s, k_t, k_b]``."""
-    k_n, k_s, k_t, k_b = stiffness
-    omega2 = max(4.0 * k_n / mass, 4.0 * k_t / inertia)
-    minv = np.diag([1.0 / math.sqrt(mass), 1.0 / math.sqrt(inertia)])
-    for kappa in np.linspace(0.0, math.pi, 181):
-        z = np.exp(1j * kappa)
-        shear = np.array([z - 1.0, -length * (1.0 + z) / 2.0])
-        bend = np.array([0.0, z - 1.0])
-        k = k_s * np.outer(shear.conj(), shear) + k_b * np.outer(bend.conj(), bend)
-        omega2 = max(omega2, float(np.linalg.eigvalsh(minv @ k @ minv).max()))
-    return math.sqrt(omega2)
-
-
 def damping_factor(zeta):
     """Reduction of the Verlet stability limit by a damping ratio zeta (Belytschko et al. 2000)."""
     return math.sqrt(1.0 + zeta * zeta) - zeta
 
 
-def _bloch_matrices(length, coefficients, kappa):
-    """4x4 Hermitian matrix per unit cell for per-mode coefficients [normal, shear, twist, bending] (springs
-    or dashpots). DOFs: axial u, transverse w, rotation phi (bending plane), twist psi."""
-    c_n, c_s, c_t, c_b = coefficients
-    z = np.exp(1j * kappa)
-    mat = np.zeros((4, 4), dtype=complex)
-    axial = np.array([z - 1.0, 0, 0, 0])
-    shear = np.array([0, z - 1.0, -length * (1.0 + z) / 2.0, 0])
-    bend = np.array([0, 0, z - 1.0, 0])
-    twist = np.array([0, 0, 0, z - 1.0])
-    for c, a in ((c_n, axial), (c_s, shear), (c_b, bend), (c_t, twist)):
-        mat += c * np.outer(a.conj(), a)
-    return mat
+def chain_omega_max(mass, inertia, length, stiffness):
+    """Highest angular frequency (rad/s) of K infinite chains of spheres (arrays of K masses and
+    inertias) joined by bonds of rest length ``length`` and stiffness ``[k_n, k_s, k_t, k_b]`` ((K, 4)).
 
-
-def _verlet_stable(kt, ct, dt):
-    """Spectral radius <= 1 of the kick-drift-kick map with dashpots on the half-step velocity."""
-    n = kt.shape[0]
-    eye = np.eye(n)
-    amp = np.block([[eye, eye], [-dt * dt * kt, eye - dt * ct - dt * dt * kt]])
-    return np.abs(np.linalg.eigvals(amp)).max() <= 1.0 + 1e-9
-
-
-def bond_critical_time_step(mass, inertia, length, stiffness, bond_damping=(0.0, 0.0, 0.0, 0.0),
-                            damping=0.0, angular_damping=0.0):
-    """Largest stable Verlet step of an infinite straight chain with these bonds, dashpots
-    ``bond_damping`` [c_n, c_s, c_t, c_b] and body damping gamma (N s/m), gamma_rot (N m s).
-
-    Undamped this is 2 / omega_max; with damping the amplification matrix of the scheme is checked per
-    Bloch wave number (the lagged-velocity dashpot lowers the limit as (2/omega)(sqrt(1+zeta^2) - zeta)
-    for a single mode: Belytschko, Liu & Moran 2000, eq. 6.3.29).
-
-    The readable one-bond form; ``Simulation`` calls the batched ``bond_critical_time_steps``, which
-    the tests hold to this one bit for bit.
-    """
-    omega = chain_omega_max(mass, inertia, length, stiffness)
-    undamped = 2.0 / omega
-    if not any(bond_damping) and damping == 0.0 and angular_damping == 0.0:
-        return undamped
-    m_inv = np.diag([1.0 / mass, 1.0 / mass, 1.0 / inertia, 1.0 / inertia])
-    body = np.diag([damping, damping, angular_damping, angular_damping])
-    limit = undamped
-    for kappa in np.linspace(0.0, math.pi, 61):
-        kt = m_inv @ _bloch_matrices(length, stiffness, kappa)
-        ct = m_inv @ (_bloch_matrices(length, bond_damping, kappa) + body)
-        if _verlet_stable(kt, ct, limit):
-            continue
-        lo, hi = 0.0, limit
-        for _ in range(40):
-            mid = 0.5 * (lo + hi)
-            if _verlet_stable(kt, ct, mid):
-                lo = mid
-            else:
-                hi = mid
-        limit = lo
-    return limit
-
-
-def rayleigh_time_step(radius, density, shear_modulus, poisson_ratio):
-    return math.pi * radius * math.sqrt(density / shear_modulus) / (0.1631 * poisson_ratio + 0.8766)
-
-
-def hertz_time_step(radius, mass, e_eff, max_overlap_ratio):
-    """Bound from the Hertz stiffness of two equal spheres at the guard's largest overlap."""
-    r_eff = 0.5 * radius
-    m_eff = 0.5 * mass
-    k = 2.0 * e_eff * math.sqrt(r_eff * max_overlap_ratio * radius)
-    return 2.0 * math.sqrt(m_eff / k)
-
-
-def critical_time_step(candidates):
-    """Smallest of a dict of named limits; returns (dt, name of the binding limit)."""
-    name = min(candidates, key=candidates.get)
-    return candidates[name], name
-
-
-def chain_omega_max_many(mass, inertia, length, stiffness):
-    """``chain_omega_max`` of K chains at once (arrays of K masses, inertias, lengths and a (K, 4)
-    stiffness array), to the same last bit: the same operations per chain in the same order, with
-    the 2x2 eigenvalue problems of each Bloch wave number stacked into one LAPACK call (numpy runs
-    the same routine on each matrix). A network of K distinct bonds (explicit fibres with measured
-    centres) then costs K small eigenproblems per wave number, not K Python loops."""
+    The chains are independent; each Bloch wave number's 2x2 eigenproblems of all K go to LAPACK in
+    one stacked call (numpy runs the same routine on each matrix), so a network of K distinct bonds
+    (explicit fibres with measured centres) costs no Python loop per bond."""
     mass, inertia, length = (np.asarray(a, dtype=np.float64) for a in (mass, inertia, length))
     stiffness = np.asarray(stiffness, dtype=np.float64).reshape(-1, 4)
     k_n, k_s, k_t, k_b = stiffness.T
@@ -154,8 +64,10 @@ def chain_omega_max_many(mass, inertia, length, stiffness):
     return np.sqrt(omega2)
 
 
-def _bloch_matrices_many(length, coefficients, kappa):
-    """``_bloch_matrices`` of K chains: (K, 4, 4), summed in the same order."""
+def _bloch_matrices(length, coefficients, kappa):
+    """(K, 4, 4) Hermitian matrices per unit cell for K chains' per-mode coefficients [normal, shear,
+    twist, bending] ((K, 4): springs or dashpots) and rest lengths. DOFs: axial u, transverse w,
+    rotation phi (bending plane), twist psi."""
     coefficients = np.asarray(coefficients, dtype=np.float64).reshape(-1, 4)
     n = coefficients.shape[0]
     z = np.exp(1j * kappa)
@@ -172,8 +84,9 @@ def _bloch_matrices_many(length, coefficients, kappa):
     return mat
 
 
-def _verlet_stable_many(kt, ct, dt):
-    """``_verlet_stable`` of K systems (kt, ct: (K, n, n); dt: K steps): a boolean per system."""
+def _verlet_stable(kt, ct, dt):
+    """Spectral radius <= 1 of the kick-drift-kick map with dashpots on the half-step velocity, for K
+    systems (kt, ct: (K, n, n); dt: K steps): a boolean per system."""
     n = kt.shape[1]
     eye = np.eye(n)
     d = dt[:, None, None]
@@ -187,13 +100,20 @@ def _verlet_stable_many(kt, ct, dt):
 
 def bond_critical_time_steps(mass, inertia, length, stiffness, bond_damping=None, damping=0.0,
                              angular_damping=0.0):
-    """``bond_critical_time_step`` of K bonds at once, the same to the last bit (tests/test_integrator.py):
-    arrays of K masses, inertias, rest lengths, (K, 4) stiffnesses and (K, 4) dashpots (None: none)."""
+    """Largest stable Verlet step of K infinite straight chains: arrays of K masses, inertias, rest
+    lengths, (K, 4) stiffnesses, (K, 4) dashpots ``bond_damping`` [c_n, c_s, c_t, c_b] (None: none),
+    and body damping gamma (N s/m), gamma_rot (N m s).
+
+    Undamped this is 2 / omega_max; with damping the amplification matrix of the scheme is checked per
+    Bloch wave number (the lagged-velocity dashpot lowers the limit as (2/omega)(sqrt(1+zeta^2) - zeta)
+    for a single mode: Belytschko, Liu & Moran 2000, eq. 6.3.29), bisecting where it is unstable.
+    Batched over the chains since 2026-12-14: the same steps to the last bit as the one-bond-at-a-time
+    code it replaced (kept in tests/test_integrator.py as the reference)."""
     mass, inertia, length = (np.asarray(a, dtype=np.float64).reshape(-1) for a in (mass, inertia, length))
     stiffness = np.asarray(stiffness, dtype=np.float64).reshape(-1, 4)
     bond_damping = (np.zeros_like(stiffness) if bond_damping is None
                     else np.asarray(bond_damping, dtype=np.float64).reshape(-1, 4))
-    limit = 2.0 / chain_omega_max_many(mass, inertia, length, stiffness)
+    limit = 2.0 / chain_omega_max(mass, inertia, length, stiffness)
     damped = np.any(bond_damping != 0.0, axis=1) | (damping != 0.0) | (angular_damping != 0.0)
     if not damped.any():
         return limit
@@ -205,18 +125,43 @@ def bond_critical_time_steps(mass, inertia, length, stiffness, bond_damping=None
     body = np.diag([damping, damping, angular_damping, angular_damping])
     sub = limit[idx].copy()
     for kappa in np.linspace(0.0, math.pi, 61):
-        kt = m_inv @ _bloch_matrices_many(length[idx], stiffness[idx], kappa)
-        ct = m_inv @ (_bloch_matrices_many(length[idx], bond_damping[idx], kappa) + body)
-        unstable = ~_verlet_stable_many(kt, ct, sub)
+        kt = m_inv @ _bloch_matrices(length[idx], stiffness[idx], kappa)
+        ct = m_inv @ (_bloch_matrices(length[idx], bond_damping[idx], kappa) + body)
+        unstable = ~_verlet_stable(kt, ct, sub)
         if not unstable.any():
             continue
         u = np.flatnonzero(unstable)
         lo, hi = np.zeros(u.shape[0]), sub[u].copy()
         for _ in range(40):
             mid = 0.5 * (lo + hi)
-            ok = _verlet_stable_many(kt[u], ct[u], mid)
+            ok = _verlet_stable(kt[u], ct[u], mid)
             lo = np.where(ok, mid, lo)
             hi = np.where(ok, hi, mid)
         sub[u] = lo
     limit[idx] = sub
     return limit
+
+
+def bond_critical_time_step(mass, inertia, length, stiffness, bond_damping=(0.0, 0.0, 0.0, 0.0),
+                            damping=0.0, angular_damping=0.0):
+    """``bond_critical_time_steps`` of one bond (scalars and 4-sequences)."""
+    return float(bond_critical_time_steps([mass], [inertia], [length], [stiffness], [bond_damping], damping,
+                                          angular_damping)[0])
+
+
+def rayleigh_time_step(radius, density, shear_modulus, poisson_ratio):
+    return math.pi * radius * math.sqrt(density / shear_modulus) / (0.1631 * poisson_ratio + 0.8766)
+
+
+def hertz_time_step(radius, mass, e_eff, max_overlap_ratio):
+    """Bound from the Hertz stiffness of two equal spheres at the guard's largest overlap."""
+    r_eff = 0.5 * radius
+    m_eff = 0.5 * mass
+    k = 2.0 * e_eff * math.sqrt(r_eff * max_overlap_ratio * radius)
+    return 2.0 * math.sqrt(m_eff / k)
+
+
+def critical_time_step(candidates):
+    """Smallest of a dict of named limits; returns (dt, name of the binding limit)."""
+    name = min(candidates, key=candidates.get)
+    return candidates[name], name

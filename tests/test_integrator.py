@@ -77,13 +77,86 @@ def test_critical_time_step_is_conservative_and_tight(zeta):
     assert not run(1.1)
 
 
+# The one-bond-at-a-time critical step that engine.timestep's batched code replaced on 2026-12-14 (as it
+# was in engine/timestep.py until then): the reference the batched code must equal to the last bit, so
+# that a rerun of a recorded result takes the same dt and the same steps.
+def _reference_omega_max(mass, inertia, length, stiffness):
+    """Highest angular frequency (rad/s) of an infinite chain of spheres (mass, inertia) joined by bonds
+    of rest length ``length`` and stiffness ``[k_n, k_s, k_t, k_b]``."""
+    k_n, k_s, k_t, k_b = stiffness
+    omega2 = max(4.0 * k_n / mass, 4.0 * k_t / inertia)
+    minv = np.diag([1.0 / math.sqrt(mass), 1.0 / math.sqrt(inertia)])
+    for kappa in np.linspace(0.0, math.pi, 181):
+        z = np.exp(1j * kappa)
+        shear = np.array([z - 1.0, -length * (1.0 + z) / 2.0])
+        bend = np.array([0.0, z - 1.0])
+        k = k_s * np.outer(shear.conj(), shear) + k_b * np.outer(bend.conj(), bend)
+        omega2 = max(omega2, float(np.linalg.eigvalsh(minv @ k @ minv).max()))
+    return math.sqrt(omega2)
+
+
+def _reference_bloch(length, coefficients, kappa):
+    """4x4 Hermitian matrix per unit cell for per-mode coefficients [normal, shear, twist, bending] (springs
+    or dashpots). DOFs: axial u, transverse w, rotation phi (bending plane), twist psi."""
+    c_n, c_s, c_t, c_b = coefficients
+    z = np.exp(1j * kappa)
+    mat = np.zeros((4, 4), dtype=complex)
+    axial = np.array([z - 1.0, 0, 0, 0])
+    shear = np.array([0, z - 1.0, -length * (1.0 + z) / 2.0, 0])
+    bend = np.array([0, 0, z - 1.0, 0])
+    twist = np.array([0, 0, 0, z - 1.0])
+    for c, a in ((c_n, axial), (c_s, shear), (c_b, bend), (c_t, twist)):
+        mat += c * np.outer(a.conj(), a)
+    return mat
+
+
+def _reference_stable(kt, ct, dt):
+    """Spectral radius <= 1 of the kick-drift-kick map with dashpots on the half-step velocity."""
+    n = kt.shape[0]
+    eye = np.eye(n)
+    amp = np.block([[eye, eye], [-dt * dt * kt, eye - dt * ct - dt * dt * kt]])
+    return np.abs(np.linalg.eigvals(amp)).max() <= 1.0 + 1e-9
+
+
+def _reference_bond_step(mass, inertia, length, stiffness, bond_damping=(0.0, 0.0, 0.0, 0.0),
+                         damping=0.0, angular_damping=0.0):
+    """Largest stable Verlet step of an infinite straight chain with these bonds, dashpots
+    ``bond_damping`` [c_n, c_s, c_t, c_b] and body damping gamma (N s/m), gamma_rot (N m s).
+
+    Undamped this is 2 / omega_max; with damping the amplification matrix of the scheme is checked per
+    Bloch wave number (the lagged-velocity dashpot lowers the limit as (2/omega)(sqrt(1+zeta^2) - zeta)
+    for a single mode: Belytschko, Liu & Moran 2000, eq. 6.3.29).
+    """
+    omega = _reference_omega_max(mass, inertia, length, stiffness)
+    undamped = 2.0 / omega
+    if not any(bond_damping) and damping == 0.0 and angular_damping == 0.0:
+        return undamped
+    m_inv = np.diag([1.0 / mass, 1.0 / mass, 1.0 / inertia, 1.0 / inertia])
+    body = np.diag([damping, damping, angular_damping, angular_damping])
+    limit = undamped
+    for kappa in np.linspace(0.0, math.pi, 61):
+        kt = m_inv @ _reference_bloch(length, stiffness, kappa)
+        ct = m_inv @ (_reference_bloch(length, bond_damping, kappa) + body)
+        if _reference_stable(kt, ct, limit):
+            continue
+        lo, hi = 0.0, limit
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            if _reference_stable(kt, ct, mid):
+                lo = mid
+            else:
+                hi = mid
+        limit = lo
+    return limit
+
+
 def test_the_batched_bond_step_is_the_per_bond_step_to_the_last_bit():
     """bond_critical_time_steps (one call for every distinct bond of a network) returns exactly what
-    bond_critical_time_step returns bond by bond: undamped, with body damping, and with dashpots strong
-    enough that the damped chain's bisection runs; a recorded result's dt, and so its run, do not
-    change with the batching. And an explicit network whose bonds all differ gets its critical step
-    from the same per-bond minimum."""
-    from engine.timestep import bond_critical_time_step, bond_critical_time_steps
+    the one-bond code it replaced returns bond by bond: undamped, with body damping, and with dashpots
+    strong enough that the damped chain's bisection runs; a recorded result's dt, and so its run, do
+    not change with the batching. And an explicit network whose bonds all differ gets its critical
+    step from the same per-bond minimum."""
+    from engine.timestep import bond_critical_time_steps
 
     rng = np.random.default_rng(7)
     k = 24
@@ -94,8 +167,8 @@ def test_the_batched_bond_step_is_the_per_bond_step_to_the_last_bit():
                                  1e-6 * (1 + rng.random(k)), 1e-6 * (1 + rng.random(k))])
     for dashpot_scale, body in ((0.0, (0.0, 0.0)), (0.0, (1.5e-7, 1e-18)), (3e-6, (3e-5, 3e-16))):
         dashpots = dashpot_scale * rng.random((k, 4)) * np.array([1.0, 1.0, 0.0, 1e-10])
-        one_by_one = [bond_critical_time_step(mass[b], inertia[b], length[b], tuple(stiffness[b]),
-                                              tuple(dashpots[b]), *body) for b in range(k)]
+        one_by_one = [_reference_bond_step(mass[b], inertia[b], length[b], tuple(stiffness[b]),
+                                           tuple(dashpots[b]), *body) for b in range(k)]
         assert np.array_equal(bond_critical_time_steps(mass, inertia, length, stiffness, dashpots, *body),
                               one_by_one)
     # An explicit fibre with every segment a little different: one distinct bond each.
@@ -105,7 +178,7 @@ def test_the_batched_bond_step_is_the_per_bond_step_to_the_last_bit():
     sim = engine.Simulation(scene)
     ps, bonds = sim.particles, sim.bonds
     # (Simulation keys the bonds by their rest length to 1e-15 m, so that bonds of one fibre share one.)
-    per_bond = min(bond_critical_time_step(
+    per_bond = min(_reference_bond_step(
         min(ps.mass[i], ps.mass[j]), min(ps.inertia[i], ps.inertia[j]), round(bonds.length0[b], 15),
         tuple(bonds.stiffness[b]), tuple(sim.bond_damping[b]), sim.body.damping, sim.body.angular_damping)
         for b, (i, j) in enumerate(zip(bonds.i, bonds.j)))
