@@ -44,7 +44,9 @@ core (2026-12-13). Points with a dict instead of a wall speed set the stages' mo
 are ``balanced`` with one relaxation criterion tightened or its dt halved, and ``balanced-check-*`` its
 twins whose relaxation checks fall every 400-600 steps instead of 500: the spread over those twins
 (``path_noise``, per group of ``PATH_TWINS``, printed before the table and kept in the JSON) is the path noise of the mat, which
-the 1e-12 m twins of the noise floor, staying on one path, do not show.
+the 1e-12 m twins of the noise floor, staying on one path, do not show. ``balanced-floor*`` and
+``balanced-low-*`` (2026-12-14) are ``balanced`` with a faster floor, or a faster wall only on moves
+that start below 10 Pa (``low_pressure_wall_speed``): what crossing a deep mat's sparse top faster costs.
 
 Runs are cached as their result files, ``benchmarks/.cache/accuracy/NAME.h5`` (``accuracy_thesis_like/``
 for the second study), so the grid can be run in parts; ``--fresh`` reruns. Wall-clock comes from each file's summary: compare only runs made on
