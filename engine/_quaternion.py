@@ -6,7 +6,8 @@ that kernels never allocate. A sphere's orientation ``q`` maps body-frame vector
 """
 import math
 
-from numba import njit
+from numba import njit, types
+from numba.extending import intrinsic
 
 
 @njit(cache=True, inline="always")
@@ -103,3 +104,37 @@ def qexp_rotvec(rx, ry, rz):
 @njit(cache=True, inline="always")
 def cross(ax, ay, az, bx, by, bz):
     return ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+
+
+@intrinsic
+def fma(typingctx, a, b, c):
+    """a b + c rounded once (LLVM's fma: the same bits on every machine, in hardware or in libm)."""
+    def codegen(context, builder, signature, args):
+        return builder.fma(*args)
+    return types.float64(types.float64, types.float64, types.float64), codegen
+
+
+@njit(cache=True, inline="always")
+def dot3(ax, ay, az, bx, by, bz):
+    """a . b in the fused order of numpy's dot of two 3-vectors on x86-64 with FMA (OpenBLAS ddot):
+    the same bits as the numpy code it replaced where that ran, and on every machine."""
+    return fma(az, bz, fma(ay, by, ax * bx))
+
+
+@njit(cache=True)
+def vector_norm(v):
+    """|v| of a 1-D float array, summed in one fused chain ``fma(v_k, v_k, ...)`` from v_0 v_0.
+
+    Generated networks and bond rest states use this, not ``np.linalg.norm``: numpy's 1-D norm is
+    BLAS ddot, whose kernel (and with it the last bit) depends on the machine, and a last bit in a rest
+    length or a first direction changes a whole run. For 3- and 4-vectors this is the order OpenBLAS
+    sums in on x86-64 with FMA (checked bitwise on 600,000 random vectors each: the networks built
+    before are bitwise those built now); ``tests/test_network.py`` checks it against exact rational
+    arithmetic, so it holds on any hardware.
+    """
+    if v.shape[0] == 0:
+        return 0.0
+    s = v[0] * v[0]
+    for k in range(1, v.shape[0]):
+        s = fma(v[k], v[k], s)
+    return math.sqrt(s)

@@ -39,7 +39,7 @@ import numpy as np
 from numba import njit, prange
 
 from ._jit import BLOCK
-from ._quaternion import cross, mat_t_vec, mat_vec, qconj_mul, qlog, qmatrix, qmul
+from ._quaternion import cross, mat_t_vec, mat_vec, qconj_mul, qlog, qmatrix, qmul, vector_norm
 
 MODES = ("normal", "shear", "twist", "bending")
 
@@ -84,7 +84,7 @@ def _frame_along(n):
         return np.array([0.0, 1.0, 0.0, 0.0])
     axis = np.array([-n[1], n[0], 0.0])
     q = np.array([1.0 + c, axis[0], axis[1], axis[2]])
-    return q / np.linalg.norm(q)
+    return q / vector_norm(q)
 
 
 def _qmul_np(a, b):
@@ -111,7 +111,7 @@ def make_bonds(pairs, position, orientation, stiffness, box_length, periodic):
             if periodic[k]:
                 image[b, k] = -int(np.round(d[k] / box_length[k]))
                 d[k] += image[b, k] * box_length[k]
-        length = np.linalg.norm(d)
+        length = vector_norm(d)
         if length == 0.0:
             raise ValueError(f"bond {b} joins spheres {i} and {j} at the same position")
         f0 = _frame_along(d / length)

@@ -18,8 +18,8 @@ import math
 
 import numpy as np
 from numba import njit
-from numba.core import types
-from numba.extending import intrinsic
+
+from ._quaternion import dot3, vector_norm
 
 
 def spheres_per_fibre(lengths, diameter):
@@ -49,7 +49,7 @@ def draw_lengths(distribution, count, rng):
 def first_direction(orientation, rng):
     if orientation.kind == "isotropic":
         v = rng.normal(size=3)
-        return v / np.linalg.norm(v)
+        return v / vector_norm(v)
     angle = rng.uniform(0.0, math.pi)
     tilt = rng.normal(0.0, orientation.tilt) if orientation.tilt > 0.0 else 0.0
     return np.array([math.cos(angle) * math.cos(tilt), math.sin(angle) * math.cos(tilt), math.sin(tilt)])
@@ -65,7 +65,7 @@ def fibre_shape(k, diameter, direction, shape, rng):
     turns (no kinks), the draws are one call for the whole fibre, the same stream (``normal(0, s)``
     is ``s`` times a standard normal).
     """
-    t = direction / np.linalg.norm(direction)
+    t = direction / vector_norm(np.asarray(direction, dtype=np.float64))
     turns, axes = _turn_draws(k, shape, rng)
     centres = _chain(t, diameter, turns, axes)
     return centres - centres.mean(axis=0)
@@ -98,22 +98,6 @@ def _turn_draws(k, shape, rng):
     return turns, axes
 
 
-@intrinsic
-def _fma(typingctx, a, b, c):
-    """a b + c rounded once (LLVM's fma: exact on every machine, in hardware or libm)."""
-    def codegen(context, builder, signature, args):
-        return builder.fma(*args)
-    return types.float64(types.float64, types.float64, types.float64), codegen
-
-
-@njit(cache=True, inline="always")
-def _dot3(ax, ay, az, bx, by, bz):
-    # The fused order of numpy's 3-vector dot (OpenBLAS ddot on x86-64 with FMA), so networks are
-    # bitwise those that this module built with numpy before the kernel; the chain itself no longer
-    # depends on which BLAS kernel a machine picks (the first direction's norm still does).
-    return _fma(az, bz, _fma(ay, by, ax * bx))
-
-
 @njit(cache=True)
 def _chain(t0, diameter, turns, axes):
     """Centres [k, 3] of a chain from the origin, bonds of length ``diameter``: the tangent starts at
@@ -126,11 +110,11 @@ def _chain(t0, diameter, turns, axes):
         angle = turns[s]
         if s > 1 and angle > 0.0:
             ax, ay, az = axes[s, 0], axes[s, 1], axes[s, 2]
-            along = _dot3(ax, ay, az, tx, ty, tz)
+            along = dot3(ax, ay, az, tx, ty, tz)
             ax = ax - along * tx
             ay = ay - along * ty
             az = az - along * tz
-            norm = math.sqrt(_dot3(ax, ay, az, ax, ay, az))
+            norm = math.sqrt(dot3(ax, ay, az, ax, ay, az))
             ax = ax / norm
             ay = ay / norm
             az = az / norm
@@ -140,7 +124,7 @@ def _chain(t0, diameter, turns, axes):
             cx = ay * tz - az * ty
             cy = az * tx - ax * tz
             cz = ax * ty - ay * tx
-            a_dot_t = _dot3(ax, ay, az, tx, ty, tz)
+            a_dot_t = dot3(ax, ay, az, tx, ty, tz)
             rest = 1.0 - cos
             tx, ty, tz = (tx * cos + cx * sin + ax * a_dot_t * rest,
                           ty * cos + cy * sin + ay * a_dot_t * rest,

@@ -100,6 +100,54 @@ def test_a_zero_curl_turn_keeps_the_walk_stream():
     assert ours.bit_generator.state == walk.bit_generator.state
 
 
+def _fused_norm_exactly(v):
+    """The fused chain sqrt(fma(v_k, v_k, ... fma(v_1, v_1, v_0 v_0))) in exact rational arithmetic,
+    each step rounded once to the nearest double (Fraction -> float rounds correctly; IEEE products
+    and square roots are correctly rounded): what any conforming machine must give."""
+    from fractions import Fraction
+    s = float(v[0]) * float(v[0])
+    for x in v[1:]:
+        s = float(Fraction(float(x)) * Fraction(float(x)) + Fraction(s))
+    return math.sqrt(s)
+
+
+def test_vector_norm_is_the_fused_chain_to_the_last_bit():
+    """engine._quaternion.vector_norm (the rest lengths, rest frames and first directions of every
+    generated network) against the same chain in exact arithmetic: bitwise, for 3-, 4- and 7-vectors
+    over 30 orders of magnitude, so it does not hang on which BLAS kernel a machine has."""
+    from engine._quaternion import vector_norm
+    rng = np.random.default_rng(11)
+    for n in (3, 4, 7):
+        for scale in (1e-15, 1e-5, 1.0, 1e15):
+            for v in rng.normal(size=(300, n)) * scale:
+                assert vector_norm(v) == _fused_norm_exactly(v)
+    assert vector_norm(np.zeros(0)) == 0.0 and vector_norm(np.array([-3.0, 4.0, 0.0])) == 5.0
+
+
+def test_networks_and_bond_rest_states_call_no_blas(monkeypatch):
+    """Placing curled fibres in 3D and making their bonds must not reach numpy's BLAS-backed 1-D norm
+    (its last bit depends on the machine's BLAS kernel, and a job requeued to another worker must
+    give the same bits)."""
+    from engine.bonds import make_bonds
+
+    def blas(*args, **kwargs):
+        raise AssertionError("np.linalg.norm (BLAS) called while building a network")
+
+    rng = np.random.default_rng(5)
+    shape = ShapeSpec(curl=0.2, kink_probability=0.1, kink_angle=0.8)
+    box = (0.4e-3, 0.4e-3)
+    monkeypatch.setattr(np.linalg, "norm", blas)
+    for orientation in ({"kind": "isotropic"}, {"kind": "planar", "tilt": 0.2}):
+        fibres = place_fibres([12] * 20, D, box, D, 20 * D, FibresSpec(orientation=orientation).orientation,
+                              shape, rng)
+        centres = np.concatenate(fibres)
+        pairs = np.array([(12 * f + s, 12 * f + s + 1) for f in range(20) for s in range(11)])
+        orientation_q = np.tile([1.0, 0.0, 0.0, 0.0], (centres.shape[0], 1))
+        bonds = make_bonds(pairs, centres, orientation_q, np.ones((len(pairs), 4)),
+                           np.array([box[0], box[1], 1.0]), np.array([1, 1, 0], dtype=np.uint8))
+        assert np.allclose(bonds.length0, D, rtol=1e-12)
+
+
 def test_placed_fibres_do_not_overlap_and_keep_their_bond_length():
     rng = np.random.default_rng(2)
     shape = ShapeSpec(curl=0.2, kink_probability=0.1, kink_angle=0.8)
