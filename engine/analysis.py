@@ -296,13 +296,15 @@ def summarize(columns, stages, aspect_ratio, read_at=100.0):
             last = {k: v[-1] for k, v in rows.items()}
             entry["final"] = {k: _finite(last[k]) for k in (
                 "svf", "bulk_svf", "pressure_pa", "pressure_top_pa", "pressure_bottom_pa", "contacts_per_fibre",
-                "toll_contacts_per_fibre", "toll_f", "toll_g", "svf_around_fibres", "toll_contacts_per_fibre_around",
+                "sphere_contacts_per_fibre", "toll_contacts_per_fibre", "toll_f", "toll_g", "svf_around_fibres", "toll_contacts_per_fibre_around",
                 "wall_gap_m") if k in last}     # (files written before a column was added lack it)
             entry["unconverged_increments"] = int(np.sum(rows["converged"] == 0.0))
         if s["kind"] == "deposit" and s["rows"]:
             out["settled_svf"] = _finite(rows["svf"][-1])
             out["deposited_contacts_per_fibre"] = _finite(rows["contacts_per_fibre"][-1])
             out["deposited_toll_contacts_per_fibre"] = _finite(rows["toll_contacts_per_fibre"][-1])
+            if "sphere_contacts_per_fibre" in rows:
+                out["deposited_sphere_contacts_per_fibre"] = _finite(rows["sphere_contacts_per_fibre"][-1])
             if "toll_contacts_per_fibre_around" in rows:
                 out["deposited_svf_around_fibres"] = _finite(rows["svf_around_fibres"][-1])
                 out["deposited_toll_contacts_per_fibre_around"] = _finite(rows["toll_contacts_per_fibre_around"][-1])

@@ -70,7 +70,10 @@ def write_plots(h5_path, columns, summary, stages):
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(6, 4.5))
-    ax.plot(columns["svf"], columns["contacts_per_fibre"], "o", ms=3, label="simulated")
+    ax.plot(columns["svf"], columns["contacts_per_fibre"], "o", ms=3, label="simulated: other fibres touched")
+    if "sphere_contacts_per_fibre" in columns:          # (not in files written before it was recorded)
+        ax.plot(columns["svf"], columns["sphere_contacts_per_fibre"], "s", ms=2.5, mfc="none",
+                label="simulated: touching sphere pairs")
     ax.plot(columns["svf"], columns["toll_contacts_per_fibre"], "-", label="Toll (measured f, g; bulk SVF)")
     if "toll_contacts_per_fibre_around" in columns:     # (not in files written before it was recorded)
         ax.plot(columns["svf"], columns["toll_contacts_per_fibre_around"], "--",

@@ -84,7 +84,8 @@ SUSPEND_NOW = "suspend now"
 
 ROW_FIELDS = (
     "stage", "increment", "step", "time_s", "wall_gap_m", "svf", "bulk_svf", "pressure_top_pa",
-    "pressure_bottom_pa", "pressure_pa", "contacts_per_fibre", "sphere_contacts", "toll_contacts_per_fibre",
+    "pressure_bottom_pa", "pressure_pa", "contacts_per_fibre", "sphere_contacts", "sphere_contacts_per_fibre",
+    "toll_contacts_per_fibre",
     "toll_f", "toll_g", "svf_around_fibres", "toll_contacts_per_fibre_around", "energy_bond_normal_j",
     "energy_bond_shear_j", "energy_bond_twist_j", "energy_bond_bending_j", "energy_contact_j",
     "energy_wall_contact_j", "energy_kinetic_j", "ke_ratio", "wall_speed_m_s", "inertial_number",
@@ -345,6 +346,8 @@ class ProtocolRunner:
             "pressure_bottom_pa": p_bottom, "pressure_pa": 0.5 * (p_top + p_bottom) if confined else p_bottom,
             "contacts_per_fibre": float(per_fibre.mean()) if per_fibre.size else 0.0,
             "sphere_contacts": sphere_contacts,
+            # Each touching sphere pair is a contact of both its fibres (a DEM code's particle contacts).
+            "sphere_contacts_per_fibre": 2.0 * sphere_contacts / geo.n_fibres if geo.n_fibres else 0.0,
             "toll_contacts_per_fibre": toll_contacts(phi_for_toll, geo.aspect_ratio, f, g),
             "toll_f": f, "toll_g": g, "svf_around_fibres": around,
             "toll_contacts_per_fibre_around": toll_contacts(around, geo.aspect_ratio, f, g),

@@ -97,6 +97,31 @@ def test_svf_around_fibres_and_its_toll_count_are_recorded(tiny_run):
         curves["toll_contacts_per_fibre_around"][deposit][-1])
 
 
+def test_particle_contacts_per_fibre_are_recorded_beside_fibres_touched(tiny_run):
+    """Each row's touching sphere pairs per fibre count every pair for both its fibres (2 pairs /
+    fibres, as a DEM code counts particle contacts); a fibre touches no more other fibres than it has
+    touching pairs with them; the summary's deposited value is the deposit's last row."""
+    from engine.analysis import fibre_contacts
+    from engine.neighbors import build_pairs
+    from engine.results import read_final_state
+
+    spec, outcome, out = tiny_run
+    summary, _, curves = read_summary(out)
+    fibres = summary["fibres"]
+    assert np.allclose(curves["sphere_contacts_per_fibre"], 2.0 * curves["sphere_contacts"] / fibres, rtol=1e-15)
+    assert np.all(curves["sphere_contacts_per_fibre"] >= curves["contacts_per_fibre"])
+    deposit = curves["stage"] == 0
+    assert curves["sphere_contacts"][deposit][-1] > 0
+    assert summary["deposited_sphere_contacts_per_fibre"] == curves["sphere_contacts_per_fibre"][deposit][-1]
+    # The last row against the final state counted afresh.
+    state, scene = read_final_state(out)
+    box = np.array(spec.box.length)
+    pairs = build_pairs(state["particles/position"], scene["radius"], 0.0, None, box,
+                        np.array(spec.box.periodic, dtype=np.uint8))
+    _, touching_pairs = fibre_contacts(state["particles/position"], scene["radius"], pairs, box, scene["fibre_id"])
+    assert curves["sphere_contacts_per_fibre"][-1] == 2.0 * touching_pairs / fibres
+
+
 def test_inertial_number_of_each_wall_move(tiny_run):
     """I = (v / gap) D sqrt(rho / P_top) on compression and unloading rows (GDR MiDi 2004, Eur. Phys. J.
     E 14:341), rho with mass scaling; NaN (not applicable) on the deposit row and where the top wall
