@@ -338,6 +338,13 @@ def summarize(columns, stages, aspect_ratio, read_at=100.0):
                 entry["contacts_retrace_rows"] = int(retrace["svf"].size)
                 entry["contacts_retrace_rms"] = _finite(retrace["rms"])
                 entry["contacts_retrace_max_abs"] = _finite(retrace["max_abs"])
+                if "sphere_contacts_per_fibre" in rows:    # (files written before it was recorded lack it)
+                    # The same check on the particle count, the count the thesis' numbers read as.
+                    pairs = contacts_retrace(load["svf"], load["sphere_contacts_per_fibre"], rows["svf"],
+                                             rows["sphere_contacts_per_fibre"], rows["pressure_pa"],
+                                             RETRACE_MIN_PRESSURE)
+                    entry["sphere_contacts_retrace_rms"] = _finite(pairs["rms"])
+                    entry["sphere_contacts_retrace_max_abs"] = _finite(pairs["max_abs"])
         out["stages"].append(entry)
     out["read_pressure_pa"] = read_at
     out["unloaded_svf_per_loading"] = [e["svf_at_read_pressure"] for e in loadings]

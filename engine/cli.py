@@ -124,7 +124,9 @@ def _print_summary(summary, paths=None, as_json=False):
               f"steps" + (f", final SVF {svf:.4g}" if svf else "") + (f", P {p:.4g} Pa" if p else "")
               + (f", contacts retrace loading within {100 * stage['contacts_retrace_max_abs']:.3g} % "
                  f"(RMS {100 * stage['contacts_retrace_rms']:.3g} %, {stage['contacts_retrace_rows']} rows)"
-                 if stage.get("contacts_retrace_rms") is not None else ""))
+                 if stage.get("contacts_retrace_rms") is not None else "")
+              + (f"; sphere pairs within {100 * stage['sphere_contacts_retrace_max_abs']:.3g} %"
+                 if stage.get("sphere_contacts_retrace_max_abs") is not None else ""))
     for k, v in (paths or {}).items():
         print(f"{k:>40}: {', '.join(v) if isinstance(v, list) else v}")
 

@@ -225,8 +225,8 @@ def test_unloaded_svf_change_is_relative_to_the_previous_loading():
 
 def test_summary_carries_the_cycle_checks_of_each_unloading():
     """summarize() on synthetic rows of deposit, loading (N = 100 phi, P = 10^(1 + 40 (phi - 0.1)) Pa),
-    unloading with 5 % fewer contacts, second loading shifted by +0.002 in SVF: the unload stage reads
-    -5 % on every row above 10 Pa, and the unloaded SVF (at 0.1 kPa, 0.125) changes by 0.002 / 0.125;
+    unloading with 5 % fewer contacts (2 % more touching sphere pairs), second loading shifted by
+    +0.002 in SVF: the unload stage reads -5 % (+2 % on the pairs) on every row above 10 Pa, and the unloaded SVF (at 0.1 kPa, 0.125) changes by 0.002 / 0.125;
     the bulk SVF is read at the same pressure."""
     from engine.analysis import summarize
     from engine.protocol import ROW_FIELDS
@@ -237,10 +237,12 @@ def test_summary_carries_the_cycle_checks_of_each_unloading():
     pressure = 10.0 ** (1.0 + 40.0 * (phi - 0.1))
     pressure[stage == 3] = 10.0 ** (1.0 + 40.0 * (phi[stage == 3] - 0.102))
     contacts = 100.0 * phi * np.where(stage == 2, 0.95, 1.0)
+    pairs = 150.0 * phi * np.where(stage == 2, 1.02, 1.0)     # the particle count: 2 % more on unloading
     columns = {k: np.zeros(phi.size) for k in ROW_FIELDS}
     columns.update(stage=stage.astype(float), step=np.arange(phi.size, dtype=float), svf=phi,
                    pressure_pa=pressure, pressure_top_pa=pressure, pressure_bottom_pa=pressure,
-                   contacts_per_fibre=contacts, bulk_svf=1.1 * phi - 0.001 * (stage == 3))
+                   contacts_per_fibre=contacts, sphere_contacts_per_fibre=pairs,
+                   bulk_svf=1.1 * phi - 0.001 * (stage == 3))
     kinds = ["deposit", "compress", "unload", "compress"]
     stages, first = [], 0
     for k, kind in enumerate(kinds):
@@ -252,6 +254,8 @@ def test_summary_carries_the_cycle_checks_of_each_unloading():
     assert unload["contacts_retrace_rows"] == 6
     assert unload["contacts_retrace_rms"] == pytest.approx(0.05, rel=1e-12)
     assert unload["contacts_retrace_max_abs"] == pytest.approx(0.05, rel=1e-12)
+    assert unload["sphere_contacts_retrace_rms"] == pytest.approx(0.02, rel=1e-12)
+    assert unload["sphere_contacts_retrace_max_abs"] == pytest.approx(0.02, rel=1e-12)
     assert out["unloaded_svf_per_loading"] == pytest.approx([0.125, 0.127], rel=1e-9)
     assert out["unloaded_svf_change"] == pytest.approx([0.002 / 0.125], rel=1e-9)
     # the bulk SVF (here 1.1 x the SVF, 0.001 lower on the second loading) read at the same pressure
