@@ -294,10 +294,11 @@ def summarize(columns, stages, aspect_ratio, read_at=100.0):
                                                             "fall_steps", "settle_steps", "increments", "jammed")})
         if s["rows"]:
             last = {k: v[-1] for k, v in rows.items()}
+            # (files written before a column was added lack it)
             entry["final"] = {k: _finite(last[k]) for k in (
                 "svf", "bulk_svf", "pressure_pa", "pressure_top_pa", "pressure_bottom_pa", "contacts_per_fibre",
-                "sphere_contacts_per_fibre", "toll_contacts_per_fibre", "toll_f", "toll_g", "svf_around_fibres", "toll_contacts_per_fibre_around",
-                "wall_gap_m") if k in last}     # (files written before a column was added lack it)
+                "sphere_contacts_per_fibre", "toll_contacts_per_fibre", "toll_f", "toll_g", "svf_around_fibres",
+                "toll_contacts_per_fibre_around", "wall_gap_m") if k in last}
             entry["unconverged_increments"] = int(np.sum(rows["converged"] == 0.0))
         if s["kind"] == "deposit" and s["rows"]:
             out["settled_svf"] = _finite(rows["svf"][-1])

@@ -103,8 +103,9 @@ def _print_summary(summary, paths=None, as_json=False):
         return
     keys = ("status", "reason", "spheres", "fibres", "steps", "simulated_time_s", "dt_s", "wall_clock_s",
             "sphere_steps_per_s", "settled_svf", "deposited_contacts_per_fibre",
-            "deposited_sphere_contacts_per_fibre", "deposited_toll_contacts_per_fibre", "deposited_svf_around_fibres",
-            "deposited_toll_contacts_per_fibre_around", "unloaded_svf", "unloaded_svf_per_loading",
+            "deposited_sphere_contacts_per_fibre", "deposited_toll_contacts_per_fibre",
+            "deposited_svf_around_fibres", "deposited_toll_contacts_per_fibre_around", "unloaded_svf",
+            "unloaded_svf_per_loading",
             "unloaded_svf_change", "unloaded_svf_sustained_per_loading", "unloaded_svf_sustained_change",
             "unloaded_bulk_svf_per_loading", "unloaded_bulk_svf_change",
             "threshold_svf", "van_wyk_n", "van_wyk_k_pa", "van_wyk_r2", "max_pressure_pa", "final_svf",
