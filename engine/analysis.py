@@ -368,4 +368,6 @@ def summarize(columns, stages, aspect_ratio, read_at=100.0):
     if columns["step"].shape[0]:
         out["final_svf"] = _finite(columns["svf"][-1])
         out["final_contacts_per_fibre"] = _finite(columns["contacts_per_fibre"][-1])
+        if "sphere_contacts_per_fibre" in columns:    # (files written before it was recorded lack it)
+            out["final_sphere_contacts_per_fibre"] = _finite(columns["sphere_contacts_per_fibre"][-1])
     return out

@@ -109,7 +109,7 @@ def _print_summary(summary, paths=None, as_json=False):
             "unloaded_svf_change", "unloaded_svf_sustained_per_loading", "unloaded_svf_sustained_change",
             "unloaded_bulk_svf_per_loading", "unloaded_bulk_svf_change",
             "threshold_svf", "van_wyk_n", "van_wyk_k_pa", "van_wyk_r2", "max_pressure_pa", "final_svf",
-            "final_contacts_per_fibre")
+            "final_contacts_per_fibre", "final_sphere_contacts_per_fibre")
     for k in keys:
         v = summary.get(k)
         if v is None:

@@ -113,6 +113,7 @@ def test_particle_contacts_per_fibre_are_recorded_beside_fibres_touched(tiny_run
     deposit = curves["stage"] == 0
     assert curves["sphere_contacts"][deposit][-1] > 0
     assert summary["deposited_sphere_contacts_per_fibre"] == curves["sphere_contacts_per_fibre"][deposit][-1]
+    assert summary["final_sphere_contacts_per_fibre"] == curves["sphere_contacts_per_fibre"][-1]
     # The last row against the final state counted afresh.
     state, scene = read_final_state(out)
     box = np.array(spec.box.length)
