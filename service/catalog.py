@@ -6,8 +6,8 @@ import hashlib
 import secrets
 import uuid
 
-from sqlalchemy import (JSON, Boolean, DateTime, Float, ForeignKey, Integer, String, Text, UniqueConstraint,
-                        create_engine, event, select)
+from sqlalchemy import (JSON, Boolean, DateTime, Float, ForeignKey, Integer, String, Text,
+                        UniqueConstraint, create_engine, event, inspect, select, text, update)
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, sessionmaker
 
 STATUSES = ("accepted", "running", "successful", "failed", "dismissed")
@@ -15,7 +15,8 @@ ACTIVE = ("accepted", "running")
 
 #: Summary metrics indexed as columns (name in the summary -> column), filterable as metric ranges.
 METRICS = ("settled_svf", "unloaded_svf", "threshold_svf", "van_wyk_n", "max_pressure_pa", "final_svf",
-           "final_contacts_per_fibre", "deposited_contacts_per_fibre")
+           "final_contacts_per_fibre", "deposited_contacts_per_fibre", "final_sphere_contacts_per_fibre",
+           "deposited_sphere_contacts_per_fibre")
 #: Spec fields indexed as columns, filterable by value or range.
 SPEC_FIELDS = ("fibre_count", "fibre_length_m", "spheres", "friction", "adhesion")
 
@@ -88,6 +89,10 @@ class Job(Base):
     final_svf: Mapped[float | None] = mapped_column(Float, nullable=True)
     final_contacts_per_fibre: Mapped[float | None] = mapped_column(Float, nullable=True)
     deposited_contacts_per_fibre: Mapped[float | None] = mapped_column(Float, nullable=True)
+    # Added 2026-12-14: touching sphere pairs per fibre, the count the thesis' figures appear to use.
+    # Catalogs made before get them from ``upgrade_schema``.
+    final_sphere_contacts_per_fibre: Mapped[float | None] = mapped_column(Float, nullable=True)
+    deposited_sphere_contacts_per_fibre: Mapped[float | None] = mapped_column(Float, nullable=True)
 
 
 class Catalog:
@@ -106,6 +111,7 @@ class Catalog:
                 cur.execute("PRAGMA journal_mode=WAL")   # readers do not block the worker's writes
                 cur.close()
         Base.metadata.create_all(self.engine)
+        upgrade_schema(self.engine)
         self.session = sessionmaker(self.engine, expire_on_commit=False)
 
     def add_user(self, name):
@@ -129,6 +135,56 @@ class Catalog:
                 user = User(name="local", token_hash=hash_token(secrets.token_urlsafe(32)))
                 s.add(user)
             return user
+
+
+def upgrade_schema(engine, metadata=None):
+    """Add the columns a catalog made by an earlier version lacks, and fill metric columns from the
+    summaries it already holds; returns the names of the columns added.
+
+    ``create_all`` makes missing tables but never alters an existing one, so a column added to a model
+    since a database was made would otherwise fail every query of it. Only additive changes are made
+    here: a new column must be nullable, else this refuses with the column's name rather than guess a
+    value for the rows there; its indexes are made with it. Several processes (API, workers) may open the
+    catalog at once: one that finds its ALTER beaten by another's checks that the column is there now.
+    """
+    added = []
+    for table in (metadata or Base.metadata).sorted_tables:
+        have = {c["name"] for c in inspect(engine).get_columns(table.name)}
+        for column in table.columns:
+            if column.name in have:
+                continue
+            if not column.nullable:
+                raise RuntimeError(f"catalog table {table.name!r} lacks column {column.name!r}, which may not "
+                                   "be NULL for the rows already there; migrate this database by hand")
+            ddl = (f"ALTER TABLE {table.name} ADD COLUMN {column.name} "
+                   f"{column.type.compile(dialect=engine.dialect)}")
+            try:
+                with engine.begin() as conn:
+                    conn.execute(text(ddl))
+            except Exception:
+                if column.name not in {c["name"] for c in inspect(engine).get_columns(table.name)}:
+                    raise
+                continue                      # another process added it first
+            added.append(f"{table.name}.{column.name}")
+            for index in table.indexes:
+                if column.name in index.columns:
+                    index.create(engine, checkfirst=True)
+    metrics = [name for name in METRICS if f"{Job.__tablename__}.{name}" in added]
+    if metrics:
+        _backfill_metrics(engine, metrics)
+    return added
+
+
+def _backfill_metrics(engine, names):
+    """Metric columns ``names`` of existing jobs, from each job's stored summary."""
+    with engine.begin() as conn:
+        rows = conn.execute(select(Job.id, Job.summary).where(Job.summary.is_not(None))).all()
+        for job_id, summary in rows:
+            values = {n: float(summary[n]) for n in names
+                      if isinstance(summary, dict) and isinstance(summary.get(n), (int, float))
+                      and not isinstance(summary.get(n), bool)}
+            if values:
+                conn.execute(update(Job).where(Job.id == job_id).values(**values))
 
 
 def indexed_fields(spec):

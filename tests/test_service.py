@@ -166,6 +166,11 @@ def test_celery_end_to_end_submit_progress_results_query_cancel_sweep(celery_ser
     assert found["total"] == 3
     assert alice.query(tag="e2e")["total"] == 1
     assert alice.query(metric=f"settled_svf:{max(all_svf) * 2}:")["total"] == 0
+    # Both contact counts are indexed: the deposit's sphere pairs per fibre filter to the first job.
+    pairs = results["summary"]["deposited_sphere_contacts_per_fibre"]
+    assert pairs >= results["summary"]["deposited_contacts_per_fibre"] > 0
+    found = alice.query(metric=f"deposited_sphere_contacts_per_fibre:{pairs}:{pairs}", tag="e2e")
+    assert found["total"] == 1 and found["jobs"][0]["metrics"]["deposited_sphere_contacts_per_fibre"] == pairs
 
     # Cancel a running job: it stops within 5 s and keeps what it computed.
     long = alice.submit(LONG)
@@ -531,3 +536,55 @@ def test_serve_refuses_an_open_port_without_authentication(tmp_path):
     r = subprocess.run([sys.executable, "-m", "service.cli", "serve", "--host", "0.0.0.0", "--port", "1"],
                        env=env, cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "without authentication" in r.stderr
+
+
+def test_a_catalog_made_before_a_metric_column_gains_it_with_the_values_its_summaries_hold(database_url):
+    """A database made by an earlier version (here: today's schema with the two sphere-contact metric
+    columns dropped again) opens: the columns are added, filled from each finished job's stored
+    summary, and can be filtered on; a job without a summary keeps NULL."""
+    import sqlalchemy as sa
+    from sqlalchemy.orm import Session
+
+    from service.catalog import Base, Job, User, upgrade_schema
+
+    new = ("final_sphere_contacts_per_fibre", "deposited_sphere_contacts_per_fibre")
+    engine = sa.create_engine(database_url)
+    Base.metadata.create_all(engine)
+    with Session(engine) as s, s.begin():
+        user = User(name="old", token_hash="0" * 64)
+        s.add(user)
+        s.flush()
+        s.add(Job(id="done", owner_id=user.id, spec={}, status="successful",
+                  summary={"settled_svf": 0.04, "deposited_sphere_contacts_per_fibre": 7.25,
+                           "final_sphere_contacts_per_fibre": 31.5}))
+        s.add(Job(id="queued", owner_id=user.id, spec={}))
+    with engine.begin() as conn:
+        for name in new:
+            conn.execute(sa.text(f"ALTER TABLE jobs DROP COLUMN {name}"))
+    assert not set(new) & {c["name"] for c in sa.inspect(engine).get_columns("jobs")}
+    engine.dispose()
+
+    catalog = Catalog(database_url)           # upgrades on open
+    assert set(new) <= {c["name"] for c in sa.inspect(catalog.engine).get_columns("jobs")}
+    with catalog.session() as s:
+        done, queued = s.get(Job, "done"), s.get(Job, "queued")
+        assert (done.deposited_sphere_contacts_per_fibre, done.final_sphere_contacts_per_fibre) == (7.25, 31.5)
+        assert queued.deposited_sphere_contacts_per_fibre is None
+        hits = s.scalars(sa.select(Job.id).where(Job.deposited_sphere_contacts_per_fibre >= 7.0)).all()
+        assert hits == ["done"]
+    assert upgrade_schema(catalog.engine) == []      # nothing left to add: opening again is a no-op
+
+    # A new column the rows cannot be given a value for is refused by name, not guessed.
+    strict = sa.MetaData()
+    sa.Table("jobs", strict, sa.Column("id", sa.String(32), primary_key=True),
+             sa.Column("needs_value", sa.Integer, nullable=False))
+    with pytest.raises(RuntimeError, match="needs_value"):
+        upgrade_schema(catalog.engine, strict)
+    # An indexed new column gets its index too.
+    later = sa.MetaData()
+    sa.Table("jobs", later, sa.Column("id", sa.String(32), primary_key=True),
+             sa.Column("later_metric", sa.Float, nullable=True, index=True))
+    assert upgrade_schema(catalog.engine, later) == ["jobs.later_metric"]
+    indexes = sa.inspect(catalog.engine).get_indexes("jobs")
+    assert any(ix["column_names"] == ["later_metric"] for ix in indexes)
+    catalog.engine.dispose()
