@@ -25,6 +25,11 @@ from .timestep import (bond_critical_time_steps, critical_time_step, damping_fac
                        rayleigh_time_step)
 from .walls import make_walls, wall_contact_energy, wall_totals
 
+#: Relative difference of an automatic dt from a checkpoint's below which the two are one step rounded
+#: on two machines (``Simulation.load_state``): LAPACK's and libm's last bits differ by a few ulp
+#: (2.2e-16 each), while any change of material, geometry or safety factor moves dt by far more.
+DT_ROUNDING = 1e-12
+
 _GUARD_CAUSES = {
     itg.GUARD_NONFINITE: "a position or velocity is NaN or infinite (time step too large, or a force law "
                          "evaluated outside its range)",
@@ -132,6 +137,9 @@ class Simulation:
 
         # Time step.
         self.critical_dt, self.critical_dt_limit = self._critical_time_step(max_overlap_ratio, max_step_fraction)
+        #: dt computed here (True) or given by the caller: only a computed one may take a checkpoint's
+        #: rounding of itself on resume (``load_state``).
+        self.dt_is_automatic = dt is None
         if dt is None:
             self.dt = safety_factor * self.critical_dt
         else:
@@ -353,10 +361,22 @@ class Simulation:
     def load_state(self, state, same_dt=True):
         """Restore a ``state()`` of a simulation of the same scene (same spheres and bonds). With
         ``same_dt`` (a checkpoint) the time step must match; without (a new run that starts from an
-        earlier result) the state is taken as the initial condition under this simulation's dt."""
+        earlier result) the state is taken as the initial condition under this simulation's dt.
+
+        A checkpoint may come from another machine (a job requeued to another worker host). The
+        automatic dt goes through LAPACK and libm (``engine.timestep``), whose last bit may depend on the
+        CPU's kernels, so an automatic dt within ``DT_ROUNDING`` (relative) of the checkpoint's is that
+        same step rounded elsewhere: the run goes on with the checkpoint's, as it would have where it
+        started. Any larger difference, or a dt the spec fixed, is a different run and is refused."""
         n = self.particles.position.shape[0]
         if state["particles/position"].shape[0] != n:
             raise ValueError(f"state has {state['particles/position'].shape[0]} spheres, the scene {n}")
+        theirs = float(state["clock"][1])
+        if same_dt and theirs != self.dt:
+            if not (self.dt_is_automatic and abs(theirs - self.dt) <= DT_ROUNDING * self.dt):
+                raise ValueError(f"state was computed with dt = {theirs!r} s, this simulation has "
+                                 f"{self.dt!r} s" + ("" if self.dt_is_automatic else " (fixed by the caller)"))
+            self.dt = theirs
 
         def rebuild(cls, name):
             return cls(*[np.array(state[f"{name}/{k}"]) for k in cls._fields])
@@ -391,6 +411,4 @@ class Simulation:
         if same_dt:
             self.body = itg.Body(*[float(x) for x in state["body"]])
         self.time = float(state["clock"][0])
-        if same_dt and float(state["clock"][1]) != self.dt:
-            raise ValueError(f"state was computed with dt = {float(state['clock'][1]):.6g} s, this "
-                             f"simulation has {self.dt:.6g} s")
+

@@ -327,6 +327,41 @@ def test_a_checkpoint_resumes_bitwise(tmp_path):
     assert np.array_equal(c.particles.velocity, a.particles.velocity)
 
 
+def test_a_checkpoint_from_a_machine_that_rounded_dt_differently_resumes_on_its_dt():
+    """A checkpoint written where the automatic dt came out one ulp apart (LAPACK and libm kernels are
+    chosen per CPU) resumes under the checkpoint's dt, bitwise as the run would have gone on where it
+    started; a dt the spec fixed, or one further off than rounding, is refused with both values."""
+    import engine.simulation as simulation
+
+    spec = Spec.model_validate({**TINY, "protocol": [{"kind": "run", "steps": 10}]})
+    _, here = make_simulation(spec)
+    assert here.dt_is_automatic
+    elsewhere_dt = float(np.nextafter(here.dt, 0.0) * (1.0 - 3 * 2.0**-53))      # a few ulp below
+    assert elsewhere_dt != here.dt and abs(elsewhere_dt - here.dt) <= simulation.DT_ROUNDING * here.dt
+    fixed = spec.model_copy(update={"numerics": spec.numerics.model_copy(update={"dt": elsewhere_dt})})
+    _, there = make_simulation(fixed)              # the run as the other machine made it
+    there.run(1700, chunk=1700)
+    checkpoint = {k: np.array(v) for k, v in there.state().items()}    # (state() holds live arrays)
+    there.run(1300, chunk=1300)
+
+    _, resumed = make_simulation(spec)
+    resumed.load_state(checkpoint)
+    assert resumed.dt == elsewhere_dt
+    resumed.run(1300, chunk=1300)
+    assert np.array_equal(resumed.particles.position, there.particles.position)
+    assert np.array_equal(resumed.particles.velocity, there.particles.velocity)
+
+    # Not rounding: a dt 1e-9 apart, or any difference where the spec fixed dt.
+    far = dict(checkpoint, clock=np.array([checkpoint["clock"][0], here.dt * (1.0 - 1e-9)]))
+    _, other = make_simulation(spec)
+    with pytest.raises(ValueError, match="state was computed with dt"):
+        other.load_state(far)
+    _, pinned = make_simulation(spec.model_copy(update={"numerics": spec.numerics.model_copy(
+        update={"dt": here.dt})}))
+    with pytest.raises(ValueError, match="fixed by the caller"):
+        pinned.load_state(checkpoint)
+
+
 def test_cli_run_show_plot(tmp_path):
     spec = {**TINY, "protocol": [{"kind": "deposit"}], "outputs": {"plots": False}}
     path = tmp_path / "spec.json"
