@@ -175,16 +175,19 @@ def upgrade_schema(engine, metadata=None):
     return added
 
 
-def _backfill_metrics(engine, names):
-    """Metric columns ``names`` of existing jobs, from each job's stored summary."""
+def _backfill_metrics(engine, names, batch=500):
+    """Metric columns ``names`` of existing jobs, from each job's stored summary (read ``batch`` jobs
+    at a time: a summary holds every stage's numbers, and a catalog may hold many thousand jobs)."""
     with engine.begin() as conn:
-        rows = conn.execute(select(Job.id, Job.summary).where(Job.summary.is_not(None))).all()
-        for job_id, summary in rows:
-            values = {n: float(summary[n]) for n in names
-                      if isinstance(summary, dict) and isinstance(summary.get(n), (int, float))
-                      and not isinstance(summary.get(n), bool)}
-            if values:
-                conn.execute(update(Job).where(Job.id == job_id).values(**values))
+        ids = conn.scalars(select(Job.id).where(Job.summary.is_not(None)).order_by(Job.id)).all()
+        for at in range(0, len(ids), batch):
+            rows = conn.execute(select(Job.id, Job.summary).where(Job.id.in_(ids[at:at + batch]))).all()
+            for job_id, summary in rows:
+                values = {n: float(summary[n]) for n in names
+                          if isinstance(summary, dict) and isinstance(summary.get(n), (int, float))
+                          and not isinstance(summary.get(n), bool)}
+                if values:
+                    conn.execute(update(Job).where(Job.id == job_id).values(**values))
 
 
 def indexed_fields(spec):

@@ -558,6 +558,10 @@ def test_a_catalog_made_before_a_metric_column_gains_it_with_the_values_its_summ
                   summary={"settled_svf": 0.04, "deposited_sphere_contacts_per_fibre": 7.25,
                            "final_sphere_contacts_per_fibre": 31.5}))
         s.add(Job(id="queued", owner_id=user.id, spec={}))
+        # More finished jobs than one backfill batch reads (500), each with its own value.
+        for k in range(520):
+            s.add(Job(id=f"old-{k:04d}", owner_id=user.id, spec={}, status="successful",
+                      summary={"deposited_sphere_contacts_per_fibre": 1.0 + k / 1000}))
     with engine.begin() as conn:
         for name in new:
             conn.execute(sa.text(f"ALTER TABLE jobs DROP COLUMN {name}"))
@@ -572,6 +576,10 @@ def test_a_catalog_made_before_a_metric_column_gains_it_with_the_values_its_summ
         assert queued.deposited_sphere_contacts_per_fibre is None
         hits = s.scalars(sa.select(Job.id).where(Job.deposited_sphere_contacts_per_fibre >= 7.0)).all()
         assert hits == ["done"]
+        old = dict(s.execute(sa.select(Job.id, Job.deposited_sphere_contacts_per_fibre)
+                             .where(Job.id.like("old-%"))).all())
+        assert old == {f"old-{k:04d}": 1.0 + k / 1000 for k in range(520)}
+        assert s.scalar(sa.select(sa.func.count()).where(Job.final_sphere_contacts_per_fibre.is_not(None))) == 1
     assert upgrade_schema(catalog.engine) == []      # nothing left to add: opening again is a no-op
 
     # A new column the rows cannot be given a value for is refused by name, not guessed.
