@@ -411,4 +411,3 @@ class Simulation:
         if same_dt:
             self.body = itg.Body(*[float(x) for x in state["body"]])
         self.time = float(state["clock"][0])
-
