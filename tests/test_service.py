@@ -596,3 +596,42 @@ def test_a_catalog_made_before_a_metric_column_gains_it_with_the_values_its_summ
     indexes = sa.inspect(catalog.engine).get_indexes("jobs")
     assert any(ix["column_names"] == ["later_metric"] for ix in indexes)
     catalog.engine.dispose()
+
+
+def _open_catalog(url, barrier, results):
+    barrier.wait()
+    try:
+        Catalog(url).engine.dispose()
+        results.put("ok")
+    except Exception as e:          # reported to the test, which names it
+        results.put(repr(e))
+
+
+def test_processes_that_open_an_old_catalog_at_once_all_upgrade_it(database_url):
+    """Six processes (an API and workers starting together) open a catalog that lacks the new
+    columns at the same moment: the ALTERs race, every process opens it, and the columns are there."""
+    import multiprocessing
+
+    import sqlalchemy as sa
+
+    from service.catalog import Base
+
+    engine = sa.create_engine(database_url)
+    Base.metadata.create_all(engine)
+    new = ("final_sphere_contacts_per_fibre", "deposited_sphere_contacts_per_fibre")
+    with engine.begin() as conn:
+        for name in new:
+            conn.execute(sa.text(f"ALTER TABLE jobs DROP COLUMN {name}"))
+    engine.dispose()
+    ctx = multiprocessing.get_context("fork")
+    barrier, results = ctx.Barrier(6), ctx.Queue()
+    processes = [ctx.Process(target=_open_catalog, args=(database_url, barrier, results)) for _ in range(6)]
+    for p in processes:
+        p.start()
+    outcomes = [results.get(timeout=120) for _ in processes]
+    for p in processes:
+        p.join(timeout=60)
+    assert outcomes == ["ok"] * 6
+    engine = sa.create_engine(database_url)
+    assert set(new) <= {c["name"] for c in sa.inspect(engine).get_columns("jobs")}
+    engine.dispose()
