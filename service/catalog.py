@@ -137,6 +137,13 @@ class Catalog:
             return user
 
 
+def metric_value(summary, name):
+    """The catalog column value of metric ``name`` in a run's summary: a float, or None where the
+    summary lacks a number for it (the worker on finishing a job and ``upgrade_schema`` on old ones)."""
+    value = summary.get(name) if isinstance(summary, dict) else None
+    return float(value) if isinstance(value, (int, float)) else None
+
+
 def upgrade_schema(engine, metadata=None):
     """Add the columns a catalog made by an earlier version lacks, and fill metric columns from the
     summaries it already holds; returns the names of the columns added.
@@ -183,9 +190,7 @@ def _backfill_metrics(engine, names, batch=500):
         for at in range(0, len(ids), batch):
             rows = conn.execute(select(Job.id, Job.summary).where(Job.id.in_(ids[at:at + batch]))).all()
             for job_id, summary in rows:
-                values = {n: float(summary[n]) for n in names
-                          if isinstance(summary, dict) and isinstance(summary.get(n), (int, float))
-                          and not isinstance(summary.get(n), bool)}
+                values = {n: v for n in names if (v := metric_value(summary, n)) is not None}
                 if values:
                     conn.execute(update(Job).where(Job.id == job_id).values(**values))
 

@@ -23,7 +23,7 @@ import traceback
 
 from sqlalchemy import select
 
-from service.catalog import METRICS, Job, now
+from service.catalog import METRICS, Job, metric_value, now
 
 
 def _sha256(path):
@@ -219,8 +219,7 @@ def _finish(catalog, job_id, attempt, status, message, output=None, summary=None
         if summary is not None:
             job.summary = _jsonable(summary)
             for name in METRICS:
-                value = summary.get(name)
-                setattr(job, name, float(value) if isinstance(value, (int, float)) else None)
+                setattr(job, name, metric_value(summary, name))
     return True
 
 
