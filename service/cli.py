@@ -162,7 +162,12 @@ def main(argv=None):
     submit.add_argument("-o", "--output", help="with --wait: download the HDF5 result here")
     submit.set_defaults(func=_submit)
     args = parser.parse_args(argv)
-    return args.func(args)
+    from .settings import SettingsError
+    try:
+        return args.func(args)
+    except SettingsError as err:
+        print(f"fibredem: bad setting: {err}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

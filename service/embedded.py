@@ -17,11 +17,13 @@ log = logging.getLogger("fibredem.embedded")
 
 class EmbeddedWorker:
     def __init__(self, settings, catalog, threads=1):
+        if threads < 1:
+            raise ValueError(f"threads = {threads}: an embedded worker needs at least one")
         self.settings = settings
         self.catalog = catalog
         self.queue = queue.Queue()
         self.threads = [threading.Thread(target=self._loop, name=f"fibredem-worker-{k}", daemon=True)
-                        for k in range(max(threads, 1))]
+                        for k in range(threads)]
         self.stopping = threading.Event()
 
     def start(self):

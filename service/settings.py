@@ -1,11 +1,60 @@
-"""Service settings, from environment variables (``FIBREDEM_*``) with defaults for a laptop."""
+"""Service settings, from environment variables (``FIBREDEM_*``) with defaults for a laptop.
+
+Every value is checked when the settings are made (``Settings()`` in the API, the worker and the
+CLI): one that does not parse, or lies outside its range, raises ``SettingsError`` naming the variable,
+the value and the limit, so a typo in a deployment stops the process at start instead of running with
+a default or a silently clamped value.
+"""
+import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
+
+
+class SettingsError(ValueError):
+    """A ``FIBREDEM_*`` setting that does not parse or is out of range (the message names it)."""
+
+
+_TRUE = ("1", "true", "yes", "on")
+_FALSE = ("0", "false", "no", "off")
+
+
+def _boolean(text):
+    word = text.strip().lower()
+    if word in _TRUE:
+        return True
+    if word in _FALSE:
+        return False
+    raise ValueError(f"not one of {', '.join(_TRUE + _FALSE)}")
 
 
 def _env(name, default, cast=str):
     value = os.environ.get(f"FIBREDEM_{name}")
-    return default if value in (None, "") else cast(value)
+    if value in (None, ""):
+        return default
+    try:
+        return cast(value)
+    except ValueError as err:
+        kind = {int: "an integer", float: "a number"}.get(cast)
+        reason = f"not {kind}" if kind else str(err)
+        raise SettingsError(f"FIBREDEM_{name}={value!r}: {reason}") from None
+
+
+#: The range of each numeric setting: (lowest value, whether the lowest itself is allowed).
+_LOWER_BOUNDS = {
+    "max_spheres": (1, True),
+    "max_wall_clock_s": (0.0, False),
+    "max_simulated_time_s": (0.0, False),
+    "max_queued_per_user": (1, True),
+    "max_body_bytes": (1, True),
+    "max_sweep_jobs": (1, True),
+    "max_attempts": (1, True),
+    "checkpoint_every_s": (0.0, False),
+    "stale_after_s": (0.0, False),
+    "suspend_grace_s": (0.0, True),
+    "numba_threads": (0, True),
+    "progress_every_s": (0.0, False),
+    "embedded_workers": (1, True),
+}
 
 
 @dataclass
@@ -22,7 +71,7 @@ class Settings:
     max_body_bytes: int = field(default_factory=lambda: _env("MAX_BODY_BYTES", 8 * 1024 * 1024, int))
     max_sweep_jobs: int = field(default_factory=lambda: _env("MAX_SWEEP_JOBS", 100, int))
     #: Authentication: required unless explicitly disabled, and never disabled off loopback.
-    auth: bool = field(default_factory=lambda: _env("AUTH", "1") not in ("0", "false", "no"))
+    auth: bool = field(default_factory=lambda: _env("AUTH", True, _boolean))
     #: Worker: attempts before a job fails, checkpoint period, numba threads.
     max_attempts: int = field(default_factory=lambda: _env("MAX_ATTEMPTS", 3, int))
     #: A running job saves a checkpoint at least this often (s): what a lost worker can lose.
@@ -34,11 +83,14 @@ class Settings:
     #: A worker that shuts down stops its job at the next checkpoint, or after this long (s) at once
     #: (the job then resumes from its last checkpoint). Keep it below the container's stop grace period.
     suspend_grace_s: float = field(default_factory=lambda: _env("SUSPEND_GRACE_S", 30.0, float))
+    #: numba threads per job; 0: all the CPUs numba sees.
     numba_threads: int = field(default_factory=lambda: _env("NUMBA_THREADS", 0, int))
     progress_every_s: float = field(default_factory=lambda: _env("PROGRESS_EVERY_S", 1.0, float))
+    #: Jobs the embedded worker (no broker) runs at once.
     embedded_workers: int = field(default_factory=lambda: _env("EMBEDDED_WORKERS", 1, int))
 
     def __post_init__(self):
+        self._check()
         os.makedirs(self.jobs_dir, exist_ok=True)
         if not self.database_url:
             self.database_url = "sqlite:///" + os.path.join(self.data_dir, "catalog.db")
@@ -49,3 +101,23 @@ class Settings:
 
     def job_dir(self, job_id):
         return os.path.join(self.jobs_dir, job_id)
+
+    def _check(self):
+        """Raise ``SettingsError`` for the first value outside its range (see ``_LOWER_BOUNDS``)."""
+        types = {f.name: f.type for f in fields(self)}
+        for name, (lowest, inclusive) in _LOWER_BOUNDS.items():
+            value = getattr(self, name)
+            where = f"FIBREDEM_{name.upper()} ({name}) = {value!r}"
+            if types[name] in (int, "int") and (isinstance(value, bool) or not isinstance(value, int)):
+                raise SettingsError(f"{where}: must be an integer")
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+                raise SettingsError(f"{where}: must be a finite number")
+            if value < lowest or (value == lowest and not inclusive):
+                raise SettingsError(f"{where}: must be {'at least' if inclusive else 'above'} {lowest:g}")
+        if self.stale_after_s <= self.progress_every_s:
+            raise SettingsError(
+                f"FIBREDEM_STALE_AFTER_S (stale_after_s) = {self.stale_after_s!r}: must be above "
+                f"FIBREDEM_PROGRESS_EVERY_S = {self.progress_every_s!r}, or every running job would look "
+                f"lost between two progress writes and be taken from its worker")
+        if not isinstance(self.auth, bool):
+            raise SettingsError(f"FIBREDEM_AUTH (auth) = {self.auth!r}: must be true or false")

@@ -1,0 +1,75 @@
+"""Service settings: every FIBREDEM_* value is checked when the settings are made, and a bad one stops
+the process at start with a message naming the variable, the value and the limit."""
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from service.settings import Settings, SettingsError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def env(tmp_path, monkeypatch):
+    for name in list(os.environ):
+        if name.startswith("FIBREDEM_"):
+            monkeypatch.delenv(name)
+    monkeypatch.setenv("FIBREDEM_DATA_DIR", str(tmp_path / "data"))
+    return monkeypatch
+
+
+def test_defaults_and_values_from_the_environment(env):
+    s = Settings()
+    assert (s.max_attempts, s.checkpoint_every_s, s.auth, s.embedded_workers) == (3, 300.0, True, 1)
+    env.setenv("FIBREDEM_MAX_ATTEMPTS", "5")
+    env.setenv("FIBREDEM_CHECKPOINT_EVERY_S", "12.5")
+    env.setenv("FIBREDEM_AUTH", "Off")
+    env.setenv("FIBREDEM_SUSPEND_GRACE_S", "0")
+    s = Settings()
+    assert (s.max_attempts, s.checkpoint_every_s, s.auth, s.suspend_grace_s) == (5, 12.5, False, 0.0)
+
+
+@pytest.mark.parametrize("name, value, message", [
+    ("MAX_SPHERES", "abc", "FIBREDEM_MAX_SPHERES='abc': not an integer"),
+    ("NUMBA_THREADS", "1.5", "FIBREDEM_NUMBA_THREADS='1.5': not an integer"),
+    ("CHECKPOINT_EVERY_S", "soon", "FIBREDEM_CHECKPOINT_EVERY_S='soon': not a number"),
+    ("AUTH", "maybe", "FIBREDEM_AUTH='maybe': not one of 1, true, yes, on, 0, false, no, off"),
+    ("MAX_ATTEMPTS", "0", "FIBREDEM_MAX_ATTEMPTS (max_attempts) = 0: must be at least 1"),
+    ("EMBEDDED_WORKERS", "0", "FIBREDEM_EMBEDDED_WORKERS (embedded_workers) = 0: must be at least 1"),
+    ("NUMBA_THREADS", "-1", "FIBREDEM_NUMBA_THREADS (numba_threads) = -1: must be at least 0"),
+    ("CHECKPOINT_EVERY_S", "-5", "FIBREDEM_CHECKPOINT_EVERY_S (checkpoint_every_s) = -5.0: must be above 0"),
+    ("MAX_WALL_CLOCK_S", "0", "FIBREDEM_MAX_WALL_CLOCK_S (max_wall_clock_s) = 0.0: must be above 0"),
+    ("PROGRESS_EVERY_S", "nan", "FIBREDEM_PROGRESS_EVERY_S (progress_every_s) = nan: must be a finite number"),
+    ("SUSPEND_GRACE_S", "-1", "FIBREDEM_SUSPEND_GRACE_S (suspend_grace_s) = -1.0: must be at least 0"),
+    ("STALE_AFTER_S", "0.5", "FIBREDEM_STALE_AFTER_S (stale_after_s) = 0.5: must be above "
+                             "FIBREDEM_PROGRESS_EVERY_S = 1.0"),
+])
+def test_a_bad_value_is_refused_naming_the_variable_and_the_limit(env, name, value, message):
+    env.setenv(f"FIBREDEM_{name}", value)
+    with pytest.raises(SettingsError) as err:
+        Settings()
+    assert str(err.value).startswith(message)
+
+
+def test_values_given_in_code_are_checked_alike(tmp_path):
+    with pytest.raises(SettingsError, match=r"FIBREDEM_MAX_QUEUED_PER_USER \(max_queued_per_user\) = 0"):
+        Settings(data_dir=str(tmp_path), max_queued_per_user=0)
+    with pytest.raises(SettingsError, match=r"max_attempts\) = 2.5: must be an integer"):
+        Settings(data_dir=str(tmp_path), max_attempts=2.5)
+    with pytest.raises(SettingsError, match=r"auth\) = 'no': must be true or false"):
+        Settings(data_dir=str(tmp_path), auth="no")
+
+
+@pytest.mark.parametrize("command", [["serve", "--port", "1"], ["worker"], ["user", "add", "nobody"]])
+def test_a_command_with_a_bad_setting_stops_at_start_with_the_message(tmp_path, command):
+    env = {k: v for k, v in os.environ.items() if not k.startswith("FIBREDEM_")}
+    env.update(FIBREDEM_DATA_DIR=str(tmp_path / "data"), FIBREDEM_MAX_ATTEMPTS="zero",
+               FIBREDEM_BROKER_URL="redis://127.0.0.1:1/0")
+    done = subprocess.run([sys.executable, "-m", "service.cli", *command], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.strip() == "fibredem: bad setting: FIBREDEM_MAX_ATTEMPTS='zero': not an integer"
+    assert not (tmp_path / "data").exists()       # refused before anything was made
