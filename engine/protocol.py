@@ -9,7 +9,15 @@ After every wall increment the network relaxes until it is quasi-static (thesis,
   sphere moving at ``rest_speed`` with its real-density mass (a motion's kinetic energy does not
   change with mass scaling, so the test does not either);
 * the top and bottom wall pressures agree: ``|P_top - (P_bottom - w)| <= tol max(P_top, P_bottom) +
-  p_floor``, with w the network's weight per area (the bottom wall also carries the weight);
+  p_floor``, with w the network's weight per area (the bottom wall also carries the weight). With
+  ``weight_tolerance`` f (off by default) the floor is f w instead, and an unconfined relaxation (no
+  top wall, or a relax stage begun with the top wall out of touch) asks ``|P_bottom - w| <= f w``.
+  Why: under the quasi-static drag a mat falls at its terminal speed g tau, and where rest_speed is
+  above that (the default 1 mm/s at real gravity: g tau = 0.2 mm/s) a mat bouncing off its walls
+  passes the kinetic test, and where w is below ``p_floor`` the pressure test too. It is a net, not a
+  cure: the demo mat at rest_speed 5 mm/s with f = 0.05 still read 2.4 fibre contacts per fibre after
+  unloading against 3.8 at 1 mm/s (measured 2026-12-14). rest_speed should be below g tau: the
+  defaults are not at real gravity; the examples' g = 200 m/s^2 gives g tau = 4 mm/s;
 * both held at ``checks_in_a_row`` consecutive checks, ``check_every`` steps apart; capped at
   ``max_relax_steps`` (a capped increment is recorded with ``converged = 0``).
 
@@ -388,11 +396,17 @@ class ProtocolRunner:
         # mass a run at x100 would call a network at rest that moves 10 x rest_speed in real terms.
         resting = 0.5 * float(np.sum(sim.particles.mass)) / self.mass_scaling * q.rest_speed**2
         calm = kinetic <= self.ke_ratio * self.elastic_energy(e) or kinetic <= resting
-        if not calm or not check_pressure or self.geometry.top is None:
-            return calm
+        if not calm:
+            return False
         top, bottom = self.pressures()
         w = self.weight_pressure()
-        return abs(top - (bottom - w)) <= q.pressure_tolerance * max(top, bottom, 0.0) + q.pressure_floor
+        if not check_pressure or self.geometry.top is None:
+            # Unconfined: with weight_tolerance the bottom wall must carry the weight (a falling mat is
+            # slow enough for the kinetic test where rest_speed > g damping_time).
+            return (q.weight_tolerance is None or self.geometry.bottom is None or w <= 0.0
+                    or abs(bottom - w) <= q.weight_tolerance * w)
+        floor = q.pressure_floor if q.weight_tolerance is None else q.weight_tolerance * w
+        return abs(top - (bottom - w)) <= q.pressure_tolerance * max(top, bottom, 0.0) + floor
 
     def relax(self, max_steps=None, min_steps=0, check_pressure=True, message="relaxing"):
         """Run until quasi-static (see the module docstring) or ``max_steps``; (steps, converged)."""

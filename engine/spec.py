@@ -316,6 +316,13 @@ class QuasiStaticSpec(_Strict):
                               "wall speeds: inertia is negligible)")
     pressure_tolerance: float = Field(0.1, gt=0, le=10, description="relative top/bottom pressure mismatch")
     pressure_floor: float = Field(5.0, ge=0, description="absolute pressure mismatch allowed, Pa")
+    weight_tolerance: float | None = Field(
+        None, gt=0, le=1, description="null: the pressure test allows pressure_floor. A fraction f: it "
+        "allows f x the network's weight per area w instead, and an unconfined relaxation needs the "
+        "bottom wall to carry w within f, as at the end of a deposit. For mats whose weight is "
+        "below pressure_floor: there a mat bouncing off its walls (slow enough for the kinetic test when "
+        "rest_speed is above the terminal speed g x damping_time) passes the pressure test. The runs "
+        "recorded in docs/ used null")
     check_every: int = Field(500, ge=1, le=10**7, description="steps between checks")
     checks_in_a_row: int = Field(2, ge=1, le=100, description="consecutive passing checks needed")
     max_relax_steps: int = Field(200_000, ge=1, le=10**9, description="cap per increment")

@@ -243,6 +243,59 @@ def test_the_rest_test_does_not_change_with_mass_scaling(mass_scaling):
         assert runner.is_quasi_static(check_pressure=False) is at_rest, factor
 
 
+def _falling_pair(tmp_path, weight_tolerance, stage=None):
+    """Two crossed 5-sphere fibres released 1 um above the bottom wall under g = 2000 m/s^2, relaxed.
+    Under the quasi-static drag F = -(m / tau) v a body falls at the terminal speed g tau (Stokes-like
+    linear drag; e.g. Landau & Lifshitz, Mechanics, sec. 25): 2000 x 2e-5 = 0.04 m/s, below this spec's
+    rest speed of 0.05 m/s, so the kinetic test alone calls the falling pair at rest."""
+    d, r = 18e-6, 9e-6
+    lower = [[20e-6 + k * d, 50e-6, r + 1e-6] for k in range(5)]
+    upper = [[60e-6, 20e-6 + k * d, r + d + 2e-6] for k in range(5)]
+    walls = [{"origin": [0, 0, 0], "normal": [0, 0, 1], "restitution": 0.5},
+             {"origin": [0, 0, 0.2e-3], "normal": [0, 0, -1], "restitution": 0.5}]
+    spec = Spec.model_validate({
+        "box": {"length": [0.15e-3, 0.15e-3, 0.2e-3], "periodic": [True, True, False]}, "walls": walls,
+        "material": {"restitution": 0.5}, "body": {"gravity": [0.0, 0.0, -2000.0]},
+        "network": {"kind": "explicit", "fibres": [{"centres": lower}, {"centres": upper}]},
+        "protocol": [stage or {"kind": "relax", "max_steps": 400_000}], "outputs": {"plots": False},
+        "numerics": {"quasi_static": {"rest_speed": 0.05, "weight_tolerance": weight_tolerance}}})
+    assert spec.numerics.quasi_static.damping_time * 2000.0 < 0.05
+    outcome = run_spec(spec, output=str(tmp_path / f"fall-{weight_tolerance}-{stage is None}.h5"))
+    mass = 10 * 1000.0 * math.pi / 6.0 * d**3
+    return outcome.runner.recorder.columns(), mass * 2000.0 / (0.15e-3) ** 2
+
+
+def test_a_falling_mat_is_not_at_rest_once_the_bottom_wall_must_carry_its_weight(tmp_path):
+    """``weight_tolerance``: where the walls do not confine the mat, the relaxation also needs the
+    bottom wall to carry the weight M g / A within that fraction (the deposit's own test). Without it
+    the pair, still in the air, is called quasi-static after the first two checks (1,000 steps) with
+    the bottom wall carrying nothing: what made the demo's unloaded rows (rest speed 5 mm/s above its
+    terminal speed 4 mm/s) record a mat bouncing off the wall, with 0.17 fibre contacts per fibre
+    against 3.6 deposited (measured 2026-12-14)."""
+    loose, weight = _falling_pair(tmp_path, None)
+    assert loose["converged"][-1] == 1.0 and loose["relax_steps"][-1] == 1000
+    assert loose["pressure_bottom_pa"][-1] == 0.0
+    strict, _ = _falling_pair(tmp_path, 0.05)
+    assert strict["converged"][-1] == 1.0 and strict["relax_steps"][-1] > 10_000
+    assert abs(strict["pressure_bottom_pa"][-1] / weight - 1.0) <= 0.05, (strict["pressure_bottom_pa"][-1], weight)
+
+
+def test_with_a_weight_tolerance_the_pressure_test_of_a_light_mat_needs_its_weight_carried(tmp_path):
+    """In a compress or unload relaxation the pressures must balance, ``|P_top - (P_bottom - w)| <=
+    tol max(P_top, P_bottom) + floor``; the floor is pressure_floor (5 Pa), more than this pair's weight
+    (2.71 Pa), so a pair the top wall has just pushed off into the air passes with both walls carrying
+    nothing. ``weight_tolerance`` f makes the floor f w (the balance of the statics, bottom = top + w):
+    the relaxation then goes on until the pair has landed."""
+    nudge = {"kind": "compress", "target_strain": 1e-4, "strain_increment": 1e-4}
+    loose, weight = _falling_pair(tmp_path, None, nudge)
+    assert loose["relax_steps"][-1] == 1000 and loose["converged"][-1] == 1.0   # the wall touched: relaxed
+    assert loose["pressure_top_pa"][-1] == 0.0 and loose["pressure_bottom_pa"][-1] == 0.0
+    strict, _ = _falling_pair(tmp_path, 0.05, nudge)
+    bottom = strict["pressure_bottom_pa"][-1]
+    assert strict["converged"][-1] == 1.0 and strict["relax_steps"][-1] > 10_000
+    assert strict["pressure_top_pa"][-1] == 0.0 and abs(bottom - weight) <= 0.1 * bottom + 0.05 * weight, bottom
+
+
 def test_a_mass_scaled_deposit_is_the_real_deposit_in_slow_motion(tiny_run, tmp_path):
     """Under mass scaling s the deposit maps the fall speed and the drag to their real-density values at
     the same real-time speed (engine.protocol, _deposit), so x100 settles the tiny mat like real density:
