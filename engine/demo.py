@@ -1,7 +1,7 @@
 """The README's first command: deposit a small network, compress it, unload it; print what it measured.
 
 The spec is ``DEMO_SPEC`` (also ``examples/demo.json``, kept equal by a test): 60 fibres of 12 spheres in
-a 0.3 mm periodic box, sized to finish in about half a minute on 2 cores (33 s measured).
+a 0.3 mm periodic box, sized to finish in about a minute on 2 cores.
 """
 import os
 
@@ -16,13 +16,16 @@ DEMO_SPEC = {
                            "orientation": {"kind": "planar", "tilt": 0.3}, "shape": {"curl": 0.15}}},
     "protocol": [
         {"kind": "deposit"},
-        {"kind": "compress", "target_pressure": 5000.0, "strain_increment": 0.03},
+        # Steps of 1 %: these short fibres jam between 0.27 and 0.28 SVF, where 3 % steps went from
+        # 350 Pa to 22 kPa in one row (6.8 kPa with 1 %).
+        {"kind": "compress", "target_pressure": 5000.0, "strain_increment": 0.01},
         {"kind": "unload", "strain_increment": 0.03},
     ],
-    # A demo's rest: every sphere below 5 mm/s rather than the default 1 mm/s. The deposit settles in
-    # 2.4x fewer steps (555,000 in all against 1.35 M) at an SVF 0.3 % from the strict one's
-    # (0.2654 vs 0.2661); real runs keep the default (docs/validation.md, "Deposits, settled to rest").
-    "numerics": {"quasi_static": {"rest_speed": 5e-3}},
+    # The default rest test (every sphere below 1 mm/s). The demo used 5 mm/s to settle in 2.4x fewer
+    # steps, but under the quasi-static drag (tau = 2e-5 s) a fibre falls at g tau = 4 mm/s at this
+    # gravity, so a mat bouncing off the bottom wall passed for one at rest: its unloaded row held 0.17
+    # fibre contacts per fibre (3.6 deposited) with a fifth of its weight on the wall (measured
+    # 2026-12-14; tests/test_protocol.py, the falling pair).
     "seed": 1,
 }
 
