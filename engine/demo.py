@@ -16,16 +16,19 @@ DEMO_SPEC = {
                            "orientation": {"kind": "planar", "tilt": 0.3}, "shape": {"curl": 0.15}}},
     "protocol": [
         {"kind": "deposit"},
-        # Steps of 1 %: these short fibres jam between 0.27 and 0.28 SVF, where 3 % steps went from
-        # 350 Pa to 22 kPa in one row (6.8 kPa with 1 %).
+        # Steps of 1 %: these stubby fibres jam near SVF 0.28, where a 3 % step went from 350 Pa to
+        # 22 kPa in one row; a 1 % step still goes from 4.98 to 11.7 kPa, past the 5 kPa target
+        # (max_pressure_pa in the summary says so).
         {"kind": "compress", "target_pressure": 5000.0, "strain_increment": 0.01},
         {"kind": "unload", "strain_increment": 0.03},
     ],
-    # The default rest test (every sphere below 1 mm/s). The demo used 5 mm/s to settle in 2.4x fewer
-    # steps, but under the quasi-static drag (tau = 2e-5 s) a fibre falls at g tau = 4 mm/s at this
-    # gravity, so a mat bouncing off the bottom wall passed for one at rest: its unloaded row held 0.17
-    # fibre contacts per fibre (3.6 deposited) with a fifth of its weight on the wall (measured
-    # 2026-12-14; tests/test_protocol.py, the falling pair).
+    # The balanced preset (engine.presets: dt 0.9 x critical, the wall sped up where the pressure
+    # allows) with the default rest test, every sphere below 1 mm/s. The demo used 5 mm/s to settle in
+    # 2.4x fewer steps, but under the quasi-static drag (tau = 2e-5 s) a fibre falls at g tau = 4 mm/s
+    # at this gravity, so a mat bouncing off the bottom wall passed for one at rest: its unloaded row
+    # held 0.17 fibre contacts per fibre (3.6 deposited) with a fifth of its weight on the wall
+    # (measured 2026-12-14; tests/test_protocol.py, the falling pair).
+    "numerics": {"preset": "balanced"},
     "seed": 1,
 }
 
