@@ -715,8 +715,10 @@ class ProtocolRunner:
             whole = self.move_top_wall(new_gap - gap, speed, fraction, "compressing",
                                        brake_at=BRAKE_OVERLAP)
             new_gap = self.wall_gap()
-            # A wall still approaching the mat has nothing to relax.
-            steps, ok = self.relax() if self.top_wall_touched() else (0, True)
+            # A wall still approaching the mat has nothing to relax, unless the move disturbed it (the
+            # wall touched it and lost it again): such a row was recorded unrelaxed, as converged.
+            calm = self.top_wall_touched() is False and self.is_quasi_static()
+            steps, ok = (0, True) if calm else self.relax()
             row = self.measure(steps, ok, wall_speed=speed)
             # Jammed load paths take wall travel as overlap: smaller steps while overlaps are large.
             if not whole or self._largest_overlap_ratio() > 0.4 * self.sim.guard_limits[0]:

@@ -243,7 +243,7 @@ def test_the_rest_test_does_not_change_with_mass_scaling(mass_scaling):
         assert runner.is_quasi_static(check_pressure=False) is at_rest, factor
 
 
-def _falling_pair(tmp_path, weight_tolerance, stage=None):
+def _falling_pair(tmp_path, weight_tolerance, stage=None, rest_speed=0.05):
     """Two crossed 5-sphere fibres released 1 um above the bottom wall under g = 2000 m/s^2, relaxed.
     Under the quasi-static drag F = -(m / tau) v a body falls at the terminal speed g tau (Stokes-like
     linear drag; e.g. Landau & Lifshitz, Mechanics, sec. 25): 2000 x 2e-5 = 0.04 m/s, below this spec's
@@ -258,8 +258,7 @@ def _falling_pair(tmp_path, weight_tolerance, stage=None):
         "material": {"restitution": 0.5}, "body": {"gravity": [0.0, 0.0, -2000.0]},
         "network": {"kind": "explicit", "fibres": [{"centres": lower}, {"centres": upper}]},
         "protocol": [stage or {"kind": "relax", "max_steps": 400_000}], "outputs": {"plots": False},
-        "numerics": {"quasi_static": {"rest_speed": 0.05, "weight_tolerance": weight_tolerance}}})
-    assert spec.numerics.quasi_static.damping_time * 2000.0 < 0.05
+        "numerics": {"quasi_static": {"rest_speed": rest_speed, "weight_tolerance": weight_tolerance}}})
     outcome = run_spec(spec, output=str(tmp_path / f"fall-{weight_tolerance}-{stage is None}.h5"))
     mass = 10 * 1000.0 * math.pi / 6.0 * d**3
     return outcome.runner.recorder.columns(), mass * 2000.0 / (0.15e-3) ** 2
@@ -272,6 +271,7 @@ def test_a_falling_mat_is_not_at_rest_once_the_bottom_wall_must_carry_its_weight
     the bottom wall carrying nothing: what made the demo's unloaded rows (rest speed 5 mm/s above its
     terminal speed 4 mm/s) record a mat bouncing off the wall, with 0.17 fibre contacts per fibre
     against 3.6 deposited (measured 2026-12-14)."""
+    assert Spec.model_validate(TINY_MAT | {"protocol": [{"kind": "relax"}]}).numerics.quasi_static.damping_time == 2e-5
     loose, weight = _falling_pair(tmp_path, None)
     assert loose["converged"][-1] == 1.0 and loose["relax_steps"][-1] == 1000
     assert loose["pressure_bottom_pa"][-1] == 0.0
@@ -294,6 +294,23 @@ def test_with_a_weight_tolerance_the_pressure_test_of_a_light_mat_needs_its_weig
     bottom = strict["pressure_bottom_pa"][-1]
     assert strict["converged"][-1] == 1.0 and strict["relax_steps"][-1] > 10_000
     assert strict["pressure_top_pa"][-1] == 0.0 and abs(bottom - weight) <= 0.1 * bottom + 0.05 * weight, bottom
+
+
+def test_a_move_that_disturbs_the_mat_without_ending_on_it_is_relaxed(tmp_path):
+    """A compress move that ends with the top wall out of touch skipped the relaxation, as a wall still
+    approaching the mat has nothing to relax; but a move can touch the mat and lose it again. Here the
+    wall starts on the falling pair and follows it at 1 cm/s, slower than its terminal 4 cm/s: the move
+    ends with the pair falling clear of the wall at four times the rest speed. The row used to be
+    recorded there and then as converged (relax_steps 0, KE 1.9e-14 J, both walls carrying nothing;
+    the demo's rows of KE / elastic 10 and twice its weight on the bottom wall, measured 2026-12-14);
+    now it is relaxed until the pair rests on the bottom wall (with weight_tolerance, so that landed
+    means carried)."""
+    follow = {"kind": "compress", "target_strain": 0.01, "strain_increment": 0.01, "wall_speed": 0.01}
+    rows, weight = _falling_pair(tmp_path, 0.05, follow, rest_speed=0.01)
+    bottom = rows["pressure_bottom_pa"][-1]
+    assert rows["pressure_top_pa"][-1] == 0.0 and rows["converged"][-1] == 1.0
+    assert rows["relax_steps"][-1] > 10_000, rows["relax_steps"]
+    assert abs(bottom - weight) <= 0.1 * bottom + 0.05 * weight, (bottom, weight)
 
 
 def test_a_mass_scaled_deposit_is_the_real_deposit_in_slow_motion(tiny_run, tmp_path):
