@@ -38,6 +38,8 @@ def _validate(args):
         return 2
     n = spec.sphere_count()
     print(f"{args.spec}: valid ({'?' if n is None else n} spheres, {len(spec.protocol)} stages)")
+    for advice in spec.advisories():
+        print(f"advice: {advice}")
     return 0
 
 
@@ -74,6 +76,8 @@ def _run(args):
     if args.output and not args.output.endswith((".h5", ".hdf5")):
         print("-o: the result file must end in .h5 or .hdf5", file=sys.stderr)
         return 2
+    for advice in spec.advisories():
+        print(f"advice: {advice}", file=sys.stderr)
     bar = _ProgressBar(spec, enabled=not args.quiet)
 
     def on_stop_signal(signum, frame):
@@ -128,6 +132,8 @@ def _print_summary(summary, paths=None, as_json=False):
                  if stage.get("contacts_retrace_rms") is not None else "")
               + (f"; sphere pairs within {100 * stage['sphere_contacts_retrace_max_abs']:.3g} %"
                  if stage.get("sphere_contacts_retrace_max_abs") is not None else ""))
+    for advice in summary.get("advisories") or []:
+        print(f"{'advice':>40}: {advice}")
     for k, v in (paths or {}).items():
         print(f"{k:>40}: {', '.join(v) if isinstance(v, list) else v}")
 

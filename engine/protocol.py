@@ -16,8 +16,9 @@ After every wall increment the network relaxes until it is quasi-static (thesis,
   above that (the default 1 mm/s at real gravity: g tau = 0.2 mm/s) a mat bouncing off its walls
   passes the kinetic test, and where w is below ``p_floor`` the pressure test too. It is a net, not a
   cure: the demo mat at rest_speed 5 mm/s with f = 0.05 still read 2.4 fibre contacts per fibre after
-  unloading against 3.8 at 1 mm/s (measured 2026-12-14). rest_speed should be below g tau: the
-  defaults are not at real gravity; the examples' g = 200 m/s^2 gives g tau = 4 mm/s;
+  unloading against 3.8 at 1 mm/s (measured 2026-12-14). rest_speed should be well below g tau
+  (``Spec.advisories`` says so above a quarter of it): the defaults are not at real gravity (g tau
+  = 0.2 mm/s); the examples' g = 200 m/s^2 gives g tau = 4 mm/s;
 * both held at ``checks_in_a_row`` consecutive checks, ``check_every`` steps apart; capped at
   ``max_relax_steps`` (a capped increment is recorded with ``converged = 0``).
 

@@ -101,6 +101,7 @@ def summary_of(spec, scene, sim, runner, status, reason, wall_clock_s):
         "numerics_preset": spec.numerics.preset,
         "numerics_preset_measured": PRESETS[spec.numerics.preset]["measured"] if spec.numerics.preset else None,
         "mass_scaling": spec.numerics.mass_scaling,
+        "advisories": spec.advisories(),
         "stages_completed": sum(1 for _ in runner.stage_results),
         "stages_total": len(spec.protocol),
     })

@@ -307,6 +307,13 @@ Stage = Annotated[Union[DepositStage, RelaxStage, CompressStage, UnloadStage, Ho
                   Field(discriminator="kind")]
 
 
+#: The rest test tells a resting mat from a falling one only where every sphere's rest speed is well
+#: below the speed g tau at which the quasi-static drag lets a fibre fall: the demo mat (g tau = 4 mm/s)
+#: read as at rest at 5 and 2 mm/s while bouncing off its wall (0.17 and 2.8 fibre contacts per fibre
+#: after unloading against 3.8 at 1 mm/s, measured 2026-12-14). ``Spec.advisories`` warns above this.
+REST_SPEED_PER_TERMINAL_SPEED = 0.25
+
+
 class QuasiStaticSpec(_Strict):
     """When a relaxation counts as quasi-static (see engine.protocol)."""
 
@@ -396,6 +403,29 @@ class Spec(_Strict):
             if not (self.box.periodic[0] and self.box.periodic[1]):
                 raise ValueError("box.periodic: a generated network needs a box periodic in x and y")
         return self
+
+    def advisories(self):
+        """Settings that are valid but likely to give a wrong answer, each one sentence naming the fields,
+        their values and the fix. ``fibredem validate`` and ``run`` print them, ``POST /jobs`` returns
+        them, and the run's summary keeps them (``advisories``). A spec is never refused for one."""
+        out = []
+        q = self.numerics.quasi_static
+        g = math.sqrt(sum(x * x for x in self.body.gravity))
+        relaxes = any(s.kind in ("compress", "unload", "relax") for s in self.protocol)
+        if relaxes and q.damping_time and g > 0 and q.weight_tolerance is None:
+            # Under the drag F = -(m / tau) v a fibre falls at g tau (mass scaling s keeps weights and the
+            # drag rate, so in the sim at g tau / s, which the rest test reads as g tau / sqrt(s)).
+            terminal = g * q.damping_time / math.sqrt(self.numerics.mass_scaling)
+            limit = REST_SPEED_PER_TERMINAL_SPEED * terminal
+            if q.rest_speed > limit:
+                out.append(
+                    f"numerics.quasi_static.rest_speed = {q.rest_speed:g} m/s is above {limit:.3g} m/s, a "
+                    f"quarter of the speed at which a fibre falls under the quasi-static drag (|g| x "
+                    f"damping_time = {terminal:.3g} m/s): a mat still falling or bouncing off the bottom "
+                    f"wall passes the rest test and its rows are recorded as quasi-static (engine.protocol). "
+                    f"Set rest_speed to at most {limit:.3g} m/s, or set numerics.quasi_static."
+                    f"weight_tolerance (e.g. 0.05)")
+        return out
 
     def sphere_count(self):
         """Spheres of the network; for a length distribution an estimate from its mean length (the drawn

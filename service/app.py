@@ -172,12 +172,15 @@ def create_app(settings: Settings | None = None, dispatcher=None):
                 existing = s.scalar(select(Job).where(Job.owner_id == owner.id,
                                                       Job.idempotency_key == idempotency_key))
                 if existing is not None:
-                    return JSONResponse(status_document(existing), status_code=200,
+                    doc = {**status_document(existing),
+                           "advisories": Spec.model_validate(existing.spec).advisories()}
+                    return JSONResponse(doc, status_code=200,
                                         headers={"Location": f"/jobs/{existing.id}"})
             check_quota(s, owner)
             job = new_job(s, owner, body.spec, body.tags, idempotency_key=idempotency_key)
             s.flush()
-            doc = status_document(job)
+            # Valid but doubtful settings (engine.spec.Spec.advisories), said where the user still acts.
+            doc = {**status_document(job), "advisories": body.spec.advisories()}
             job_id = job.id
         app.state.dispatch(job_id)
         return JSONResponse(doc, status_code=201, headers={"Location": f"/jobs/{job_id}"})

@@ -71,6 +71,8 @@ def _submit(args):
     client = Client(args.server, token=args.token)
     doc = client.submit(spec, tags=args.tag or [], idempotency_key=args.idempotency_key)
     print(f"job {doc['jobID']}: {doc['status']}", file=sys.stderr)
+    for advice in doc.get("advisories") or []:
+        print(f"advice: {advice}", file=sys.stderr)
     if not args.wait:
         print(json.dumps(doc, indent=2))
         return 0

@@ -40,6 +40,7 @@ def tiny_run(tmp_path_factory):
 def test_tiny_run_completes_and_writes_an_h5md_file(tiny_run):
     spec, outcome, out = tiny_run
     assert outcome.summary["status"] == "completed", outcome.summary["reason"]
+    assert outcome.summary["advisories"] == []
     assert not list(out.parent.glob(".tmp-*"))
     with h5py.File(out) as f:
         assert list(f["h5md"].attrs["version"]) == [1, 1]
@@ -261,7 +262,7 @@ def _falling_pair(tmp_path, weight_tolerance, stage=None, rest_speed=0.05):
         "numerics": {"quasi_static": {"rest_speed": rest_speed, "weight_tolerance": weight_tolerance}}})
     outcome = run_spec(spec, output=str(tmp_path / f"fall-{weight_tolerance}-{stage is None}.h5"))
     mass = 10 * 1000.0 * math.pi / 6.0 * d**3
-    return outcome.runner.recorder.columns(), mass * 2000.0 / (0.15e-3) ** 2
+    return outcome.runner.recorder.columns(), mass * 2000.0 / (0.15e-3) ** 2, outcome.summary["advisories"]
 
 
 def test_a_falling_mat_is_not_at_rest_once_the_bottom_wall_must_carry_its_weight(tmp_path):
@@ -272,10 +273,12 @@ def test_a_falling_mat_is_not_at_rest_once_the_bottom_wall_must_carry_its_weight
     terminal speed 4 mm/s) record a mat bouncing off the wall, with 0.17 fibre contacts per fibre
     against 3.6 deposited (measured 2026-12-14)."""
     assert Spec.model_validate(TINY_MAT | {"protocol": [{"kind": "relax"}]}).numerics.quasi_static.damping_time == 2e-5
-    loose, weight = _falling_pair(tmp_path, None)
+    loose, weight, advice = _falling_pair(tmp_path, None)
+    assert len(advice) == 1 and "rest_speed = 0.05 m/s is above 0.01 m/s" in advice[0]   # the summary says so
     assert loose["converged"][-1] == 1.0 and loose["relax_steps"][-1] == 1000
     assert loose["pressure_bottom_pa"][-1] == 0.0
-    strict, _ = _falling_pair(tmp_path, 0.05)
+    strict, _, advice = _falling_pair(tmp_path, 0.05)
+    assert advice == []
     assert strict["converged"][-1] == 1.0 and strict["relax_steps"][-1] > 10_000
     assert abs(strict["pressure_bottom_pa"][-1] / weight - 1.0) <= 0.05, (strict["pressure_bottom_pa"][-1], weight)
 
@@ -287,10 +290,10 @@ def test_with_a_weight_tolerance_the_pressure_test_of_a_light_mat_needs_its_weig
     nothing. ``weight_tolerance`` f makes the floor f w (the balance of the statics, bottom = top + w):
     the relaxation then goes on until the pair has landed."""
     nudge = {"kind": "compress", "target_strain": 1e-4, "strain_increment": 1e-4}
-    loose, weight = _falling_pair(tmp_path, None, nudge)
+    loose, weight, _ = _falling_pair(tmp_path, None, nudge)
     assert loose["relax_steps"][-1] == 1000 and loose["converged"][-1] == 1.0   # the wall touched: relaxed
     assert loose["pressure_top_pa"][-1] == 0.0 and loose["pressure_bottom_pa"][-1] == 0.0
-    strict, _ = _falling_pair(tmp_path, 0.05, nudge)
+    strict, _, _ = _falling_pair(tmp_path, 0.05, nudge)
     bottom = strict["pressure_bottom_pa"][-1]
     assert strict["converged"][-1] == 1.0 and strict["relax_steps"][-1] > 10_000
     assert strict["pressure_top_pa"][-1] == 0.0 and abs(bottom - weight) <= 0.1 * bottom + 0.05 * weight, bottom
@@ -306,7 +309,7 @@ def test_a_move_that_disturbs_the_mat_without_ending_on_it_is_relaxed(tmp_path):
     now it is relaxed until the pair rests on the bottom wall (with weight_tolerance, so that landed
     means carried)."""
     follow = {"kind": "compress", "target_strain": 0.01, "strain_increment": 0.01, "wall_speed": 0.01}
-    rows, weight = _falling_pair(tmp_path, 0.05, follow, rest_speed=0.01)
+    rows, weight, _ = _falling_pair(tmp_path, 0.05, follow, rest_speed=0.01)
     bottom = rows["pressure_bottom_pa"][-1]
     assert rows["pressure_top_pa"][-1] == 0.0 and rows["converged"][-1] == 1.0
     assert rows["relax_steps"][-1] > 10_000, rows["relax_steps"]

@@ -503,6 +503,21 @@ def test_errors_name_the_field_and_the_limit(api):
     assert client.get("/jobs", params={"sort": "password"}, headers=h).status_code == 422
 
 
+def test_a_doubtful_spec_is_accepted_with_its_advice(api):
+    """POST /jobs accepts a valid spec whose rest test cannot tell a falling mat from a resting one
+    (engine.spec.Spec.advisories) and says so in the 201 document; a sound spec gets an empty list."""
+    client, tokens = api
+    h = _auth(tokens["alice"])
+    real_gravity = {**FAST, "body": {"gravity": [0.0, 0.0, -9.81]},
+                    "protocol": [{"kind": "deposit"}, {"kind": "compress", "target_strain": 0.1}]}
+    doubtful = client.post("/jobs", json={"spec": real_gravity}, headers=h)
+    assert doubtful.status_code == 201
+    (advice,) = doubtful.json()["advisories"]
+    assert advice.startswith("numerics.quasi_static.rest_speed = 0.001 m/s is above 4.91e-05 m/s")
+    sound = client.post("/jobs", json={"spec": FAST}, headers=h)
+    assert sound.status_code == 201 and sound.json()["advisories"] == []
+
+
 def test_quota_idempotency_and_ownership(api):
     client, tokens = api
     a, b = _auth(tokens["alice"]), _auth(tokens["bob"])
@@ -510,6 +525,7 @@ def test_quota_idempotency_and_ownership(api):
     assert first.status_code == 201 and first.headers["location"] == f"/jobs/{first.json()['jobID']}"
     retry = client.post("/jobs", json={"spec": FAST}, headers={**a, "Idempotency-Key": "same"})
     assert retry.status_code == 200 and retry.json()["jobID"] == first.json()["jobID"]
+    assert retry.json()["advisories"] == first.json()["advisories"] == []
     assert client.post("/jobs", json={"spec": FAST}, headers=a).status_code == 201
     assert client.post("/jobs", json={"spec": FAST}, headers=a).status_code == 429
     job_id = first.json()["jobID"]

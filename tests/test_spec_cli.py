@@ -45,6 +45,35 @@ def test_schema_and_validate():
         assert ok.returncode == 0 and "valid" in ok.stdout, ok.stderr
 
 
+def test_a_rest_speed_the_quasi_static_drag_outruns_is_advised_not_refused(tmp_path):
+    """Under the drag F = -(m / tau) v a fibre falls at g tau (linear drag; tau = damping_time 2e-5 s):
+    0.196 mm/s at real gravity, where the default rest speed of 1 mm/s would call a falling mat at rest
+    (tests/test_protocol.py, the falling pair). The spec stays valid; validate prints the advice with
+    the numbers and the fix. Above a quarter of g tau it is given: the demo mat (g tau = 4 mm/s) read
+    as at rest at 2 mm/s while bouncing (2.8 fibre contacts per fibre after unloading against 3.8 at
+    1 mm/s)."""
+    from conftest import TINY_MAT
+
+    base = {**TINY_MAT, "protocol": [{"kind": "deposit"}, {"kind": "compress", "target_strain": 0.1},
+                                     {"kind": "unload"}]}
+    assert Spec.model_validate(base).advisories() == []                 # g tau = 4 mm/s, rest a quarter
+    real = dict(base, body={"gravity": [0.0, 0.0, -9.81]})
+    (advice,) = Spec.model_validate(real).advisories()
+    assert "rest_speed = 0.001 m/s is above 4.91e-05 m/s" in advice and "= 0.000196 m/s" in advice
+    assert "weight_tolerance" in advice
+    for fix in ({"quasi_static": {"rest_speed": 4.9e-5}}, {"quasi_static": {"weight_tolerance": 0.05}}):
+        assert Spec.model_validate(dict(real, numerics=fix)).advisories() == [], fix
+    assert Spec.model_validate(dict(real, protocol=[{"kind": "deposit"}])).advisories() == []
+    # Mass scaling x100: the rest test reads the sim's fall at g tau / sqrt(100) in real terms.
+    (scaled,) = Spec.model_validate(dict(base, numerics={"mass_scaling": 100.0})).advisories()
+    assert "above 0.0001 m/s" in scaled
+    path = tmp_path / "real.json"
+    path.write_text(json.dumps(real))
+    shown = _cli("validate", str(path))
+    assert shown.returncode == 0 and "valid" in shown.stdout
+    assert f"advice: {advice}" in shown.stdout
+
+
 def test_the_demo_example_is_the_demo_spec():
     from engine.demo import DEMO_SPEC
     assert Spec.model_validate_json((ROOT / "examples" / "demo.json").read_text()) == Spec.model_validate(DEMO_SPEC)
