@@ -205,9 +205,13 @@ def test_a_sped_up_wall_moves_at_the_inertial_number_of_the_pressure_it_starts_f
                                 0.2 if compressing[k - 1] else None, 1.0)
                 for k in range(1, len(c["step"]))]
     assert np.allclose(c["wall_speed_m_s"][1:], expected, rtol=1e-12)
-    assert c["wall_speed_m_s"].max() > 0.2 * 1.5       # some move started under load and sped up
+    # Some move started under load and sped up (1.47x the floor at most since compress rows whose move
+    # disturbed the mat are relaxed, 3e86356; 1.5x and more before).
+    assert c["wall_speed_m_s"].max() > 0.2 * 1.25
     assert c["wall_speed_m_s"][0] == 0.2               # the first starts from the wall placed on the mat
 
+
+def test_a_deposited_mat_is_at_rest(tmp_path):
     """The deposit ends only when the mat is at rest: holding it under gravity for another 2e-4 s of
     quasi-static damping (4 holds, ~8 x the settling drag time) moves its SVF by < 0.1 % and its
     contacts per fibre by < 0.3 (one contact of 24 fibres is 0.08). A settle that stopped on a loose
@@ -658,7 +662,7 @@ def test_a_stage_ke_ratio_replaces_the_numerics_one_for_that_stage_only(tiny_run
     base["network"] = {"kind": "result", "path": str(deposited)}
     base["outputs"] = {"snapshot_every": 0, "plots": False}
     compress = {"kind": "compress", "target_pressure": 3e4, "strain_increment": 0.02, "wall_speed": 0.5}
-    unload = {"kind": "unload", "strain_increment": 0.02, "wall_speed": 0.5}
+    unload = {"kind": "unload", "strain_increment": 0.005, "wall_speed": 0.5}
     qs = {"max_relax_steps": 20000, "rest_speed": 0.0}
     runs = {
         "global": {**base, "protocol": [compress, unload], "numerics": {"quasi_static": {**qs, "ke_ratio": 0.01}}},
