@@ -707,7 +707,7 @@ class ProtocolRunner:
                 if p > 0:
                     fraction = min(math.log(max(p, 1.0)) / math.log(max(stage.target_pressure, 1.0 + 1e-9)),
                                    1.0)
-                new_gap = max(gap - step, min_gap)
+                new_gap = max(gap - self._landing_step(stage, step, min_step), min_gap)
             else:
                 fraction = (gap0 - gap) / (gap0 - target_gap)
                 new_gap = max(gap - step, target_gap)
@@ -735,6 +735,28 @@ class ProtocolRunner:
                 reached = True
                 break
         return {"reached": reached, "increments": self.increment, "jammed": jammed}
+
+    def _landing_step(self, stage, step, min_step):
+        """The next compress step towards ``target_pressure``: ``step``, or with
+        ``target_pressure_tolerance`` f the step that lands on the target where ``step`` would overshoot
+        it by more than f. The prediction is the power law P ~ gap^-n through this stage's last two rows
+        (n from their pressures and gaps: a local van Wyk exponent), which on a mat whose curve steepens
+        under-predicts; so the landing may overshoot a little, and a landing short of the target is
+        followed by another, shorter one."""
+        tol = stage.target_pressure_tolerance
+        first = self._stage_first[0]
+        gaps = self.recorder.rows["wall_gap_m"][first:]
+        pressures = self.recorder.rows["pressure_pa"][first:]
+        if tol is None or len(gaps) < 2:
+            return step
+        g1, p1, g2, p2 = gaps[-2], pressures[-2], gaps[-1], pressures[-1]
+        if not (p1 > 0.0 and p2 > p1 and g1 > g2 > step):
+            return step
+        n = math.log(p2 / p1) / math.log(g1 / g2)
+        target = stage.target_pressure
+        if p2 * (g2 / (g2 - step)) ** n <= target * (1.0 + tol):
+            return step
+        return max(g2 * (1.0 - (p2 / target) ** (1.0 / n)), min_step)
 
     def _unload(self, stage):
         self.geometry.require_walls("unload")

@@ -261,6 +261,12 @@ class CompressStage(_Strict):
     target_svf: float | None = Field(None, gt=0, lt=1, description="stop at this SVF")
     target_strain: float | None = Field(None, gt=0, lt=1, description="stop at this engineering strain")
     target_pressure: float | None = Field(None, gt=0, description="stop when the mean pressure reaches, Pa")
+    target_pressure_tolerance: float | None = Field(
+        None, gt=0, le=10, description="null: every step is strain_increment, and the last row may land "
+        "far above target_pressure (a stiff mat multiplies its pressure by 10-1000 in one 2 % step). A "
+        "fraction f: a step that the local power law of the last two rows predicts to overshoot the "
+        "target by more than f is shortened to land on it (not below the stage's smallest step); "
+        "the rows before are unchanged (engine.protocol)")
     strain_increment: float = Field(0.02, gt=0, le=0.5, description="wall step / initial gap")
     wall_speed: float = Field(0.0625, gt=0, le=50, description="top wall speed during a step, m/s; at "
                               "the default halving it moves the pressure at a given SVF by < 5 % (3.0 % "

@@ -228,6 +228,29 @@ def test_a_deposited_mat_is_at_rest(tmp_path):
     assert np.max(np.abs(contacts - contacts[0])) < 0.3, contacts
 
 
+def test_a_compression_lands_on_its_target_pressure_within_the_tolerance(tiny_run):
+    """target_pressure_tolerance f: a step the power law of the last two rows predicts to overshoot the
+    target by more than f is shortened to land on it. tiny_run's compression jumps by 10-1000x in a 2 %
+    step (1.5 to 2,400 to 52,000 Pa, past its 30 kPa target); the same run with f = 0.1 ends within
+    10 % of the target, its rows up to the first shortened step bit for bit the plain run's."""
+    _, plain_run, _ = tiny_run
+    doc = json.loads(json.dumps(TINY))
+    doc["protocol"] = doc["protocol"][:2]
+    doc["protocol"][1]["target_pressure_tolerance"] = 0.1
+    doc["outputs"] = {"snapshot_every": 0, "plots": False}
+    landed = run_spec(Spec.model_validate(doc)).runner.recorder.columns()
+    plain = plain_run.runner.recorder.columns()
+    plain = {k: v[plain["stage"] <= 1] for k, v in plain.items()}
+    assert plain["pressure_pa"][-1] > 1.5 * 3e4, plain["pressure_pa"]          # the plain stage overshoots
+    assert 3e4 <= landed["pressure_pa"][-1] <= 1.1 * 3e4, landed["pressure_pa"]
+    n = min(len(plain["step"]), len(landed["step"]))
+    shortened = int(np.argmax(plain["wall_gap_m"][:n] != landed["wall_gap_m"][:n]))
+    assert shortened >= 3                                          # after two loaded rows to fit
+    for key in ("step", "wall_gap_m", "pressure_pa", "contacts_per_fibre"):
+        assert np.array_equal(landed[key][:shortened], plain[key][:shortened]), key
+    assert len(landed["step"]) <= len(plain["step"]) + 5
+
+
 @pytest.mark.parametrize("mass_scaling", [1.0, 100.0])
 def test_the_rest_test_does_not_change_with_mass_scaling(mass_scaling):
     """A motion's kinetic energy is the same at every mass scaling s (masses x s, speeds / sqrt(s) in
