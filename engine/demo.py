@@ -16,10 +16,11 @@ DEMO_SPEC = {
                            "orientation": {"kind": "planar", "tilt": 0.3}, "shape": {"curl": 0.15}}},
     "protocol": [
         {"kind": "deposit"},
-        # Steps of 1 %: these stubby fibres jam near SVF 0.28, where a 3 % step went from 350 Pa to
-        # 22 kPa in one row; a 1 % step still goes from 4.98 to 11.7 kPa, past the 5 kPa target
-        # (max_pressure_pa in the summary says so).
-        {"kind": "compress", "target_pressure": 5000.0, "strain_increment": 0.01},
+        # Steps of 1 %, shortened near the target: these stubby fibres jam near SVF 0.28, where a 3 %
+        # step went from 350 Pa to 22 kPa in one row and a 1 % step from 4.98 to 11.7 kPa; landing
+        # within 10 % it ends at 5.04 kPa.
+        {"kind": "compress", "target_pressure": 5000.0, "strain_increment": 0.01,
+         "target_pressure_tolerance": 0.1},
         {"kind": "unload", "strain_increment": 0.03},
     ],
     # The balanced preset (engine.presets: dt 0.9 x critical, the wall sped up where the pressure
