@@ -62,6 +62,9 @@ class Settings:
     data_dir: str = field(default_factory=lambda: _env("DATA_DIR", os.path.abspath("fibredem-data")))
     database_url: str = field(default_factory=lambda: _env("DATABASE_URL", ""))
     broker_url: str = field(default_factory=lambda: _env("BROKER_URL", ""))
+    #: Prepended to every Redis key of the broker (kombu's global_keyprefix): deployments, or test
+    #: runs, that share one Redis database stay apart; a worker sees only its own prefix's queue.
+    broker_key_prefix: str = field(default_factory=lambda: _env("BROKER_KEY_PREFIX", ""))
     #: Per-job limits.
     max_spheres: int = field(default_factory=lambda: _env("MAX_SPHERES", 400_000, int))
     max_wall_clock_s: float = field(default_factory=lambda: _env("MAX_WALL_CLOCK_S", 24 * 3600.0, float))
@@ -119,5 +122,9 @@ class Settings:
                 f"FIBREDEM_STALE_AFTER_S (stale_after_s) = {self.stale_after_s!r}: must be above "
                 f"FIBREDEM_PROGRESS_EVERY_S = {self.progress_every_s!r}, or every running job would look "
                 f"lost between two progress writes and be taken from its worker")
+        prefix = self.broker_key_prefix
+        if not isinstance(prefix, str) or len(prefix) > 100 or any(c.isspace() for c in prefix):
+            raise SettingsError(f"FIBREDEM_BROKER_KEY_PREFIX (broker_key_prefix) = {prefix!r}: must be at most "
+                                f"100 characters without spaces")
         if not isinstance(self.auth, bool):
             raise SettingsError(f"FIBREDEM_AUTH (auth) = {self.auth!r}: must be true or false")

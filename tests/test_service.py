@@ -1,5 +1,6 @@
 """The service end to end: real HTTP server processes, a real Redis broker and Celery worker process, a
 real catalog on SQLite and on PostgreSQL. Nothing is mocked."""
+import base64
 import json
 import os
 import signal
@@ -123,10 +124,11 @@ class Server:
 
 
 def _celery_server(tmp_path, worker=False, **env):
-    """A server on a flushed Redis database and a fresh catalog (PostgreSQL where it runs)."""
-    import redis
-    redis.Redis.from_url(REDIS).flushdb()
+    """A server with a broker key prefix of its own on the test Redis database (so that no other test,
+    and no worker left over from a suite killed midway, shares its queue) and a fresh catalog
+    (PostgreSQL where it runs)."""
     url = _fresh_postgres() if _postgres_available() else "sqlite:///" + str(tmp_path / "catalog.db")
+    env.setdefault("FIBREDEM_BROKER_KEY_PREFIX", f"fibredem-test-{uuid.uuid4().hex}:")
     return Server(tmp_path, url, broker=REDIS, worker=worker, **env)
 
 
@@ -245,6 +247,35 @@ def _assert_same_as_uninterrupted(client, job, tmp_path, spec=STAGED):
     with h5py.File(path) as f:
         state = read_state(f["state"])
     assert np.array_equal(state["particles/position"], whole.sim.particles.position)
+
+
+def test_the_broker_keeps_its_queue_under_the_key_prefix(tmp_path):
+    """FIBREDEM_BROKER_KEY_PREFIX (kombu's global_keyprefix): a job submitted through a server with a
+    prefix waits in Redis under the prefixed queue key, where only workers with the same prefix look;
+    the plain queue key stays empty. Each test's server has its own prefix (_celery_server)."""
+    import redis
+
+    prefix = f"fibredem-test-{uuid.uuid4().hex}:"
+    r = redis.Redis.from_url(REDIS)
+    server = _celery_server(tmp_path, FIBREDEM_BROKER_KEY_PREFIX=prefix)
+    try:
+        before = r.llen("fibredem")
+        job = server.client().submit(FAST)["jobID"]
+        deadline = time.monotonic() + 30
+        while r.llen(prefix + "fibredem") == 0:
+            assert time.monotonic() < deadline, r.keys(prefix + "*")
+            time.sleep(0.1)
+        (message,) = r.lrange(prefix + "fibredem", 0, -1)
+        envelope = json.loads(message)
+        body = envelope["body"]
+        if envelope["properties"].get("body_encoding") == "base64":
+            body = base64.b64decode(body).decode()
+        assert json.loads(body)[0] == [job]                         # the task's arguments: the job id
+        assert r.llen("fibredem") == before
+    finally:
+        server.stop()
+        for key in r.scan_iter(prefix + "*"):
+            r.delete(key)
 
 
 def test_a_job_whose_worker_was_killed_resumes_on_a_worker_already_running(tmp_path):

@@ -44,6 +44,8 @@ def test_defaults_and_values_from_the_environment(env):
     ("MAX_WALL_CLOCK_S", "0", "FIBREDEM_MAX_WALL_CLOCK_S (max_wall_clock_s) = 0.0: must be above 0"),
     ("PROGRESS_EVERY_S", "nan", "FIBREDEM_PROGRESS_EVERY_S (progress_every_s) = nan: must be a finite number"),
     ("SUSPEND_GRACE_S", "-1", "FIBREDEM_SUSPEND_GRACE_S (suspend_grace_s) = -1.0: must be at least 0"),
+    ("BROKER_KEY_PREFIX", "my jobs:", "FIBREDEM_BROKER_KEY_PREFIX (broker_key_prefix) = 'my jobs:': must be "
+                                      "at most 100 characters without spaces"),
     ("STALE_AFTER_S", "0.5", "FIBREDEM_STALE_AFTER_S (stale_after_s) = 0.5: must be above "
                              "FIBREDEM_PROGRESS_EVERY_S = 1.0"),
 ])

@@ -30,7 +30,9 @@ app.conf.update(
     task_acks_late=True,
     task_reject_on_worker_lost=True,
     worker_prefetch_multiplier=1,
-    broker_transport_options={"visibility_timeout": int(settings.max_wall_clock_s * 1.5) + 3600},
+    broker_transport_options={"visibility_timeout": int(settings.max_wall_clock_s * 1.5) + 3600,
+                              **({"global_keyprefix": settings.broker_key_prefix}
+                                 if settings.broker_key_prefix else {})},
     task_default_queue="fibredem",
     worker_hijack_root_logger=False,
     task_ignore_result=True,
