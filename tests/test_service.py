@@ -121,6 +121,12 @@ class Server:
                 p.wait(timeout=20)
             except subprocess.TimeoutExpired:
                 p.kill()
+        prefix = self.env.get("FIBREDEM_BROKER_KEY_PREFIX")
+        if prefix and self.env.get("FIBREDEM_BROKER_URL"):          # leave no keys of ours in Redis
+            import redis
+            r = redis.Redis.from_url(self.env["FIBREDEM_BROKER_URL"])
+            for key in r.scan_iter(prefix + "*"):
+                r.delete(key)
 
 
 def _celery_server(tmp_path, worker=False, **env):
