@@ -740,9 +740,10 @@ class ProtocolRunner:
         """The next compress step towards ``target_pressure``: ``step``, or with
         ``target_pressure_tolerance`` f the step that lands on the target where ``step`` would overshoot
         it by more than f. The prediction is the power law P ~ gap^-n through this stage's last two rows
-        (n from their pressures and gaps: a local van Wyk exponent), which on a mat whose curve steepens
-        under-predicts; so the landing may overshoot a little, and a landing short of the target is
-        followed by another, shorter one."""
+        (n from their pressures and gaps: a local exponent). The exponent changes along the curve, so a
+        landing may overshoot a little or fall short, and one that falls short is followed by another,
+        shorter step: the demo closes in from below (562, 1766, 3363, 4531, 4893, 4898, 5041 Pa for
+        5 kPa), as its exponent falls near the top of its jam."""
         tol = stage.target_pressure_tolerance
         first = self._stage_first[0]
         gaps = self.recorder.rows["wall_gap_m"][first:]
