@@ -399,13 +399,15 @@ class ProtocolRunner:
         calm = kinetic <= self.ke_ratio * self.elastic_energy(e) or kinetic <= resting
         if not calm:
             return False
+        unconfined = not check_pressure or self.geometry.top is None
+        if unconfined and q.weight_tolerance is None:
+            return True
         top, bottom = self.pressures()
         w = self.weight_pressure()
-        if not check_pressure or self.geometry.top is None:
-            # Unconfined: with weight_tolerance the bottom wall must carry the weight (a falling mat is
-            # slow enough for the kinetic test where rest_speed > g damping_time).
-            return (q.weight_tolerance is None or self.geometry.bottom is None or w <= 0.0
-                    or abs(bottom - w) <= q.weight_tolerance * w)
+        if unconfined:
+            # With weight_tolerance the bottom wall must carry the weight (a falling mat is slow enough
+            # for the kinetic test where rest_speed > g damping_time).
+            return self.geometry.bottom is None or w <= 0.0 or abs(bottom - w) <= q.weight_tolerance * w
         floor = q.pressure_floor if q.weight_tolerance is None else q.weight_tolerance * w
         return abs(top - (bottom - w)) <= q.pressure_tolerance * max(top, bottom, 0.0) + floor
 
