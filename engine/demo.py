@@ -18,7 +18,7 @@ DEMO_SPEC = {
         {"kind": "deposit"},
         # Steps of 1 %, shortened near the target: these stubby fibres jam near SVF 0.28, where a 3 %
         # step went from 350 Pa to 22 kPa in one row and a 1 % step from 4.98 to 11.7 kPa; landing
-        # within 10 % it ends at 5.04 kPa.
+        # within 10 % it ends at 5.05 kPa.
         {"kind": "compress", "target_pressure": 5000.0, "strain_increment": 0.01,
          "target_pressure_tolerance": 0.1},
         {"kind": "unload", "strain_increment": 0.03},

@@ -720,7 +720,7 @@ class ProtocolRunner:
             new_gap = self.wall_gap()
             # A wall still approaching the mat has nothing to relax, unless the move disturbed it (the
             # wall touched it and lost it again): such a row was recorded unrelaxed, as converged.
-            calm = self.top_wall_touched() is False and self.is_quasi_static()
+            calm = not self.top_wall_touched() and self.is_quasi_static()
             steps, ok = (0, True) if calm else self.relax()
             row = self.measure(steps, ok, wall_speed=speed)
             # Jammed load paths take wall travel as overlap: smaller steps while overlaps are large.

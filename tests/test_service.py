@@ -279,9 +279,7 @@ def test_the_broker_keeps_its_queue_under_the_key_prefix(tmp_path):
         assert json.loads(body)[0] == [job]                         # the task's arguments: the job id
         assert r.llen("fibredem") == before
     finally:
-        server.stop()
-        for key in r.scan_iter(prefix + "*"):
-            r.delete(key)
+        server.stop()                                               # deletes the keys of its prefix
 
 
 def test_a_job_whose_worker_was_killed_resumes_on_a_worker_already_running(tmp_path):
