@@ -55,13 +55,58 @@ def _postgres_available():
         return False
 
 
-def _fresh_postgres():
+#: Databases this process made (dropped at the end of the session, ``_drop_test_databases``).
+_TEST_DATABASE_PREFIX = "fibredem_test_"
+_made_databases = []
+
+
+def _admin_statement(sql):
+    """Run one statement outside a transaction (CREATE/DROP DATABASE) on the server of POSTGRES."""
     import sqlalchemy as sa
-    from service.catalog import Base
-    engine = sa.create_engine(POSTGRES)
-    Base.metadata.drop_all(engine)
-    engine.dispose()
-    return POSTGRES
+    engine = sa.create_engine(POSTGRES, isolation_level="AUTOCOMMIT")
+    try:
+        with engine.connect() as conn:
+            result = conn.execute(sa.text(sql))
+            return result.fetchall() if result.returns_rows else None
+    finally:
+        engine.dispose()
+
+
+def _fresh_postgres():
+    """URL of a new, empty database of its own on the PostgreSQL server of POSTGRES.
+
+    One per test, named after this process: two suites on one machine (or one server) never see each
+    other's catalog, as they did when every test dropped and reused the one database "test"."""
+    from sqlalchemy.engine import make_url
+    name = f"{_TEST_DATABASE_PREFIX}{os.getpid()}_{uuid.uuid4().hex[:12]}"
+    _admin_statement(f'CREATE DATABASE "{name}"')
+    _made_databases.append(name)
+    return make_url(POSTGRES).set(database=name).render_as_string(hide_password=False)
+
+
+def _pid_alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _drop_test_databases():
+    """Drop this session's test databases at its end, and at its start those left by a suite on this
+    machine whose process is gone (killed midway). A database of a suite still running is left alone."""
+    if _postgres_available():
+        rows = _admin_statement(f"SELECT datname FROM pg_database WHERE datname LIKE '{_TEST_DATABASE_PREFIX}%'")
+        for (name,) in rows:
+            pid = name[len(_TEST_DATABASE_PREFIX):].split("_")[0]
+            if pid.isdigit() and not _pid_alive(int(pid)):
+                _admin_statement(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+    yield
+    while _made_databases:
+        _admin_statement(f'DROP DATABASE IF EXISTS "{_made_databases.pop()}" WITH (FORCE)')
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])
