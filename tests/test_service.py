@@ -24,6 +24,8 @@ from service.client import Client
 from service.settings import Settings
 
 ROOT = Path(__file__).resolve().parents[1]
+#: A database on the PostgreSQL server the tests use: they connect to it only to create (and drop) a
+#: database of their own per test, so its role needs CREATEDB.
 POSTGRES = os.environ.get("FIBREDEM_TEST_POSTGRES", "postgresql+psycopg2://postgres@127.0.0.1:5432/test")
 REDIS = os.environ.get("FIBREDEM_TEST_REDIS", "redis://127.0.0.1:6379/9")
 
