@@ -78,6 +78,14 @@ def wall_move_speed(wall_speed, max_wall_speed, inertial_number, gap, diameter, 
     return min(max(wall_speed, faster), max(max_wall_speed, wall_speed))
 
 
+def _log_fraction(p_start, p, p_end):
+    """How far a pressure has fallen from ``p_start`` towards ``p_end``, on a log scale, in [0, 1]:
+    an unloading's progress (its pressure falls by decades while the wall moves in equal steps)."""
+    if not (p_start > p_end > 0.0):
+        return 1.0 if p <= p_end else 0.0
+    return min(max(math.log(p_start / max(p, p_end)) / math.log(p_start / p_end), 0.0), 1.0)
+
+
 class Cancelled(Exception):
     """The progress callback asked to stop; the runner keeps what was recorded."""
 
@@ -767,6 +775,17 @@ class ProtocolRunner:
         resumed = self._resumed()
         self._quasi_static_body()
         gap0 = self.wall_gap() if resumed is None else resumed["gap0"]
+        # The top pressure the unloading starts from: progress is its fall on a log scale ...
+        if resumed is None:
+            p_start = self.pressures()[0]
+        elif "p_start" in resumed:
+            p_start = resumed["p_start"]
+        else:   # a checkpoint from before p_start was kept: the row the stage started from
+            first = self._stage_first[0]
+            tops = self.recorder.rows["pressure_top_pa"]
+            p_start = tops[first - 1] if first > 0 else (tops[first] if len(tops) > first else 0.0)
+        # ... down to the target pressure, or to 1 Pa where the stage runs until the wall loses the mat.
+        p_end = stage.target_pressure if stage.target_pressure else 1.0
         step = stage.strain_increment * gap0
         target_gap = math.inf
         if stage.target_svf is not None:
@@ -782,14 +801,13 @@ class ProtocolRunner:
             fraction = 0.0
             if stage.target_svf is not None:
                 fraction = (gap - gap0) / max(target_gap - gap0, 1e-300)
-            elif p > 0 and self.recorder.rows["pressure_top_pa"]:
-                p_start = max(self.recorder.rows["pressure_top_pa"][-1], 1.0)
-                fraction = 1.0 - math.log(max(p, 1.0)) / math.log(max(p_start, 1.0 + 1e-9))
+            else:
+                fraction = _log_fraction(p_start, p, p_end)
             speed = self.move_speed(stage, gap)
             self.move_top_wall(new_gap - gap, speed, fraction, "unloading")
             steps, ok = self.relax()
             row = self.measure(steps, ok, wall_speed=speed)
-            self._increment_done(gap0=gap0, done=done)
+            self._increment_done(gap0=gap0, done=done, p_start=p_start)
             if new_gap >= target_gap * (1.0 - 1e-12):
                 reached = True
                 break

@@ -56,6 +56,47 @@ def test_tiny_run_completes_and_writes_an_h5md_file(tiny_run):
         assert Path(png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_an_unloading_reports_the_fall_of_its_pressure_as_its_progress(tiny_run, tmp_path):
+    """An unload stage's progress before each move is how far the top pressure has fallen from the one
+    the stage started at towards 1 Pa, on a log scale (the pressure falls by decades while the wall
+    moves in equal steps): 0 at the first move, near 1 by the last. Until 2026-12-14 it was measured
+    from the previous row's pressure, so it stayed near 0 for most of the stage."""
+    from engine.protocol import _log_fraction
+    _, _, deposited = tiny_run
+    doc = {k: v for k, v in TINY.items() if k not in ("network", "protocol")}
+    doc["network"] = {"kind": "result", "path": str(deposited)}
+    doc["protocol"] = [{"kind": "compress", "target_pressure": 3e4, "strain_increment": 0.02, "wall_speed": 0.5},
+                       {"kind": "unload", "strain_increment": 0.005, "wall_speed": 0.5}]
+    doc["outputs"] = {"snapshot_every": 0, "plots": False}
+    reports = []
+    out = tmp_path / "unload.h5"
+    run_spec(Spec.model_validate(doc), output=str(out), plots=False,
+             progress=lambda stage, fraction, message: reports.append((stage, fraction, message)))
+    _, _, c = read_summary(out)
+    unload = int(np.flatnonzero(c["stage"] == 1)[0])
+    before = c["pressure_top_pa"][unload - 1:-1]       # the top pressure at the start of each move
+    expected = [_log_fraction(before[0], p, 1.0) for p in before]
+    reported = [f for stage, f, message in reports if stage == 1 and message == "unloading"]
+
+    def runs(values):       # a move reports its fraction once per chunk: one value per run of equals
+        return [v for k, v in enumerate(values) if k == 0 or v != values[k - 1]]
+    assert before[0] > 1e4 and len(before) >= 4, before
+    assert runs(reported) == pytest.approx(runs(expected), abs=1e-12)
+    # Rising from 0 (the old measure, from the previous row, gave 0.047 and then 0.07 and 0.13 here,
+    # where this gives 0.047, 0.11, 0.22; the last move loses the mat and the stage reports 1 at its end).
+    assert expected[0] == 0.0 and expected == sorted(expected) and expected[-1] > 0.15, expected
+
+
+def test_log_fraction_is_the_fall_of_a_pressure_on_a_log_scale():
+    from engine.protocol import _log_fraction
+    assert _log_fraction(1e4, 1e4, 1.0) == 0.0
+    assert _log_fraction(1e4, 100.0, 1.0) == pytest.approx(0.5, abs=1e-15)
+    assert _log_fraction(1e4, 0.0, 1.0) == 1.0 and _log_fraction(1e4, 0.2, 1.0) == 1.0   # at or past the end
+    assert _log_fraction(1e4, 2e4, 1.0) == 0.0                                           # risen: not below 0
+    assert _log_fraction(1e3, 1e2, 10.0) == pytest.approx(0.5, abs=1e-15)               # to a target
+    assert _log_fraction(0.5, 0.2, 1.0) == 1.0 and _log_fraction(0.5, 2.0, 1.0) == 0.0   # started at the end
+
+
 def test_recorded_svf_is_fibre_volume_over_box_volume(tiny_run):
     """SVF = (sum over spheres of pi R^2 x D) / (area x gap), the thesis' fibre volume."""
     spec, outcome, out = tiny_run
