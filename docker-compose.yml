@@ -1,6 +1,6 @@
 # fibredem: API + Celery workers on Redis, catalog on PostgreSQL, results on a shared volume.
 #   docker compose up --build            # API on http://localhost:8000 (OpenAPI at /docs)
-#   docker compose up --scale worker=4   # more workers
+#   docker compose up --scale worker=4   # more workers: one job each on 2 threads, so at most cores / 2
 #   docker compose exec api fibredem user add alice   # prints an API token
 x-fibredem: &fibredem
   build: .
