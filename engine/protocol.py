@@ -797,12 +797,10 @@ class ProtocolRunner:
             gap = self.wall_gap()
             new_gap = min(gap + step, target_gap)
             self.increment += 1
-            p = self.pressures()[0]
-            fraction = 0.0
             if stage.target_svf is not None:
                 fraction = (gap - gap0) / max(target_gap - gap0, 1e-300)
             else:
-                fraction = _log_fraction(p_start, p, p_end)
+                fraction = _log_fraction(p_start, self.pressures()[0], p_end)
             speed = self.move_speed(stage, gap)
             self.move_top_wall(new_gap - gap, speed, fraction, "unloading")
             steps, ok = self.relax()
