@@ -59,8 +59,9 @@ def test_tiny_run_completes_and_writes_an_h5md_file(tiny_run):
 def test_an_unloading_reports_the_fall_of_its_pressure_as_its_progress(tiny_run, tmp_path):
     """An unload stage's progress before each move is how far the top pressure has fallen from the one
     the stage started at towards 1 Pa, on a log scale (the pressure falls by decades while the wall
-    moves in equal steps): 0 at the first move, near 1 by the last. Until 2026-12-14 it was measured
-    from the previous row's pressure, so it stayed near 0 for most of the stage."""
+    moves in equal steps): 0 at the first move, rising with each (the stage reports 1 at its end).
+    Until 2026-12-14 it was measured from the previous row's pressure, so it stayed near 0 for most of
+    the stage."""
     from engine.protocol import _log_fraction
     _, _, deposited = tiny_run
     doc = {k: v for k, v in TINY.items() if k not in ("network", "protocol")}
