@@ -10,7 +10,8 @@ import logging
 import queue
 import threading
 
-from worker.execute import execute_job, pending_jobs, sweep_period_s, take_lost_jobs
+from worker.execute import (available_cpus, execute_job, pending_jobs, sweep_period_s, take_lost_jobs,
+                            thread_budget_warning)
 
 log = logging.getLogger("fibredem.embedded")
 
@@ -27,6 +28,11 @@ class EmbeddedWorker:
         self.stopping = threading.Event()
 
     def start(self):
+        import numba
+        warning = thread_budget_warning(self.settings.numba_threads, len(self.threads), available_cpus(),
+                                        numba.config.NUMBA_NUM_THREADS)
+        if warning:
+            log.warning("embedded worker: %s", warning)
         for job_id in pending_jobs(self.catalog, self.settings.stale_after_s):
             self.queue.put(job_id)
         for t in self.threads:
@@ -51,7 +57,8 @@ class EmbeddedWorker:
             if job_id is None:
                 return
             try:
-                execute_job(job_id, self.settings, self.catalog, suspend=self.stopping.is_set)
+                execute_job(job_id, self.settings, self.catalog, suspend=self.stopping.is_set,
+                            concurrent_jobs=len(self.threads))
             except Exception:       # recorded on the job by execute_job; keep serving the others
                 log.exception("job %s failed", job_id)
 

@@ -86,7 +86,8 @@ class Settings:
     #: A worker that shuts down stops its job at the next checkpoint, or after this long (s) at once
     #: (the job then resumes from its last checkpoint). Keep it below the container's stop grace period.
     suspend_grace_s: float = field(default_factory=lambda: _env("SUSPEND_GRACE_S", 30.0, float))
-    #: numba threads per job; 0: all the CPUs numba sees.
+    #: numba threads per job; 0: the host's CPUs shared out among the jobs a worker runs at once
+    #: (worker.execute.job_threads).
     numba_threads: int = field(default_factory=lambda: _env("NUMBA_THREADS", 0, int))
     progress_every_s: float = field(default_factory=lambda: _env("PROGRESS_EVERY_S", 1.0, float))
     #: Jobs the embedded worker (no broker) runs at once.

@@ -122,7 +122,8 @@ def database_url(request, tmp_path):
 
 def _env(tmp_path, database_url, **extra):
     env = dict(os.environ, FIBREDEM_DATA_DIR=str(tmp_path / "data"), FIBREDEM_DATABASE_URL=database_url,
-               FIBREDEM_PROGRESS_EVERY_S="0.2", NUMBA_NUM_THREADS="1", **extra)
+               FIBREDEM_PROGRESS_EVERY_S="0.2", NUMBA_NUM_THREADS="1")
+    env.update(extra)
     return env
 
 
@@ -258,10 +259,10 @@ STAGED = {**TINY_MAT, "protocol": [{"kind": "deposit"},
           "numerics": {"quasi_static": {"max_relax_steps": 20000}}, "outputs": {"plots": False}}
 
 
-def _start_worker(server, log=None, concurrency=1):
+def _start_worker(server, log=None, concurrency=1, **env):
     err = open(log, "w") if log else subprocess.DEVNULL
     return subprocess.Popen([sys.executable, "-m", "service.cli", "worker", "--concurrency", str(concurrency)],
-                            env=server.env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err,
+                            env={**server.env, **env}, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err,
                             start_new_session=True)
 
 
@@ -280,7 +281,8 @@ def _stop_all(workers, server):
                 w.wait(timeout=60)
             except subprocess.TimeoutExpired:
                 os.killpg(w.pid, signal.SIGKILL)
-    server.stop()
+    if server is not None:
+        server.stop()
 
 
 def _wait_for_stage(client, job, prefix, timeout_s=240):
@@ -392,6 +394,45 @@ def test_a_worker_that_shuts_down_hands_its_job_on_at_a_checkpoint(tmp_path, con
         assert done["status"] == "successful", done["message"]
         assert done["attempts"] == 1
         _assert_same_as_uninterrupted(alice, job, tmp_path)
+    finally:
+        _stop_all(workers, server)
+
+
+def _wait_for_log(log, text, timeout_s=120):
+    deadline = time.monotonic() + timeout_s
+    while text not in Path(log).read_text():
+        assert time.monotonic() < deadline, Path(log).read_text()[-2000:]
+        time.sleep(0.1)
+
+
+def test_a_celery_worker_shares_the_cpus_out_among_its_pool_and_warns_of_too_many_threads(tmp_path):
+    """A prefork worker of concurrency 2 with FIBREDEM_NUMBA_THREADS unset runs each job on half the
+    host's CPUs (the result file's machine record); one set to put more busy threads on the host than
+    it has CPUs says so in its log when it starts, with the value to set."""
+    from worker.execute import available_cpus
+    cpus = available_cpus()
+    if cpus < 2:
+        pytest.skip("one CPU: every job runs on one thread either way")
+    server = _celery_server(tmp_path)
+    workers = []
+    try:
+        over = tmp_path / "over.log"
+        workers.append(_start_worker(server, log=over, concurrency=2, FIBREDEM_NUMBA_THREADS=str(cpus),
+                                     NUMBA_NUM_THREADS=str(cpus)))
+        _wait_for_log(over, f"2 jobs at once x {cpus} numba threads each (FIBREDEM_NUMBA_THREADS={cpus}) = "
+                            f"{2 * cpus} busy threads on {cpus} CPUs")
+        assert f"set FIBREDEM_NUMBA_THREADS to {cpus // 2} (or 0)" in over.read_text()
+        _stop_all(workers[:1], server=None)
+        shared = tmp_path / "shared.log"
+        workers.append(_start_worker(server, log=shared, concurrency=2, NUMBA_NUM_THREADS=str(cpus)))
+        _wait_until_ready(shared)
+        alice = server.client()
+        job = alice.submit(FAST)["jobID"]
+        done = alice.wait(job, poll_s=0.3, timeout_s=240)
+        assert done["status"] == "successful", done["message"]
+        with h5py.File(alice.download(job, str(tmp_path / f"{job}.h5"))) as f:
+            assert json.loads(f["parameters"].attrs["machine"])["numba_threads"] == cpus // 2
+        assert "busy threads" not in shared.read_text()
     finally:
         _stop_all(workers, server)
 
@@ -542,6 +583,29 @@ def test_embedded_end_to_end_with_range_download(tmp_path):
                                headers={"If-None-Match": etag}).status_code == 304
         csv_text = client.http.get(f"/jobs/{job['jobID']}/results/curves", params={"format": "csv"}).text
         assert csv_text.splitlines()[0].startswith("stage,increment,step")
+    finally:
+        server.stop()
+
+
+def test_jobs_run_at_once_share_the_host_s_cpus_out_among_them(tmp_path):
+    """FIBREDEM_NUMBA_THREADS unset (0): each of two embedded job threads runs its job on half the
+    host's CPUs, as the result file's machine record shows, where each took all of them before (twice
+    as many busy threads as CPUs: every job several times slower, worker.execute)."""
+    from worker.execute import available_cpus
+    cpus = available_cpus()
+    if cpus < 2:
+        pytest.skip("one CPU: every job runs on one thread either way")
+    env = {"FIBREDEM_EMBEDDED_WORKERS": "2", "NUMBA_NUM_THREADS": str(cpus), "FIBREDEM_NUMBA_THREADS": "0"}
+    server = Server(tmp_path, "sqlite:///" + str(tmp_path / "catalog.db"), broker=None, auth=False, **env)
+    try:
+        client = server.client()
+        jobs = [client.submit({**FAST, "seed": seed})["jobID"] for seed in (1, 2)]
+        for job in jobs:
+            done = client.wait(job, poll_s=0.2, timeout_s=300)
+            assert done["status"] == "successful", done["message"]
+            with h5py.File(client.download(job, str(tmp_path / f"{job}.h5"))) as f:
+                machine = json.loads(f["parameters"].attrs["machine"])
+            assert machine["numba_threads"] == cpus // 2
     finally:
         server.stop()
 

@@ -75,3 +75,26 @@ def test_a_command_with_a_bad_setting_stops_at_start_with_the_message(tmp_path, 
     assert done.returncode == 2, done.stderr
     assert done.stderr.strip() == "fibredem: bad setting: FIBREDEM_MAX_ATTEMPTS='zero': not an integer"
     assert not (tmp_path / "data").exists()       # refused before anything was made
+
+
+def test_a_job_s_threads_are_the_host_s_cpus_shared_out_among_the_jobs_run_at_once():
+    from worker.execute import job_threads
+    # FIBREDEM_NUMBA_THREADS=0: the CPUs divided by the jobs at once, at least one each.
+    assert [job_threads(0, jobs, 8) for jobs in (1, 2, 3, 8, 9)] == [8, 4, 2, 1, 1]
+    assert job_threads(0, 1, 2) == 2 and job_threads(0, 2, 2) == 1
+    # A number set is kept, but numba's pool (NUMBA_NUM_THREADS) caps it.
+    assert job_threads(3, 2, 8) == 3 and job_threads(3, 2, 8, max_threads=2) == 2
+    assert job_threads(0, 1, 8, max_threads=4) == 4
+
+
+def test_more_busy_threads_than_cpus_is_reported_with_what_to_set():
+    from worker.execute import thread_budget_warning
+    assert thread_budget_warning(0, 1, 2) is None
+    assert thread_budget_warning(0, 2, 2) is None            # one thread each
+    assert thread_budget_warning(1, 2, 2) is None
+    assert thread_budget_warning(2, 2, 2, max_threads=1) is None   # numba's pool holds it to one
+    message = thread_budget_warning(2, 2, 2)
+    assert message.startswith("2 jobs at once x 2 numba threads each (FIBREDEM_NUMBA_THREADS=2) = 4 busy "
+                              "threads on 2 CPUs")
+    assert message.endswith("set FIBREDEM_NUMBA_THREADS to 1 (or 0) or run fewer jobs at once")
+    assert thread_budget_warning(0, 3, 2).endswith("run at most 2 jobs at once on this host")

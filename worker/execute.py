@@ -13,6 +13,12 @@ back to ``accepted`` for the next worker, without counting as a failed attempt. 
 attempt number; a run whose job was claimed again since (requeued as lost while it was only slow)
 stops and writes nothing to the job, so one job never has two writers; each attempt writes its result
 files into its own folder (``attempt_dir``), so neither does the result file.
+
+A job's numba threads (``job_threads``): ``FIBREDEM_NUMBA_THREADS``, or where that is 0 the host's
+CPUs shared out among the jobs the worker runs at once. numba's threads meet twice a step, so a host
+running more busy threads than it has CPUs runs every job several times slower (the thesis patch on
+this project's 2-core machine: about 12 M sphere-steps/s on 2 threads alone, 1-2 M with a test suite
+beside it, 2026-12-14); ``thread_budget_warning`` says so when a worker starts with such settings.
 """
 import datetime as dt
 import hashlib
@@ -24,6 +30,38 @@ import traceback
 from sqlalchemy import select
 
 from service.catalog import METRICS, Job, metric_value, now
+
+
+def available_cpus():
+    """CPUs this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
+
+
+def job_threads(numba_threads, concurrent_jobs, cpus, max_threads=None):
+    """numba threads for one job: ``numba_threads`` where set, else (0) ``cpus`` shared out among
+    ``concurrent_jobs`` jobs run at once, at least one each; at most ``max_threads`` (numba's
+    NUMBA_NUM_THREADS, its pool's size) where given."""
+    threads = numba_threads or max(1, cpus // max(concurrent_jobs, 1))
+    return threads if max_threads is None else min(threads, max_threads)
+
+
+def thread_budget_warning(numba_threads, concurrent_jobs, cpus, max_threads=None):
+    """None, or what is wrong with running ``concurrent_jobs`` jobs on ``job_threads`` threads each on
+    ``cpus`` CPUs (more busy threads than CPUs) and what to set instead."""
+    threads = job_threads(numba_threads, concurrent_jobs, cpus, max_threads)
+    busy = threads * concurrent_jobs
+    if busy <= cpus:
+        return None
+    if concurrent_jobs > cpus:
+        advice = f"run at most {cpus} jobs at once on this host"
+    else:
+        advice = f"set FIBREDEM_NUMBA_THREADS to {cpus // concurrent_jobs} (or 0) or run fewer jobs at once"
+    return (f"{concurrent_jobs} jobs at once x {threads} numba threads each (FIBREDEM_NUMBA_THREADS="
+            f"{numba_threads}) = {busy} busy threads on {cpus} CPUs: numba's threads meet twice a step, so "
+            f"every job will run several times slower (measured: 12 M -> 1-2 M sphere-steps/s); {advice}")
 
 
 def _sha256(path):
@@ -60,18 +98,20 @@ def claim(catalog, job_id, max_attempts, resumable=False):
         return job.spec, job.attempts
 
 
-def execute_job(job_id, settings, catalog, suspend=None):
+def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
     """Run the job to its end (successful, failed or dismissed) or until ``suspend()`` turns true
     (``suspended``: the job is accepted again). Returns that status; ``superseded`` when another
-    worker claimed the job meanwhile, and the job's status when it was not runnable."""
+    worker claimed the job meanwhile, and the job's status when it was not runnable.
+    ``concurrent_jobs``: how many jobs this worker runs at once (they share its host's CPUs)."""
     from engine.errors import TimeStepError
     from engine.protocol import SUSPEND, SUSPEND_NOW
     from engine.runner import run_spec
     from engine.spec import Spec
 
-    if settings.numba_threads:
-        import numba
-        numba.set_num_threads(min(settings.numba_threads, numba.config.NUMBA_NUM_THREADS))
+    import numba
+    # Per calling thread in numba: each of an embedded worker's job threads sets its own.
+    numba.set_num_threads(job_threads(settings.numba_threads, concurrent_jobs, available_cpus(),
+                                      numba.config.NUMBA_NUM_THREADS))
     directory = settings.job_dir(job_id)
     checkpoint = os.path.join(directory, "checkpoint.h5")
     claimed = claim(catalog, job_id, settings.max_attempts, resumable=os.path.exists(checkpoint))

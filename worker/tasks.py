@@ -13,6 +13,10 @@ leaves its message unacknowledged, and Redis gives it back only after the visibi
 more. So every worker sweeps the catalog, when it starts and every ``stale_after_s / 4`` after, for
 running jobs whose progress has not been written for ``stale_after_s`` (``take_lost_jobs``), and
 queues them again: they resume within minutes.
+
+Each job's numba threads are ``FIBREDEM_NUMBA_THREADS``, or where that is 0 the host's CPUs shared out
+among the worker's concurrency (``worker.execute.job_threads``); a worker whose settings put more busy
+threads than CPUs on its host says so in its log when it starts.
 """
 import logging
 import multiprocessing
@@ -20,7 +24,7 @@ import threading
 import time
 
 from celery import Celery
-from celery.signals import worker_process_init, worker_ready, worker_shutting_down
+from celery.signals import worker_init, worker_process_init, worker_ready, worker_shutting_down
 
 from service.settings import Settings
 
@@ -44,6 +48,9 @@ _catalog = None
 #: so its children (the prefork pool's task processes) see it too; lock-free, because the signal
 #: handler that sets it may interrupt the solo pool's task while it reads it.
 _shutting_down = multiprocessing.RawValue("b", 0)
+#: The worker's concurrency (jobs at once), set in the main process; shared with the pool's children
+#: in the same way. 0 until known (then one job is assumed).
+_concurrency = multiprocessing.RawValue("i", 0)
 
 
 def shutting_down():
@@ -62,7 +69,8 @@ def catalog():
 @app.task(name="fibredem.run_job", bind=True)
 def run_job(self, job_id):
     from worker.execute import execute_job, mark_lost
-    status = execute_job(job_id, settings, catalog(), suspend=shutting_down)
+    status = execute_job(job_id, settings, catalog(), suspend=shutting_down,
+                         concurrent_jobs=max(_concurrency.value, 1))
     if status == "suspended":
         try:
             run_job.delay(job_id)
@@ -71,6 +79,17 @@ def run_job(self, job_id):
             log.exception("job %s suspended but could not be queued again", job_id)
             mark_lost(catalog(), job_id)
     return status
+
+
+def _note_concurrency(controller):
+    concurrency = getattr(controller, "concurrency", None)
+    if isinstance(concurrency, int) and concurrency > 0:
+        _concurrency.value = concurrency
+
+
+@worker_init.connect
+def _concurrency_before_the_pool_starts(sender=None, **_):
+    _note_concurrency(sender)          # an integer here unless "auto", which Celery resolves later
 
 
 @worker_shutting_down.connect
@@ -90,6 +109,18 @@ def sweep_lost_jobs():
     for job_id in take_lost_jobs(catalog(), settings.stale_after_s):
         log.warning("requeueing job %s: its worker was lost", job_id)
         run_job.delay(job_id)
+
+
+@worker_ready.connect
+def _warn_of_too_many_threads(sender=None, **_):
+    import numba
+
+    from worker.execute import available_cpus, thread_budget_warning
+    _note_concurrency(getattr(sender, "controller", None))      # resolved by now, before any task
+    warning = thread_budget_warning(settings.numba_threads, max(_concurrency.value, 1), available_cpus(),
+                                    numba.config.NUMBA_NUM_THREADS)
+    if warning:
+        log.warning("%s", warning)
 
 
 @worker_ready.connect
