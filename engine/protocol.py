@@ -86,6 +86,14 @@ def _log_fraction(p_start, p, p_end):
     return min(max(math.log(p_start / max(p, p_end)) / math.log(p_start / p_end), 0.0), 1.0)
 
 
+def settle_fraction(kinetic_start, kinetic, calm_limit, streak, checks_in_a_row):
+    """A deposit's settle progress in [0, 1]: nine tenths for the fall of the kinetic energy from
+    ``kinetic_start`` to ``calm_limit`` on a log scale (it decays about exponentially under the settle's
+    drag), one tenth for the checks in a row that end the settle."""
+    calm = _log_fraction(kinetic_start, kinetic, calm_limit)
+    return 0.9 * calm + 0.1 * min(streak / max(checks_in_a_row, 1), 1.0)
+
+
 class Cancelled(Exception):
     """The progress callback asked to stop; the runner keeps what was recorded."""
 
@@ -395,16 +403,22 @@ class ProtocolRunner:
         s.append((self.sim.step, self.sim.time, position))
 
     # -- quasi-static relaxation -------------------------------------------------------------------
-    def is_quasi_static(self, check_pressure=True):
-        q = self.qs
-        sim = self.sim
-        e = sim.energies()
+    def kinetic_and_calm_limits(self, e=None):
+        """(kinetic energy, ke_ratio x elastic energy, the kinetic energy of the network at rest_speed)
+        (J) from the energies ``e`` (``sim.energies()`` where not given): the network is calm when its
+        kinetic energy is at or below either limit."""
+        e = self.sim.energies() if e is None else e
         kinetic = e["kinetic_translational"] + e["kinetic_rotational"]
         # The kinetic energy of a motion is the same at every mass scaling (speeds fall as 1/sqrt(s)
         # when masses grow by s), so the rest threshold uses the real-density mass: with the scaled
         # mass a run at x100 would call a network at rest that moves 10 x rest_speed in real terms.
-        resting = 0.5 * float(np.sum(sim.particles.mass)) / self.mass_scaling * q.rest_speed**2
-        calm = kinetic <= self.ke_ratio * self.elastic_energy(e) or kinetic <= resting
+        resting = 0.5 * float(np.sum(self.sim.particles.mass)) / self.mass_scaling * self.qs.rest_speed**2
+        return kinetic, self.ke_ratio * self.elastic_energy(e), resting
+
+    def is_quasi_static(self, check_pressure=True, e=None):
+        q = self.qs
+        kinetic, elastic_limit, resting = self.kinetic_and_calm_limits(e)
+        calm = kinetic <= elastic_limit or kinetic <= resting
         if not calm:
             return False
         unconfined = not check_pressure or self.geometry.top is None
@@ -588,6 +602,11 @@ class ProtocolRunner:
         weight = self.weight_pressure()
         done = resumed.get("done", 0)
         streak = resumed.get("streak", 0)
+        # Progress: how far the kinetic energy has fallen, on a log scale, from its first check to
+        # the calm limit, then the checks in a row; never backwards. (Against max_steps, a cap, a
+        # settle stood near the start of its half for the whole settle.)
+        kinetic_start = resumed.get("kinetic_start")
+        shown = resumed.get("shown", 0.0)
         ok = False
         while done < stage.max_steps:
             k = min(self.qs.check_every, stage.max_steps - done)
@@ -595,14 +614,20 @@ class ProtocolRunner:
             done += k
             carried = self.pressures()[1]
             held = abs(carried - weight) <= 0.05 * weight
-            streak = streak + 1 if held and self.is_quasi_static(check_pressure=False) else 0
-            self.tick(0.5 + 0.5 * min(done / max(stage.max_steps, 1), 1.0),
+            e = self.sim.energies()
+            kinetic, elastic_limit, resting = self.kinetic_and_calm_limits(e)
+            kinetic_start = kinetic if kinetic_start is None else kinetic_start
+            streak = streak + 1 if held and self.is_quasi_static(check_pressure=False, e=e) else 0
+            shown = max(shown, settle_fraction(kinetic_start, kinetic, max(elastic_limit, resting), streak,
+                                               self.qs.checks_in_a_row))
+            self.tick(0.5 + 0.5 * shown,
                       f"settling: bottom wall carries {carried / weight if weight else 0:.2f} of the weight")
             if streak >= self.qs.checks_in_a_row:
                 ok = True
                 break
             self._increment_done(phase="settle", fall_steps=fall_steps, fibres_landed=fibres_landed,
-                                 settle_done=done, settle_streak=streak)
+                                 settle_done=done, settle_streak=streak, settle_kinetic_start=kinetic_start,
+                                 settle_shown=shown)
         settle_steps = done
         row = self.measure(settle_steps, ok, confined=False)
         return {"fall_steps": fall_steps, "settle_steps": settle_steps, "converged": ok,

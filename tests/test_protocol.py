@@ -88,6 +88,35 @@ def test_an_unloading_reports_the_fall_of_its_pressure_as_its_progress(tiny_run,
     assert expected[0] == 0.0 and expected == sorted(expected) and expected[-1] > 0.15, expected
 
 
+def test_a_deposit_s_settle_reports_the_fall_of_its_kinetic_energy_as_its_progress(tmp_path):
+    """While a deposit settles, its progress (the stage's second half) is the fall of the kinetic
+    energy from the settle's first check towards the calm limit on a log scale, then the checks in a
+    row (engine.protocol.settle_fraction): it rises to 1 at the settle's last check and never goes
+    back. Until 2026-12-14 it was the settle's steps over max_steps (5 M, a cap), so the settle stood
+    near 0.5 throughout (here it would have read at most 0.5 + 0.5 x steps / 5 M)."""
+    doc = {**TINY, "protocol": [{"kind": "deposit"}], "outputs": {"snapshot_every": 0, "plots": False}}
+    reports = []
+    out = tmp_path / "settle.h5"
+    run_spec(Spec.model_validate(doc), output=str(out), plots=False,
+             progress=lambda stage, fraction, message: reports.append((fraction, message)))
+    summary, _, _ = read_summary(out)
+    settle = [f for f, message in reports if message.startswith("settling")]
+    old_measure = 0.5 + 0.5 * summary["stages"][0]["settle_steps"] / 5_000_000
+    assert len(settle) >= 10 and settle == sorted(settle), settle
+    assert settle[0] >= 0.5 and settle[-1] == 1.0
+    # Most of the settle's checks read above the old measure's highest value.
+    assert np.median(settle) > old_measure + 0.1, (np.median(settle), old_measure)
+
+
+def test_settle_fraction_is_the_fall_of_the_kinetic_energy_then_the_checks_in_a_row():
+    from engine.protocol import settle_fraction
+    assert settle_fraction(1e-6, 1e-6, 1e-10, 0, 3) == 0.0
+    assert settle_fraction(1e-6, 1e-8, 1e-10, 0, 3) == pytest.approx(0.45, abs=1e-15)
+    assert settle_fraction(1e-6, 1e-11, 1e-10, 2, 3) == pytest.approx(0.9 + 0.2 / 3, abs=1e-15)
+    assert settle_fraction(1e-6, 1e-11, 1e-10, 3, 3) == 1.0
+    assert settle_fraction(1e-11, 1e-11, 1e-10, 1, 1) == 1.0        # calm from its first check
+
+
 def test_log_fraction_is_the_fall_of_a_pressure_on_a_log_scale():
     from engine.protocol import _log_fraction
     assert _log_fraction(1e4, 1e4, 1.0) == 0.0
