@@ -86,6 +86,30 @@ def _log_fraction(p_start, p, p_end):
     return min(max(math.log(p_start / max(p, p_end)) / math.log(p_start / p_end), 0.0), 1.0)
 
 
+def compress_fraction(gap0, approach_end, gap, pressure, target_pressure):
+    """A compress stage's progress towards ``target_pressure`` in [0, 1] at wall gap ``gap`` and top
+    pressure ``pressure``: first the wall's approach from the gap it started at, ``gap0``, down to
+    ``approach_end`` (the mat's height when the stage began), through the sparse top where the wall
+    carries almost nothing; then the rise of the top pressure towards the target on a log scale, from
+    1 Pa (or a tenth of a target below 10 Pa). The approach gets half the stage where it is at least an
+    eighth of the start gap, in proportion below that: min(0.5, 4 (gap0 - h) / gap0), h =
+    ``approach_end``. Its share of the steps varies with the mat (measured: 49 % of the thesis patch's
+    first compression, 80-90 % of the demo's, 94 % of the tiny test mat's), so this is an estimate that
+    moves, not a clock; a pressure measure alone stood still while the wall crossed the top (0 on the
+    demo until its last rows; below 10 Pa for 57 % of the patch's 1.73 M steps)."""
+    if gap0 > approach_end > 0.0:
+        share = min(0.5, 4.0 * (gap0 - approach_end) / gap0)
+        approach = min(max((gap0 - gap) / (gap0 - approach_end), 0.0), 1.0)
+    else:
+        share, approach = 0.0, 1.0
+    low = min(1.0, 0.1 * target_pressure)
+    if not target_pressure > low > 0.0:
+        rise = 1.0 if pressure >= target_pressure else 0.0
+    else:
+        rise = min(max(math.log(max(pressure, low) / low) / math.log(target_pressure / low), 0.0), 1.0)
+    return share * approach + (1.0 - share) * rise
+
+
 def settle_fraction(kinetic_start, kinetic, calm_limit, streak, checks_in_a_row):
     """A deposit's settle progress in [0, 1]: nine tenths for the fall of the kinetic energy from
     ``kinetic_start`` to ``calm_limit`` on a log scale (it decays about exponentially under the settle's
@@ -453,6 +477,8 @@ class ProtocolRunner:
     # -- wall motion -------------------------------------------------------------------------------
     def move_top_wall(self, distance, speed, fraction, message, brake_at=None):
         """Move the top wall by ``distance`` (m, negative: down) at ``speed`` (m/s), landing exactly.
+        ``fraction`` is the stage's progress to report while it moves: a number, or a function of the
+        wall gap, called between chunks.
 
         With ``brake_at`` (a fraction of the overlap guard's limit), the move stops early once the
         largest contact overlap passes it (checked every ``BRAKE_CHECK`` steps): a jammed stack of
@@ -473,7 +499,7 @@ class ProtocolRunner:
                 k = min(BRAKE_CHECK if limit is not None else self.spec.numerics.chunk_steps, steps - done)
                 self._advance(k)
                 done += k
-                self.tick(fraction, message)
+                self.tick(fraction(self.wall_gap()) if callable(fraction) else fraction, message)
                 if limit is not None and done < steps and self._largest_overlap_ratio() > limit:
                     return False
         finally:
@@ -710,6 +736,11 @@ class ProtocolRunner:
             self._place_top_wall_on_mat()
         self._quasi_static_body()
         gap0 = self.wall_gap() if resumed is None else resumed["gap0"]
+        # Progress (compress_fraction): where the wall's approach through the sparse top ends, and the
+        # highest fraction shown so far (a relaxed pressure can fall back a little between rows). A
+        # checkpoint from before these were kept: no approach, as the progress was then.
+        approach_end = self.mat_height() if resumed is None else resumed.get("approach_end", gap0)
+        shown = 0.0 if resumed is None else resumed.get("shown", 0.0)
         target_gap = 0.0
         if stage.target_svf is not None:
             target_gap = geo.fibre_volume / (geo.area * stage.target_svf)
@@ -737,18 +768,23 @@ class ProtocolRunner:
                           f"{self._largest_overlap_ratio():.3g} R with wall steps of {min_step:.3g} m")
                 break
             if stage.target_pressure is not None:
-                fraction = 0.0
-                p = self.pressures()[0]
-                if p > 0:
-                    fraction = min(math.log(max(p, 1.0)) / math.log(max(stage.target_pressure, 1.0 + 1e-9)),
-                                   1.0)
+                p = self.pressures()[0]      # relaxed: the move's pressure is not a state to report
+
+                def fraction(at_gap, p=p):
+                    return compress_fraction(gap0, approach_end, at_gap, p, stage.target_pressure)
                 new_gap = max(gap - self._landing_step(stage, step, min_step), min_gap)
             else:
-                fraction = (gap0 - gap) / (gap0 - target_gap)
+                def fraction(at_gap):
+                    return (gap0 - at_gap) / (gap0 - target_gap)
                 new_gap = max(gap - step, target_gap)
+
+            def monotone(at_gap, fraction=fraction):
+                nonlocal shown
+                shown = max(shown, fraction(at_gap))
+                return shown
             self.increment += 1
             speed = self.move_speed(stage, gap)
-            whole = self.move_top_wall(new_gap - gap, speed, fraction, "compressing",
+            whole = self.move_top_wall(new_gap - gap, speed, monotone, "compressing",
                                        brake_at=BRAKE_OVERLAP)
             new_gap = self.wall_gap()
             # A wall still approaching the mat has nothing to relax, unless the move disturbed it (the
@@ -759,7 +795,7 @@ class ProtocolRunner:
             # Jammed load paths take wall travel as overlap: smaller steps while overlaps are large.
             if not whole or self._largest_overlap_ratio() > 0.4 * self.sim.guard_limits[0]:
                 step = max(0.5 * step, min_step)
-            self._increment_done(gap0=gap0, step=step, done=done)
+            self._increment_done(gap0=gap0, step=step, done=done, approach_end=approach_end, shown=shown)
             if stage.target_pressure is not None:
                 if row["pressure_pa"] >= stage.target_pressure:
                     reached = True

@@ -30,11 +30,19 @@ TINY = {
 
 
 @pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
+def tiny_run_and_progress(tmp_path_factory):
+    """The tiny run, and its progress reports as (stage, fraction, message)."""
     out = tmp_path_factory.mktemp("run") / "tiny.h5"
     spec = Spec.model_validate(TINY)
-    outcome = run_spec(spec, output=str(out))
-    return spec, outcome, out
+    reports = []
+    outcome = run_spec(spec, output=str(out),
+                       progress=lambda stage, fraction, message: reports.append((stage, fraction, message)))
+    return (spec, outcome, out), reports
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tiny_run_and_progress):
+    return tiny_run_and_progress[0]
 
 
 def test_tiny_run_completes_and_writes_an_h5md_file(tiny_run):
@@ -56,13 +64,10 @@ def test_tiny_run_completes_and_writes_an_h5md_file(tiny_run):
         assert Path(png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_an_unloading_reports_the_fall_of_its_pressure_as_its_progress(tiny_run, tmp_path):
-    """An unload stage's progress before each move is how far the top pressure has fallen from the one
-    the stage started at towards 1 Pa, on a log scale (the pressure falls by decades while the wall
-    moves in equal steps): 0 at the first move, rising with each (the stage reports 1 at its end).
-    Until 2026-12-14 it was measured from the previous row's pressure, so it stayed near 0 for most of
-    the stage."""
-    from engine.protocol import _log_fraction
+@pytest.fixture(scope="module")
+def recompressed(tiny_run, tmp_path_factory):
+    """The tiny run's unloaded mat compressed again and unloaded in finer steps, with every progress
+    report kept: (reports as (stage, fraction, message), result file)."""
     _, _, deposited = tiny_run
     doc = {k: v for k, v in TINY.items() if k not in ("network", "protocol")}
     doc["network"] = {"kind": "result", "path": str(deposited)}
@@ -70,22 +75,72 @@ def test_an_unloading_reports_the_fall_of_its_pressure_as_its_progress(tiny_run,
                        {"kind": "unload", "strain_increment": 0.005, "wall_speed": 0.5}]
     doc["outputs"] = {"snapshot_every": 0, "plots": False}
     reports = []
-    out = tmp_path / "unload.h5"
+    out = tmp_path_factory.mktemp("recompressed") / "unload.h5"
     run_spec(Spec.model_validate(doc), output=str(out), plots=False,
              progress=lambda stage, fraction, message: reports.append((stage, fraction, message)))
+    return reports, out
+
+
+def _runs(values):
+    """A move reports its fraction once per chunk: one value per run of equals."""
+    return [v for k, v in enumerate(values) if k == 0 or v != values[k - 1]]
+
+
+def test_an_unloading_reports_the_fall_of_its_pressure_as_its_progress(recompressed):
+    """An unload stage's progress before each move is how far the top pressure has fallen from the one
+    the stage started at towards 1 Pa, on a log scale (the pressure falls by decades while the wall
+    moves in equal steps): 0 at the first move, rising with each (the stage reports 1 at its end).
+    Until 2026-12-14 it was measured from the previous row's pressure, so it stayed near 0 for most of
+    the stage."""
+    from engine.protocol import _log_fraction
+    reports, out = recompressed
     _, _, c = read_summary(out)
     unload = int(np.flatnonzero(c["stage"] == 1)[0])
     before = c["pressure_top_pa"][unload - 1:-1]       # the top pressure at the start of each move
     expected = [_log_fraction(before[0], p, 1.0) for p in before]
     reported = [f for stage, f, message in reports if stage == 1 and message == "unloading"]
-
-    def runs(values):       # a move reports its fraction once per chunk: one value per run of equals
-        return [v for k, v in enumerate(values) if k == 0 or v != values[k - 1]]
     assert before[0] > 1e4 and len(before) >= 4, before
-    assert runs(reported) == pytest.approx(runs(expected), abs=1e-12)
+    assert _runs(reported) == pytest.approx(_runs(expected), abs=1e-12)
     # Rising from 0 (the old measure, from the previous row, gave 0.047 and then 0.07 and 0.13 here,
     # where this gives 0.047, 0.11, 0.22; the last move loses the mat and the stage reports 1 at its end).
     assert expected[0] == 0.0 and expected == sorted(expected) and expected[-1] > 0.15, expected
+
+
+def test_a_compression_to_a_pressure_reports_the_wall_s_approach_as_progress(tiny_run_and_progress):
+    """A compress stage aimed at a target pressure reports the wall's approach from where it starts
+    (on the highest sphere) down to the mat's height, then the rise of the top pressure on a log scale
+    (engine.protocol.compress_fraction). Until 2026-12-14 it reported the pressure alone, so it read 0
+    while the wall crossed the sparse top: here for 8 of the 9 moves, 94 % of the stage's steps."""
+    (_, _, out), reports = tiny_run_and_progress
+    _, _, c = read_summary(out)
+    rows = np.flatnonzero(c["stage"] == 1)
+    first_load = int(rows[np.argmax(c["pressure_top_pa"][rows] >= 1.0)])
+    approach_rows = first_load - int(rows[0])        # moves that started with the top below 1 Pa
+    reported = [f for stage, f, message in reports if stage == 1]
+    moving = _runs([f for stage, f, message in reports if stage == 1 and message == "compressing"])
+    assert approach_rows >= 3, c["pressure_top_pa"][rows]
+    assert reported == sorted(reported) and reported[-1] == 1.0
+    # What the old measure showed as 0, the moves before the first row that carries 1 Pa, rise to the
+    # approach's share, min(0.5, 4 (gap0 - h) / gap0) (about 0.32 here), in steps as the wall moves.
+    approach = [f for f in moving if f <= 0.5]
+    assert len(approach) >= approach_rows and 0.2 < max(approach), moving
+
+
+def test_compress_fraction_is_the_approach_then_the_rise_of_the_pressure():
+    from engine.protocol import compress_fraction
+    gap0, mat = 100e-6, 80e-6                    # an approach of a fifth of the gap: half the stage
+    assert compress_fraction(gap0, mat, gap0, 0.0, 1e4) == 0.0
+    assert compress_fraction(gap0, mat, 90e-6, 0.0, 1e4) == pytest.approx(0.25, abs=1e-12)
+    assert compress_fraction(gap0, mat, mat, 0.0, 1e4) == pytest.approx(0.5, abs=1e-12)
+    assert compress_fraction(gap0, mat, 70e-6, 100.0, 1e4) == pytest.approx(0.75, abs=1e-12)
+    assert compress_fraction(gap0, mat, 60e-6, 2e4, 1e4) == 1.0
+    # A short approach (1/40 of the gap) gets 4 x 1/40 = a tenth of the stage.
+    assert compress_fraction(100e-6, 97.5e-6, 97.5e-6, 0.0, 1e4) == pytest.approx(0.1, abs=1e-12)
+    # A wall that starts in the mat: the pressure alone, from 1 Pa, as before 2026-12-14.
+    assert compress_fraction(50e-6, 80e-6, 50e-6, 100.0, 1e4) == pytest.approx(0.5, abs=1e-12)
+    # A target below 10 Pa rises from a tenth of it.
+    assert compress_fraction(50e-6, 80e-6, 50e-6, 0.5, 5.0) == pytest.approx(0.0, abs=1e-12)
+    assert compress_fraction(50e-6, 80e-6, 50e-6, 5.0 / math.sqrt(10.0), 5.0) == pytest.approx(0.5, abs=1e-12)
 
 
 def test_a_deposit_s_settle_reports_the_fall_of_its_kinetic_energy_as_its_progress(tmp_path):
