@@ -457,19 +457,37 @@ class ProtocolRunner:
         floor = q.pressure_floor if q.weight_tolerance is None else q.weight_tolerance * w
         return abs(top - (bottom - w)) <= q.pressure_tolerance * max(top, bottom, 0.0) + floor
 
-    def relax(self, max_steps=None, min_steps=0, check_pressure=True, message="relaxing"):
-        """Run until quasi-static (see the module docstring) or ``max_steps``; (steps, converged)."""
+    def relax(self, max_steps=None, min_steps=0, check_pressure=True, message="relaxing", fraction_to=None):
+        """Run until quasi-static (see the module docstring) or ``max_steps``; (steps, converged).
+
+        With ``fraction_to`` (a number, or a function of nothing read at every check), the stage's
+        progress moves from where it stands towards that value as the kinetic energy falls to the calm
+        limit and the checks in a row pile up (``settle_fraction``), never backwards: an unloading's
+        rows relax towards the progress their pressure reads once the mat has let go of the wall (the
+        demo's unloading is one row whose wall leaves the mat while it relaxes, 36 % of the demo's
+        steps, and it stood at 0 throughout)."""
         q = self.qs
         cap = q.max_relax_steps if max_steps is None else max_steps
         done = 0
         streak = 0
+        fraction_from, kinetic_start, shown = self.stage_fraction, None, 0.0
         while done < cap:
             k = min(q.check_every, cap - done)
             self._advance(k, message=message)
             done += k
             if done < min_steps:
                 continue
-            streak = streak + 1 if self.is_quasi_static(check_pressure) else 0
+            e = None
+            if fraction_to is not None:
+                e = self.sim.energies()      # shared with the test below: the same energies, once
+                kinetic, elastic_limit, resting = self.kinetic_and_calm_limits(e)
+                kinetic_start = kinetic if kinetic_start is None else kinetic_start
+            streak = streak + 1 if self.is_quasi_static(check_pressure, e=e) else 0
+            if fraction_to is not None:
+                shown = max(shown, settle_fraction(kinetic_start, kinetic, max(elastic_limit, resting), streak,
+                                                   q.checks_in_a_row))
+                to = fraction_to() if callable(fraction_to) else fraction_to
+                self.tick(max(self.stage_fraction, fraction_from + (to - fraction_from) * shown), message)
             if streak >= q.checks_in_a_row:
                 return done, True
         return done, False
@@ -853,20 +871,27 @@ class ProtocolRunner:
             target_gap = geo.fibre_volume / (geo.area * stage.target_svf)
         reached = False
         done = 0 if resumed is None else resumed["done"]
+        shown = 0.0 if resumed is None else resumed.get("shown", 0.0)     # never backwards
         while done < stage.max_increments:
             done += 1
             gap = self.wall_gap()
             new_gap = min(gap + step, target_gap)
             self.increment += 1
             if stage.target_svf is not None:
-                fraction = (gap - gap0) / max(target_gap - gap0, 1e-300)
+                def fraction(at_gap):
+                    return (at_gap - gap0) / max(target_gap - gap0, 1e-300)
             else:
-                fraction = _log_fraction(p_start, self.pressures()[0], p_end)
+                def fraction(at_gap):
+                    return _log_fraction(p_start, self.pressures()[0], p_end)
+            shown = max(shown, fraction(gap))
             speed = self.move_speed(stage, gap)
-            self.move_top_wall(new_gap - gap, speed, fraction, "unloading")
-            steps, ok = self.relax()
+            self.move_top_wall(new_gap - gap, speed, shown, "unloading")
+            # The relaxation moves the progress towards what the row will read (where the mat lets go
+            # of the wall, 1: then what is left of the stage is the mat coming to rest).
+            steps, ok = self.relax(fraction_to=lambda: max(shown, fraction(self.wall_gap())))
+            shown = self.stage_fraction
             row = self.measure(steps, ok, wall_speed=speed)
-            self._increment_done(gap0=gap0, done=done, p_start=p_start)
+            self._increment_done(gap0=gap0, done=done, p_start=p_start, shown=shown)
             if new_gap >= target_gap * (1.0 - 1e-12):
                 reached = True
                 break

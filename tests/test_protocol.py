@@ -106,6 +106,24 @@ def test_an_unloading_reports_the_fall_of_its_pressure_as_its_progress(recompres
     assert expected[0] == 0.0 and expected == sorted(expected) and expected[-1] > 0.15, expected
 
 
+def test_an_unloading_s_relaxations_move_its_progress_towards_what_the_row_reads(recompressed):
+    """While an unload row relaxes, its progress moves from where the move left it towards what the
+    relaxed pressure reads, as the kinetic energy falls (engine.protocol.settle_fraction), never
+    backwards, and reaches 1 when the mat lets go of the wall. Until 2026-12-14 it stood still while
+    the mat relaxed: the demo's unloading, one row whose mat lets go of the wall as it relaxes (36 % of
+    the demo's steps), read 0 until the stage ended."""
+    reports, _ = recompressed
+    unload = [(f, message) for stage, f, message in reports if stage == 1]
+    fractions = [f for f, _ in unload]
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0
+    # Some relaxations moved it: a relaxing report above the move before it.
+    moved = [k for k in range(1, len(unload))
+             if unload[k][1] == "relaxing" and unload[k][0] > unload[k - 1][0] and unload[k - 1][1] == "relaxing"]
+    assert len(moved) >= 3, unload
+    last_move = max(k for k, (f, message) in enumerate(unload) if message == "unloading")
+    assert max(f for f, message in unload[last_move:] if message == "relaxing") > unload[last_move][0] + 0.1
+
+
 def test_a_compression_to_a_pressure_reports_the_wall_s_approach_as_progress(tiny_run_and_progress):
     """A compress stage aimed at a target pressure reports the wall's approach from where it starts
     (on the highest sphere) down to the mat's height, then the rise of the top pressure on a log scale
