@@ -221,6 +221,7 @@ class ProtocolRunner:
         self.increment = 0
         self.started = time.perf_counter()
         self.stage_fraction = 0.0
+        self.stage_message = ""
         self.stage_results = []
         self.on_stage_end = on_stage_end     # called with the runner after each completed stage
         #: Mid-stage checkpoints: ``on_checkpoint(runner)`` after an increment (a deposit: after a check)
@@ -236,6 +237,7 @@ class ProtocolRunner:
     # -- plumbing ----------------------------------------------------------------------------------
     def tick(self, fraction, message=""):
         self.stage_fraction = min(max(fraction, 0.0), 1.0)
+        self.stage_message = message
         if self.progress is None:
             return
         answer = self.progress(self.stage_index, self.stage_fraction, message)
@@ -248,8 +250,10 @@ class ProtocolRunner:
         elif answer:
             raise Cancelled()
 
-    def _advance(self, steps, fraction_from=None, fraction_to=None, message=""):
-        """Run ``steps`` steps in chunks, reporting progress between chunks."""
+    def _advance(self, steps, fraction_from=None, fraction_to=None, message=None):
+        """Run ``steps`` steps in chunks, reporting progress between chunks (with ``message``, or the
+        last one reported: a caller that reports its own after the chunk must not blank it between)."""
+        message = self.stage_message if message is None else message
         chunk = self.spec.numerics.chunk_steps
         done = 0
         while done < steps:

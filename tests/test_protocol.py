@@ -124,6 +124,14 @@ def test_an_unloading_s_relaxations_move_its_progress_towards_what_the_row_reads
     assert max(f for f, message in unload[last_move:] if message == "relaxing") > unload[last_move][0] + 0.1
 
 
+def test_every_progress_report_says_what_the_stage_is_doing(tiny_run_and_progress):
+    """Between a move's (or a deposit check's) chunks the runner reports with the last message, not an
+    empty one: until 2026-12-14 the bar of `fibredem demo` read "compress :" between "compressing"s."""
+    _, reports = tiny_run_and_progress
+    assert reports and all(message for _, _, message in reports), \
+        sorted({(stage, message) for stage, _, message in reports})[:5]
+
+
 def test_a_compression_to_a_pressure_reports_the_wall_s_approach_as_progress(tiny_run_and_progress):
     """A compress stage aimed at a target pressure reports the wall's approach from where it starts
     (on the highest sphere) down to the mat's height, then the rise of the top pressure on a log scale
