@@ -236,7 +236,10 @@ class ProtocolRunner:
 
     # -- plumbing ----------------------------------------------------------------------------------
     def tick(self, fraction, message=""):
-        self.stage_fraction = min(max(fraction, 0.0), 1.0)
+        """Report the stage's progress, which never goes back within a stage: the measures the stages
+        read it from can (a relaxed pressure falls back a little between rows, a settle's kinetic
+        energy rises again), so the highest shown so far stands (``run`` resets it per stage)."""
+        self.stage_fraction = min(max(fraction, self.stage_fraction), 1.0)
         self.stage_message = message
         if self.progress is None:
             return
@@ -283,7 +286,8 @@ class ProtocolRunner:
     def _increment_done(self, **loop):
         """Record the loop state after an increment (or a deposit's check); checkpoint if one is due."""
         first, started = self._stage_first
-        self.stage_state = {"first_row": first, "first_step": started, "increment": self.increment, **loop}
+        self.stage_state = {"first_row": first, "first_step": started, "increment": self.increment,
+                            "fraction": self.stage_fraction, **loop}
         if self.on_checkpoint is None:
             return
         if self._suspend_requested:
@@ -491,7 +495,7 @@ class ProtocolRunner:
                 shown = max(shown, settle_fraction(kinetic_start, kinetic, max(elastic_limit, resting), streak,
                                                    q.checks_in_a_row))
                 to = fraction_to() if callable(fraction_to) else fraction_to
-                self.tick(max(self.stage_fraction, fraction_from + (to - fraction_from) * shown), message)
+                self.tick(fraction_from + (to - fraction_from) * shown, message)
             if streak >= q.checks_in_a_row:
                 return done, True
         return done, False
@@ -539,15 +543,20 @@ class ProtocolRunner:
             stage = self.spec.protocol[index]
             first = len(self.recorder)
             started = self.sim.step
+            self.stage_fraction = 0.0
+            begins = "started"
             if self._resume_state is not None:        # resuming inside this stage
                 first, started = self._resume_state["first_row"], self._resume_state["first_step"]
                 self.increment = self._resume_state["increment"]
+                # (A checkpoint from before the fraction was kept: from 0, up at the stage's first report.)
+                self.stage_fraction = self._resume_state.get("fraction", 0.0)
+                begins = "resumed"
             self._stage_first = (first, started)
             own = getattr(stage, "ke_ratio", None)
             self.ke_ratio = self.qs.ke_ratio if own is None else own
             outcome = {"interrupted": True}
             try:
-                self.tick(0.0, f"{stage.kind} started")
+                self.tick(0.0, f"{stage.kind} {begins}")
                 outcome = handlers[stage.kind](stage) or {}
             finally:
                 # A stage that was cancelled or failed keeps its rows, marked as interrupted.
@@ -651,10 +660,9 @@ class ProtocolRunner:
         done = resumed.get("done", 0)
         streak = resumed.get("streak", 0)
         # Progress: how far the kinetic energy has fallen, on a log scale, from its first check to
-        # the calm limit, then the checks in a row; never backwards. (Against max_steps, a cap, a
-        # settle stood near the start of its half for the whole settle.)
+        # the calm limit, then the checks in a row. (Against max_steps, a cap, a settle stood near the
+        # start of its half for the whole settle.)
         kinetic_start = resumed.get("kinetic_start")
-        shown = resumed.get("shown", 0.0)
         ok = False
         while done < stage.max_steps:
             k = min(self.qs.check_every, stage.max_steps - done)
@@ -666,16 +674,15 @@ class ProtocolRunner:
             kinetic, elastic_limit, resting = self.kinetic_and_calm_limits(e)
             kinetic_start = kinetic if kinetic_start is None else kinetic_start
             streak = streak + 1 if held and self.is_quasi_static(check_pressure=False, e=e) else 0
-            shown = max(shown, settle_fraction(kinetic_start, kinetic, max(elastic_limit, resting), streak,
-                                               self.qs.checks_in_a_row))
-            self.tick(0.5 + 0.5 * shown,
+            settled = settle_fraction(kinetic_start, kinetic, max(elastic_limit, resting), streak,
+                                      self.qs.checks_in_a_row)
+            self.tick(0.5 + 0.5 * settled,
                       f"settling: bottom wall carries {carried / weight if weight else 0:.2f} of the weight")
             if streak >= self.qs.checks_in_a_row:
                 ok = True
                 break
             self._increment_done(phase="settle", fall_steps=fall_steps, fibres_landed=fibres_landed,
-                                 settle_done=done, settle_streak=streak, settle_kinetic_start=kinetic_start,
-                                 settle_shown=shown)
+                                 settle_done=done, settle_streak=streak, settle_kinetic_start=kinetic_start)
         settle_steps = done
         row = self.measure(settle_steps, ok, confined=False)
         return {"fall_steps": fall_steps, "settle_steps": settle_steps, "converged": ok,
@@ -758,11 +765,9 @@ class ProtocolRunner:
             self._place_top_wall_on_mat()
         self._quasi_static_body()
         gap0 = self.wall_gap() if resumed is None else resumed["gap0"]
-        # Progress (compress_fraction): where the wall's approach through the sparse top ends, and the
-        # highest fraction shown so far (a relaxed pressure can fall back a little between rows). A
-        # checkpoint from before these were kept: no approach, as the progress was then.
+        # Progress (compress_fraction): where the wall's approach through the sparse top ends. A
+        # checkpoint from before it was kept: no approach, as the progress was then.
         approach_end = self.mat_height() if resumed is None else resumed.get("approach_end", gap0)
-        shown = 0.0 if resumed is None else resumed.get("shown", 0.0)
         target_gap = 0.0
         if stage.target_svf is not None:
             target_gap = geo.fibre_volume / (geo.area * stage.target_svf)
@@ -799,14 +804,9 @@ class ProtocolRunner:
                 def fraction(at_gap):
                     return (gap0 - at_gap) / (gap0 - target_gap)
                 new_gap = max(gap - step, target_gap)
-
-            def monotone(at_gap, fraction=fraction):
-                nonlocal shown
-                shown = max(shown, fraction(at_gap))
-                return shown
             self.increment += 1
             speed = self.move_speed(stage, gap)
-            whole = self.move_top_wall(new_gap - gap, speed, monotone, "compressing",
+            whole = self.move_top_wall(new_gap - gap, speed, fraction, "compressing",
                                        brake_at=BRAKE_OVERLAP)
             new_gap = self.wall_gap()
             # A wall still approaching the mat has nothing to relax, unless the move disturbed it (the
@@ -817,7 +817,7 @@ class ProtocolRunner:
             # Jammed load paths take wall travel as overlap: smaller steps while overlaps are large.
             if not whole or self._largest_overlap_ratio() > 0.4 * self.sim.guard_limits[0]:
                 step = max(0.5 * step, min_step)
-            self._increment_done(gap0=gap0, step=step, done=done, approach_end=approach_end, shown=shown)
+            self._increment_done(gap0=gap0, step=step, done=done, approach_end=approach_end)
             if stage.target_pressure is not None:
                 if row["pressure_pa"] >= stage.target_pressure:
                     reached = True
@@ -875,7 +875,6 @@ class ProtocolRunner:
             target_gap = geo.fibre_volume / (geo.area * stage.target_svf)
         reached = False
         done = 0 if resumed is None else resumed["done"]
-        shown = 0.0 if resumed is None else resumed.get("shown", 0.0)     # never backwards
         while done < stage.max_increments:
             done += 1
             gap = self.wall_gap()
@@ -887,15 +886,13 @@ class ProtocolRunner:
             else:
                 def fraction(at_gap):
                     return _log_fraction(p_start, self.pressures()[0], p_end)
-            shown = max(shown, fraction(gap))
             speed = self.move_speed(stage, gap)
-            self.move_top_wall(new_gap - gap, speed, shown, "unloading")
+            self.move_top_wall(new_gap - gap, speed, fraction(gap), "unloading")
             # The relaxation moves the progress towards what the row will read (where the mat lets go
             # of the wall, 1: then what is left of the stage is the mat coming to rest).
-            steps, ok = self.relax(fraction_to=lambda: max(shown, fraction(self.wall_gap())))
-            shown = self.stage_fraction
+            steps, ok = self.relax(fraction_to=lambda: fraction(self.wall_gap()))
             row = self.measure(steps, ok, wall_speed=speed)
-            self._increment_done(gap0=gap0, done=done, p_start=p_start, shown=shown)
+            self._increment_done(gap0=gap0, done=done, p_start=p_start)
             if new_gap >= target_gap * (1.0 - 1e-12):
                 reached = True
                 break

@@ -718,9 +718,16 @@ def test_a_run_resumed_from_a_mid_stage_checkpoint_matches_an_uninterrupted_run(
     first = run_spec(spec, progress=counting, checkpoint=str(checkpoint), checkpoint_every_s=0.0)
     assert first.summary["status"] == "cancelled"
     with h5py.File(checkpoint) as f:
-        assert json.loads(f.attrs["stage_state"]) is not None      # a mid-stage checkpoint
-    resumed = run_spec(spec, checkpoint=str(checkpoint), plots=False)
+        state = json.loads(f.attrs["stage_state"])
+    assert state is not None and state["fraction"] > 0.0      # a mid-stage checkpoint
+    reports = []
+    resumed = run_spec(spec, checkpoint=str(checkpoint), plots=False,
+                       progress=lambda stage, fraction, message: reports.append((stage, fraction, message)))
     assert resumed.summary["status"] == "completed"
+    # Its progress goes on from where the checkpoint left it, and never goes back.
+    assert reports[0] == (1, state["fraction"], "compress resumed")
+    compressing = [f for stage, f, _ in reports if stage == 1]
+    assert compressing == sorted(compressing) and compressing[-1] == 1.0
     assert np.array_equal(resumed.sim.particles.position, whole.sim.particles.position)
     a, b = resumed.runner.recorder.columns(), whole.runner.recorder.columns()
     assert np.array_equal(a["pressure_top_pa"], b["pressure_top_pa"])
