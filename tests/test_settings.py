@@ -98,3 +98,18 @@ def test_more_busy_threads_than_cpus_is_reported_with_what_to_set():
                               "threads on 2 CPUs")
     assert message.endswith("set FIBREDEM_NUMBA_THREADS to 1 (or 0) or run fewer jobs at once")
     assert thread_budget_warning(0, 3, 2).endswith("run at most 2 jobs at once on this host")
+
+
+def test_a_job_s_eta_is_this_attempt_s_pace_over_what_is_left():
+    """The ETA of a job resumed from a checkpoint counts only what this attempt did: resumed at half
+    way (the checkpoint's stages done), 60 % after 100 s leaves 40 % at 10 % per 100 s, 400 s. (Its
+    elapsed time over the run's progress, as until 2026-12-14, read 100 x 0.4 / 0.6 = 67 s.)"""
+    from worker.execute import RemainingTime
+    resumed = RemainingTime()
+    assert resumed(0.5, 1000.0) is None              # the first report: no pace yet
+    assert resumed(0.502, 1002.0) is None            # under 1 % made
+    assert resumed(0.6, 1100.0) == pytest.approx(400.0)
+    assert resumed(1.0, 1500.0) == 0.0
+    fresh = RemainingTime()
+    fresh(0.0, 0.0)
+    assert fresh(0.25, 30.0) == pytest.approx(90.0)

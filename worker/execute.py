@@ -48,6 +48,27 @@ def job_threads(numba_threads, concurrent_jobs, cpus, max_threads=None):
     return threads if max_threads is None else min(threads, max_threads)
 
 
+class RemainingTime:
+    """A job's ETA from its progress: this attempt's pace since its first report, over what is left.
+
+    An attempt that resumes from a checkpoint starts part-way through the run. Its elapsed time over
+    the run's progress (the estimate until 2026-12-14) credited it with the earlier attempts' work: a
+    job resumed at half way read an ETA 6x short after a tenth more. Here only the progress made since
+    this attempt's first report counts, over the time it took; the setup before that report (the
+    scene, numba's compiled kernels) is not the run's pace either. None until 1 % has been made.
+    """
+
+    def __init__(self):
+        self.first = None      # (progress, time) of the first report
+
+    def __call__(self, progress, t):
+        if self.first is None:
+            self.first = (progress, t)
+        progress0, t0 = self.first
+        made = progress - progress0
+        return (t - t0) * (1.0 - progress) / made if made >= 0.01 else None
+
+
 def thread_budget_warning(numba_threads, concurrent_jobs, cpus, max_threads=None):
     """None, or what is wrong with running ``concurrent_jobs`` jobs on ``job_threads`` threads each on
     ``cpus`` CPUs (more busy threads than CPUs) and what to set instead."""
@@ -145,13 +166,15 @@ def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
         return False
 
     n_stages = len(spec.protocol)
+    remaining_time = RemainingTime()
 
     def progress(stage, fraction, message):
         t = time.monotonic()
+        overall = (stage + fraction) / n_stages
+        eta_s = remaining_time(overall, t)
         if t - state["last"] < settings.progress_every_s and fraction < 1.0:
             return answer()
         state["last"] = t
-        overall = (stage + fraction) / n_stages
         elapsed = t - started
         with catalog.session() as s, s.begin():
             job = s.get(Job, job_id, with_for_update=True)
@@ -161,7 +184,7 @@ def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
             job.progress = round(100.0 * overall, 2)
             job.stage = f"{stage + 1}/{n_stages} {spec.protocol[stage].kind}"
             job.message = message
-            job.eta_s = elapsed * (1.0 - overall) / overall if overall > 0.01 else None
+            job.eta_s = eta_s
             job.updated = now()
             state["cancel"] = bool(job.cancel_requested)
         if elapsed > settings.max_wall_clock_s:
