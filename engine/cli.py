@@ -2,6 +2,7 @@
 import argparse
 import json
 import math
+import os
 import signal
 import sys
 
@@ -44,26 +45,45 @@ def _validate(args):
 
 
 class _ProgressBar:
-    """tqdm bar over the whole protocol: stage i of n at fraction f is (i + f) / n of the run."""
+    """tqdm bar over the whole protocol: stage i of n at fraction f is (i + f) / n of the run.
+
+    The bar starts at the run's first report, where a run resumed from a checkpoint already stands
+    part-way (tqdm's ``initial``): its ETA is then this run's pace, not the earlier run's work over
+    this run's minutes."""
 
     def __init__(self, spec, enabled=True):
-        from tqdm import tqdm
-
         self.kinds = [s.kind for s in spec.protocol]
-        self.bar = tqdm(total=1000, disable=not enabled, unit="‰", file=sys.stderr,
-                        bar_format="{l_bar}{bar}| {elapsed}<{remaining}")
+        self.enabled = enabled
+        self.bar = None
         self.stop = False
 
     def __call__(self, stage, fraction, message):
         n = len(self.kinds)
         target = int(1000 * (stage + fraction) / n)
+        if self.bar is None:
+            from tqdm import tqdm
+            self.bar = tqdm(total=1000, initial=target, disable=not self.enabled, unit="‰", file=sys.stderr,
+                            bar_format="{l_bar}{bar}| {elapsed}<{remaining}")
         if target > self.bar.n:
             self.bar.update(target - self.bar.n)
         self.bar.set_description_str(f"stage {stage + 1}/{n} {self.kinds[stage]}: {message}"[:60])
         return self.stop
 
     def close(self):
-        self.bar.close()
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _make_folder_of(path):
+    """None once the folder of ``path`` exists and this user can write to it, else what is wrong."""
+    folder = os.path.dirname(os.path.abspath(path))
+    try:
+        os.makedirs(folder, exist_ok=True)
+    except OSError as err:
+        return f"cannot make the folder {folder}: {err.strerror}"
+    if not os.access(folder, os.W_OK):
+        return f"{folder} is not a folder this user can write to"
+    return None
 
 
 def _run(args):
@@ -76,6 +96,30 @@ def _run(args):
     if args.output and not args.output.endswith((".h5", ".hdf5")):
         print("-o: the result file must end in .h5 or .hdf5", file=sys.stderr)
         return 2
+    checkpoint = args.checkpoint
+    if checkpoint is not None:
+        if args.output and os.path.abspath(checkpoint) == os.path.abspath(args.output):
+            print("--checkpoint: must not be the result file (-o)", file=sys.stderr)
+            return 2
+        if not math.isfinite(args.checkpoint_every_s) or args.checkpoint_every_s < 0:
+            print(f"--checkpoint-every-s: must be a number of seconds >= 0 (got {args.checkpoint_every_s})",
+                  file=sys.stderr)
+            return 2
+        if os.path.exists(checkpoint):
+            from .errors import CheckpointError
+            from .results import check_checkpoint
+            try:
+                check_checkpoint(checkpoint, spec)
+            except CheckpointError as err:
+                print(f"--checkpoint: {err}", file=sys.stderr)
+                return 2
+            print(f"resuming from the checkpoint {checkpoint}", file=sys.stderr)
+    # The folders are made now: a run must not find out at its end, hours on, that it cannot write.
+    for option, path in (("-o", args.output), ("--checkpoint", checkpoint)):
+        problem = path and _make_folder_of(path)
+        if problem:
+            print(f"{option}: {problem}", file=sys.stderr)
+            return 2
     for advice in spec.advisories():
         print(f"advice: {advice}", file=sys.stderr)
     bar = _ProgressBar(spec, enabled=not args.quiet)
@@ -86,7 +130,8 @@ def _run(args):
     # Ctrl-C, and SIGTERM (kill, docker stop, a batch scheduler's time limit): both keep what was computed.
     previous = {sig: signal.signal(sig, on_stop_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        outcome = run_spec(spec, output=args.output, progress=bar)
+        outcome = run_spec(spec, output=args.output, progress=bar, checkpoint=checkpoint,
+                           checkpoint_every_s=args.checkpoint_every_s)
     except TimeStepError as err:
         print(f"\nnumerics.dt: {err}", file=sys.stderr)
         return 2
@@ -97,6 +142,12 @@ def _run(args):
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         bar.close()
+    if checkpoint is not None and os.path.exists(checkpoint):
+        if outcome.summary["status"] == "completed":
+            os.unlink(checkpoint)      # done: a rerun of the command starts afresh
+        else:
+            print(f"the checkpoint {checkpoint} holds the run up to its last save: the same command "
+                  "resumes from it", file=sys.stderr)
     _print_summary(outcome.summary, outcome.paths, as_json=args.json)
     return {"completed": 0, "cancelled": 130, "failed": 3}[outcome.summary["status"]]
 
@@ -183,6 +234,13 @@ def build_parser():
     run.add_argument("-o", "--output", help="result file, .h5")
     run.add_argument("--json", action="store_true", help="print the summary as JSON")
     run.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    run.add_argument("--checkpoint", metavar="PATH", help="save the run's whole state here (atomically) "
+                     "after every stage, and inside deposit, compress and unload stages after the first "
+                     "increment every --checkpoint-every-s; a run that finds the file resumes from it and "
+                     "ends bitwise where an uninterrupted run would (the file must come from the same "
+                     "spec); removed once the run completes, kept when it is stopped or fails")
+    run.add_argument("--checkpoint-every-s", type=float, default=300.0, metavar="SECONDS",
+                     help="seconds between checkpoints inside a stage (default 300; 0: every increment)")
     run.set_defaults(func=_run)
     show = sub.add_parser("show", help="summary of a result file")
     show.add_argument("result")

@@ -14,3 +14,7 @@ class StabilityError(RuntimeError):
 
 class TimeStepError(ValueError):
     """A requested time step is above the stable limit."""
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be resumed from: unreadable, or written by another spec."""

@@ -28,6 +28,7 @@ import h5py
 import numpy as np
 
 from . import __version__
+from .errors import CheckpointError
 
 STATE_GROUP = "state"
 
@@ -323,11 +324,24 @@ def save_checkpoint(path, spec, runner):
     atomic_write(path, write, suffix=".h5")
 
 
+def check_checkpoint(path, spec):
+    """Raise ``CheckpointError`` unless ``path`` is a checkpoint this spec can resume from."""
+    try:
+        with h5py.File(path, "r") as f:
+            written_by = f.attrs.get("spec")
+    except OSError as err:
+        raise CheckpointError(f"{path}: not a readable checkpoint ({err})") from None
+    if written_by is None:
+        raise CheckpointError(f"{path}: not a fibredem checkpoint (no spec attribute)")
+    if written_by != spec.model_dump_json():
+        raise CheckpointError(f"{path}: the checkpoint belongs to a different spec (remove it to start "
+                              "afresh)")
+
+
 def load_checkpoint(path, spec, runner):
     """Restore a ``save_checkpoint`` file into a fresh runner of the same spec."""
+    check_checkpoint(path, spec)
     with h5py.File(path, "r") as f:
-        if f.attrs["spec"] != spec.model_dump_json():
-            raise ValueError(f"{path}: the checkpoint belongs to a different spec")
         runner.sim.load_state(read_state(f[STATE_GROUP]))
         runner.stage_index = int(f.attrs["stage_index"])
         runner.stage_results = json.loads(f.attrs["stage_results"])

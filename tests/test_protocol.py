@@ -615,10 +615,12 @@ def test_a_checkpoint_from_a_machine_that_rounded_dt_differently_resumes_on_its_
 
 
 def test_cli_run_show_plot(tmp_path):
+    """run, show and plot; -o in a folder that does not exist yet makes it (before the run: until
+    2026-12-14 a run found out at its end that it could not write its file, and lost it)."""
     spec = {**TINY, "protocol": [{"kind": "deposit"}], "outputs": {"plots": False}}
     path = tmp_path / "spec.json"
     path.write_text(json.dumps(spec))
-    out = tmp_path / "cli.h5"
+    out = tmp_path / "out" / "cli.h5"
     run = subprocess.run([sys.executable, "-m", "engine.cli", "run", str(path), "-o", str(out), "-q"],
                          cwd=ROOT, capture_output=True, text=True)
     assert run.returncode == 0, run.stderr
@@ -629,7 +631,7 @@ def test_cli_run_show_plot(tmp_path):
     plot = subprocess.run([sys.executable, "-m", "engine.cli", "plot", str(out)], cwd=ROOT,
                           capture_output=True, text=True)
     assert plot.returncode == 0, plot.stderr
-    assert (tmp_path / "cli_pressure.png").exists()
+    assert (tmp_path / "out" / "cli_pressure.png").exists()
 
 
 def test_cli_run_stopped_by_sigterm_keeps_what_it_computed(tmp_path):
@@ -665,6 +667,82 @@ def test_cli_run_stopped_by_sigterm_keeps_what_it_computed(tmp_path):
     assert summary["status"] == "cancelled" and summary["stages"][0]["kind"] == "deposit"
     assert curves["stage"][0] == 0 and summary["settled_svf"] > 0
     assert not list(tmp_path.glob(".tmp-*"))
+
+
+def test_cli_run_with_a_checkpoint_resumes_where_it_was_stopped(tmp_path):
+    """``fibredem run --checkpoint PATH``: stopped by SIGTERM in its second stage, a run keeps the
+    checkpoint its first stage saved; the same command resumes from it, ends bitwise where an
+    uninterrupted run ends and removes the checkpoint. A checkpoint of another spec is refused with an
+    error that names the option, and nothing runs."""
+    import signal
+    import threading
+
+    fibre = {"centres": [[k * 18e-6, 0.0, 5e-4] for k in range(20)],
+             "constraints": [{"spheres": [0], "clamp": True}]}
+    spec = {"box": {"length": [1e-3, 1e-3, 1e-3], "periodic": [False, False, False]},
+            "network": {"kind": "explicit", "fibres": [fibre]},
+            "body": {"gravity": [0.0, 0.0, -9.81], "damping": 1e-7},
+            "protocol": [{"kind": "run", "steps": 100_000}, {"kind": "run", "steps": 1_000_000}],
+            "numerics": {"chunk_steps": 5000}, "outputs": {"plots": False}}
+    path = tmp_path / "spec.json"
+    path.write_text(json.dumps(spec))
+    out, checkpoint = tmp_path / "cantilever.h5", tmp_path / "cantilever.ckpt.h5"
+    command = [sys.executable, "-m", "engine.cli", "run", str(path), "-o", str(out), "--checkpoint",
+               str(checkpoint)]
+    proc = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    in_second_stage = threading.Event()
+    seen = []
+
+    def watch():
+        for chunk in iter(lambda: proc.stderr.read(64), ""):
+            seen.append(chunk)
+            if "stage 2/2" in "".join(seen[-3:]):
+                in_second_stage.set()
+
+    threading.Thread(target=watch, daemon=True).start()
+    try:
+        assert in_second_stage.wait(timeout=300), "".join(seen)[-500:]
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=120) == 130
+    finally:
+        proc.kill()
+    assert read_summary(out)[0]["status"] == "cancelled"
+    with h5py.File(checkpoint) as f:
+        assert f.attrs["stage_index"] == 1
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({**spec, "seed": 7}))
+    refused = subprocess.run([sys.executable, "-m", "engine.cli", "run", str(other), "--checkpoint",
+                              str(checkpoint)], cwd=ROOT, capture_output=True, text=True)
+    assert refused.returncode == 2
+    assert refused.stderr.startswith(f"--checkpoint: {checkpoint}: the checkpoint belongs to a different spec")
+    resumed = subprocess.run(command + ["-q"], cwd=ROOT, capture_output=True, text=True)
+    assert resumed.returncode == 0, resumed.stderr
+    assert f"resuming from the checkpoint {checkpoint}" in resumed.stderr
+    assert not checkpoint.exists() and not list(tmp_path.glob(".tmp-*"))
+    whole = run_spec(Spec.model_validate(spec))
+    summary, _, curves = read_summary(out)
+    assert summary["status"] == "completed" and summary["steps"] == whole.sim.step == 1_100_000
+    with h5py.File(out) as f:
+        assert np.array_equal(read_state(f["state"])["particles/position"], whole.sim.particles.position)
+
+
+@pytest.mark.parametrize("options, message", [
+    (["--checkpoint", "{tmp}/spec.json/run.ckpt.h5"], "--checkpoint: cannot make the folder {tmp}/spec.json: "),
+    (["-o", "{tmp}/spec.json/out.h5"], "-o: cannot make the folder {tmp}/spec.json: "),
+    (["--checkpoint", "{tmp}/run.ckpt.h5", "--checkpoint-every-s", "-1"],
+     "--checkpoint-every-s: must be a number of seconds >= 0 (got -1.0)"),
+    (["--checkpoint", "{tmp}/out.h5", "-o", "{tmp}/out.h5"], "--checkpoint: must not be the result file (-o)"),
+    (["--checkpoint", "{tmp}/spec.json"], "--checkpoint: {tmp}/spec.json: not a readable checkpoint"),
+])
+def test_cli_run_refuses_a_bad_output_or_checkpoint_option_before_it_runs(tmp_path, capsys, options, message):
+    from engine.cli import main
+
+    path = tmp_path / "spec.json"
+    path.write_text(json.dumps({**TINY, "protocol": [{"kind": "deposit"}]}))
+    tmp = str(tmp_path)
+    assert main(["run", str(path)] + [o.format(tmp=tmp) for o in options]) == 2
+    assert capsys.readouterr().err.startswith(message.format(tmp=tmp))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["spec.json"]
 
 
 @pytest.mark.parametrize("change, message", [
