@@ -122,6 +122,8 @@ def _run(args):
             return 2
     for advice in spec.advisories():
         print(f"advice: {advice}", file=sys.stderr)
+    if not args.output:
+        print("advice: no -o: the summary is printed at the end and nothing is saved", file=sys.stderr)
     bar = _ProgressBar(spec, enabled=not args.quiet)
 
     def on_stop_signal(signum, frame):

@@ -745,6 +745,19 @@ def test_cli_run_refuses_a_bad_output_or_checkpoint_option_before_it_runs(tmp_pa
     assert sorted(p.name for p in tmp_path.iterdir()) == ["spec.json"]
 
 
+def test_cli_run_without_an_output_says_that_nothing_is_saved(tmp_path, capsys):
+    from engine.cli import main
+
+    spec = json.loads((ROOT / "examples" / "cantilever.json").read_text())
+    spec["protocol"] = [{"kind": "run", "steps": 10}]
+    path = tmp_path / "spec.json"
+    path.write_text(json.dumps(spec))
+    assert main(["run", str(path), "-q"]) == 0
+    assert "advice: no -o: the summary is printed at the end and nothing is saved" in capsys.readouterr().err
+    assert main(["run", str(path), "-q", "-o", str(tmp_path / "out.h5")]) == 0
+    assert "no -o" not in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("change, message", [
     ({"protocol": [{"kind": "compress", "target_svf": 0.2, "target_pressure": 100}]},
      "exactly one of target_svf, target_strain, target_pressure"),
