@@ -145,8 +145,11 @@ def _run(args):
             signal.signal(sig, handler)
         bar.close()
     if checkpoint is not None and os.path.exists(checkpoint):
-        if outcome.summary["status"] == "completed":
-            os.unlink(checkpoint)      # done: a rerun of the command starts afresh
+        if outcome.summary["status"] == "completed" and args.output:
+            os.unlink(checkpoint)      # done and saved: a rerun of the command starts afresh
+        elif outcome.summary["status"] == "completed":
+            print(f"the checkpoint {checkpoint} holds the completed run's final state, the only copy "
+                  "without -o", file=sys.stderr)
         else:
             print(f"the checkpoint {checkpoint} holds the run up to its last save: the same command "
                   "resumes from it", file=sys.stderr)
@@ -240,7 +243,7 @@ def build_parser():
                      "after every stage, and inside deposit, compress and unload stages after the first "
                      "increment every --checkpoint-every-s; a run that finds the file resumes from it and "
                      "ends bitwise where an uninterrupted run would (the file must come from the same "
-                     "spec); removed once the run completes, kept when it is stopped or fails")
+                     "spec); removed once the run completes and its -o file is written, kept otherwise")
     run.add_argument("--checkpoint-every-s", type=float, default=300.0, metavar="SECONDS",
                      help="seconds between checkpoints inside a stage (default 300; 0: every increment)")
     run.set_defaults(func=_run)

@@ -756,6 +756,10 @@ def test_cli_run_without_an_output_says_that_nothing_is_saved(tmp_path, capsys):
     assert "advice: no -o: the summary is printed at the end and nothing is saved" in capsys.readouterr().err
     assert main(["run", str(path), "-q", "-o", str(tmp_path / "out.h5")]) == 0
     assert "no -o" not in capsys.readouterr().err
+    # Without -o a completed run's checkpoint is its only copy: it stays.
+    checkpoint = tmp_path / "run.ckpt.h5"
+    assert main(["run", str(path), "-q", "--checkpoint", str(checkpoint)]) == 0
+    assert checkpoint.exists() and "the only copy without -o" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("change, message", [
