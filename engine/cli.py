@@ -161,7 +161,7 @@ def _print_summary(summary, paths=None, as_json=False):
     if as_json:
         print(json.dumps({"summary": summary, "files": paths or {}}, indent=2))
         return
-    keys = ("status", "reason", "spheres", "fibres", "steps", "simulated_time_s", "dt_s", "wall_clock_s",
+    keys = ("status", "reason", "spheres", "fibres", "steps", "steps_computed", "simulated_time_s", "dt_s", "wall_clock_s",
             "sphere_steps_per_s", "settled_svf", "deposited_contacts_per_fibre",
             "deposited_sphere_contacts_per_fibre", "deposited_toll_contacts_per_fibre",
             "deposited_svf_around_fibres", "deposited_toll_contacts_per_fibre_around", "unloaded_svf",

@@ -219,6 +219,11 @@ class ProtocolRunner:
         self.inertia = float(np.mean(sim.particles.inertia)) if scene.n_spheres else 0.0
         self.stage_index = 0
         self.increment = 0
+        # The run's own work, for its rate: a result network's clock counts on from the earlier run's
+        # steps, and a run resumed from a checkpoint brings the wall clock its earlier runs took to
+        # get there (engine.results.save_checkpoint).
+        self.first_step = sim.step
+        self.earlier_wall_clock_s = 0.0
         self.started = time.perf_counter()
         self.stage_fraction = 0.0
         self.stage_message = ""
@@ -235,6 +240,11 @@ class ProtocolRunner:
         self._suspend_requested = False
 
     # -- plumbing ----------------------------------------------------------------------------------
+    def wall_clock_s(self):
+        """Wall clock of the run so far: since ``started``, plus what earlier runs took to reach the
+        checkpoint this one resumed from."""
+        return self.earlier_wall_clock_s + time.perf_counter() - self.started
+
     def tick(self, fraction, message=""):
         """Report the stage's progress, which never goes back within a stage: the measures the stages
         read it from can (a relaxed pressure falls back a little between rows, a settle's kinetic

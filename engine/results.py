@@ -312,6 +312,8 @@ def save_checkpoint(path, spec, runner):
             f.attrs["stage_index"] = runner.stage_index
             f.attrs["stage_results"] = _json_attr(runner.stage_results)
             f.attrs["stage_state"] = _json_attr(runner.stage_state)
+            f.attrs["first_step"] = runner.first_step
+            f.attrs["wall_clock_s"] = runner.wall_clock_s()
             write_state(f.create_group(STATE_GROUP), runner.sim.state())
             rows = f.create_group("rows")
             for k, v in runner.recorder.columns().items():
@@ -346,6 +348,9 @@ def load_checkpoint(path, spec, runner):
         runner.stage_index = int(f.attrs["stage_index"])
         runner.stage_results = json.loads(f.attrs["stage_results"])
         runner._resume_state = json.loads(f.attrs["stage_state"]) if "stage_state" in f.attrs else None
+        # (A checkpoint from before these were kept: the rate of this run's own steps and time.)
+        runner.first_step = int(f.attrs.get("first_step", runner.sim.step))
+        runner.earlier_wall_clock_s = float(f.attrs.get("wall_clock_s", 0.0))
         for k in runner.recorder.rows:
             runner.recorder.rows[k] = list(f["rows"][k][()])
         runner.recorder.snapshots = [(int(d.attrs["step"]), float(d.attrs["time"]), d[()])

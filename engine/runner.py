@@ -57,7 +57,7 @@ def run_spec(spec: Spec, output=None, progress=None, plots=None, checkpoint=None
         runner.on_stage_end = lambda r: save_checkpoint(checkpoint, spec, r)
         runner.on_checkpoint = runner.on_stage_end
         runner.checkpoint_every_s = checkpoint_every_s
-    started = time.perf_counter()
+    runner.started = time.perf_counter()
     status, reason = "completed", None
     try:
         runner.run()
@@ -67,7 +67,7 @@ def run_spec(spec: Spec, output=None, progress=None, plots=None, checkpoint=None
         status, reason = "suspended", str(why)
     except StabilityError as err:
         status, reason = "failed", str(err)
-    wall = time.perf_counter() - started
+    wall = runner.wall_clock_s()
     summary = summary_of(spec, scene, sim, runner, status, reason, wall)
     paths = {}
     if output is not None and status != "suspended":
@@ -92,12 +92,14 @@ def summary_of(spec, scene, sim, runner, status, reason, wall_clock_s):
         "spheres": scene.n_spheres,
         "fibres": runner.geometry.n_fibres,
         "steps": sim.step,
+        "steps_computed": sim.step - runner.first_step,
         "simulated_time_s": sim.time,
         "dt_s": sim.dt,
         "critical_dt_s": sim.critical_dt,
         "critical_dt_limited_by": sim.critical_dt_limit,
         "wall_clock_s": wall_clock_s,
-        "sphere_steps_per_s": scene.n_spheres * sim.step / wall_clock_s if wall_clock_s > 0 else None,
+        "sphere_steps_per_s": (scene.n_spheres * (sim.step - runner.first_step) / wall_clock_s
+                               if wall_clock_s > 0 else None),
         "numerics_preset": spec.numerics.preset,
         "numerics_preset_measured": PRESETS[spec.numerics.preset]["measured"] if spec.numerics.preset else None,
         "mass_scaling": spec.numerics.mass_scaling,

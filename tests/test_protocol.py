@@ -560,6 +560,11 @@ def test_a_result_network_takes_this_specs_material_and_mass_scaling(tiny_run):
     assert sim.law.friction == 0.0
     again = run_spec(follow)
     assert again.summary["status"] == "completed", again.summary["reason"]
+    # Its clock counts on from the earlier run's steps; its rate is of its own 3000 (until 2026-12-14
+    # it divided all of them by its own wall clock).
+    s = again.summary
+    assert s["steps"] == outcome.sim.step + 3000 and s["steps_computed"] == 3000
+    assert s["sphere_steps_per_s"] == pytest.approx(s["spheres"] * 3000 / s["wall_clock_s"], rel=1e-12)
 
 
 def test_a_checkpoint_resumes_bitwise(tmp_path):
@@ -814,11 +819,16 @@ def test_a_run_resumed_from_a_mid_stage_checkpoint_matches_an_uninterrupted_run(
     assert first.summary["status"] == "cancelled"
     with h5py.File(checkpoint) as f:
         state = json.loads(f.attrs["stage_state"])
+        earlier_s = float(f.attrs["wall_clock_s"])
     assert state is not None and state["fraction"] > 0.0      # a mid-stage checkpoint
     reports = []
     resumed = run_spec(spec, checkpoint=str(checkpoint), plots=False,
                        progress=lambda stage, fraction, message: reports.append((stage, fraction, message)))
     assert resumed.summary["status"] == "completed"
+    # Its wall clock and rate take in the first run's time to the checkpoint, as its steps do.
+    assert 0.0 < earlier_s < first.summary["wall_clock_s"]
+    assert resumed.runner.earlier_wall_clock_s == earlier_s < resumed.summary["wall_clock_s"]
+    assert resumed.summary["steps_computed"] == whole.sim.step
     # Its progress goes on from where the checkpoint left it, and never goes back.
     assert reports[0] == (1, state["fraction"], "compress resumed")
     compressing = [f for stage, f, _ in reports if stage == 1]
