@@ -60,13 +60,14 @@ class _ProgressBar:
     def __call__(self, stage, fraction, message):
         n = len(self.kinds)
         target = int(1000 * (stage + fraction) / n)
+        description = f"stage {stage + 1}/{n} {self.kinds[stage]}: {message}"[:60]
         if self.bar is None:
             from tqdm import tqdm
-            self.bar = tqdm(total=1000, initial=target, disable=not self.enabled, unit="‰", file=sys.stderr,
-                            bar_format="{l_bar}{bar}| {elapsed}<{remaining}")
+            self.bar = tqdm(total=1000, initial=target, desc=description, disable=not self.enabled, unit="‰",
+                            file=sys.stderr, bar_format="{l_bar}{bar}| {elapsed}<{remaining}")
         if target > self.bar.n:
             self.bar.update(target - self.bar.n)
-        self.bar.set_description_str(f"stage {stage + 1}/{n} {self.kinds[stage]}: {message}"[:60])
+        self.bar.set_description_str(description)
         return self.stop
 
     def close(self):
