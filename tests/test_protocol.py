@@ -639,61 +639,12 @@ def test_cli_run_show_plot(tmp_path):
     assert (tmp_path / "out" / "cli_pressure.png").exists()
 
 
-def test_cli_run_stopped_by_sigterm_keeps_what_it_computed(tmp_path):
-    """kill / docker stop send SIGTERM: the run stops after its current chunk, exits 130 (cancelled)
-    and writes its file with the rows recorded so far (here the deposit's), never a partial file."""
+def _stop_cli_run_in_its_second_stage(command):
+    """Start ``command`` (a two-stage ``fibredem run`` with its progress bar), send it SIGTERM once
+    the bar shows the second stage, and check that it exits 130 (cancelled)."""
     import signal
     import threading
 
-    spec = {**TINY, "protocol": [{"kind": "deposit"}, {"kind": "run", "steps": 10**9}],
-            "outputs": {"plots": False}}
-    path = tmp_path / "spec.json"
-    path.write_text(json.dumps(spec))
-    out = tmp_path / "term.h5"
-    proc = subprocess.Popen([sys.executable, "-m", "engine.cli", "run", str(path), "-o", str(out)], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    in_second_stage = threading.Event()
-    seen = []
-
-    def watch():
-        for chunk in iter(lambda: proc.stderr.read(64), ""):
-            seen.append(chunk)
-            if "stage 2/2" in "".join(seen[-3:]):
-                in_second_stage.set()
-
-    threading.Thread(target=watch, daemon=True).start()
-    try:
-        assert in_second_stage.wait(timeout=300), "".join(seen)[-500:]
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=120) == 130
-    finally:
-        proc.kill()
-    summary, _, curves = read_summary(out)
-    assert summary["status"] == "cancelled" and summary["stages"][0]["kind"] == "deposit"
-    assert curves["stage"][0] == 0 and summary["settled_svf"] > 0
-    assert not list(tmp_path.glob(".tmp-*"))
-
-
-def test_cli_run_with_a_checkpoint_resumes_where_it_was_stopped(tmp_path):
-    """``fibredem run --checkpoint PATH``: stopped by SIGTERM in its second stage, a run keeps the
-    checkpoint its first stage saved; the same command resumes from it, ends bitwise where an
-    uninterrupted run ends and removes the checkpoint. A checkpoint of another spec is refused with an
-    error that names the option, and nothing runs."""
-    import signal
-    import threading
-
-    fibre = {"centres": [[k * 18e-6, 0.0, 5e-4] for k in range(20)],
-             "constraints": [{"spheres": [0], "clamp": True}]}
-    spec = {"box": {"length": [1e-3, 1e-3, 1e-3], "periodic": [False, False, False]},
-            "network": {"kind": "explicit", "fibres": [fibre]},
-            "body": {"gravity": [0.0, 0.0, -9.81], "damping": 1e-7},
-            "protocol": [{"kind": "run", "steps": 100_000}, {"kind": "run", "steps": 1_000_000}],
-            "numerics": {"chunk_steps": 5000}, "outputs": {"plots": False}}
-    path = tmp_path / "spec.json"
-    path.write_text(json.dumps(spec))
-    out, checkpoint = tmp_path / "cantilever.h5", tmp_path / "cantilever.ckpt.h5"
-    command = [sys.executable, "-m", "engine.cli", "run", str(path), "-o", str(out), "--checkpoint",
-               str(checkpoint)]
     proc = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     in_second_stage = threading.Event()
     seen = []
@@ -711,6 +662,41 @@ def test_cli_run_with_a_checkpoint_resumes_where_it_was_stopped(tmp_path):
         assert proc.wait(timeout=120) == 130
     finally:
         proc.kill()
+
+
+def test_cli_run_stopped_by_sigterm_keeps_what_it_computed(tmp_path):
+    """kill / docker stop send SIGTERM: the run stops after its current chunk, exits 130 (cancelled)
+    and writes its file with the rows recorded so far (here the deposit's), never a partial file."""
+    spec = {**TINY, "protocol": [{"kind": "deposit"}, {"kind": "run", "steps": 10**9}],
+            "outputs": {"plots": False}}
+    path = tmp_path / "spec.json"
+    path.write_text(json.dumps(spec))
+    out = tmp_path / "term.h5"
+    _stop_cli_run_in_its_second_stage([sys.executable, "-m", "engine.cli", "run", str(path), "-o", str(out)])
+    summary, _, curves = read_summary(out)
+    assert summary["status"] == "cancelled" and summary["stages"][0]["kind"] == "deposit"
+    assert curves["stage"][0] == 0 and summary["settled_svf"] > 0
+    assert not list(tmp_path.glob(".tmp-*"))
+
+
+def test_cli_run_with_a_checkpoint_resumes_where_it_was_stopped(tmp_path):
+    """``fibredem run --checkpoint PATH``: stopped by SIGTERM in its second stage, a run keeps the
+    checkpoint its first stage saved; the same command resumes from it, ends bitwise where an
+    uninterrupted run ends and removes the checkpoint. A checkpoint of another spec is refused with an
+    error that names the option, and nothing runs."""
+    fibre = {"centres": [[k * 18e-6, 0.0, 5e-4] for k in range(20)],
+             "constraints": [{"spheres": [0], "clamp": True}]}
+    spec = {"box": {"length": [1e-3, 1e-3, 1e-3], "periodic": [False, False, False]},
+            "network": {"kind": "explicit", "fibres": [fibre]},
+            "body": {"gravity": [0.0, 0.0, -9.81], "damping": 1e-7},
+            "protocol": [{"kind": "run", "steps": 100_000}, {"kind": "run", "steps": 1_000_000}],
+            "numerics": {"chunk_steps": 5000}, "outputs": {"plots": False}}
+    path = tmp_path / "spec.json"
+    path.write_text(json.dumps(spec))
+    out, checkpoint = tmp_path / "cantilever.h5", tmp_path / "cantilever.ckpt.h5"
+    command = [sys.executable, "-m", "engine.cli", "run", str(path), "-o", str(out), "--checkpoint",
+               str(checkpoint)]
+    _stop_cli_run_in_its_second_stage(command)
     assert read_summary(out)[0]["status"] == "cancelled"
     with h5py.File(checkpoint) as f:
         assert f.attrs["stage_index"] == 1
