@@ -7,7 +7,6 @@ reason in its summary), atomically. A suspension (``protocol.SUSPEND``) writes n
 is not over, and its checkpoint holds everything; status ``suspended``.
 """
 import os
-import time
 
 from . import __version__
 from .analysis import summarize
@@ -57,7 +56,6 @@ def run_spec(spec: Spec, output=None, progress=None, plots=None, checkpoint=None
         runner.on_stage_end = lambda r: save_checkpoint(checkpoint, spec, r)
         runner.on_checkpoint = runner.on_stage_end
         runner.checkpoint_every_s = checkpoint_every_s
-    runner.started = time.perf_counter()
     status, reason = "completed", None
     try:
         runner.run()
@@ -83,6 +81,7 @@ def run_spec(spec: Spec, output=None, progress=None, plots=None, checkpoint=None
 
 def summary_of(spec, scene, sim, runner, status, reason, wall_clock_s):
     columns = runner.recorder.columns()
+    computed = sim.step - runner.first_step
     summary = summarize(columns, runner.stage_results, runner.geometry.aspect_ratio)
     summary.update({
         "status": status,
@@ -92,14 +91,13 @@ def summary_of(spec, scene, sim, runner, status, reason, wall_clock_s):
         "spheres": scene.n_spheres,
         "fibres": runner.geometry.n_fibres,
         "steps": sim.step,
-        "steps_computed": sim.step - runner.first_step,
+        "steps_computed": computed,
         "simulated_time_s": sim.time,
         "dt_s": sim.dt,
         "critical_dt_s": sim.critical_dt,
         "critical_dt_limited_by": sim.critical_dt_limit,
         "wall_clock_s": wall_clock_s,
-        "sphere_steps_per_s": (scene.n_spheres * (sim.step - runner.first_step) / wall_clock_s
-                               if wall_clock_s > 0 else None),
+        "sphere_steps_per_s": scene.n_spheres * computed / wall_clock_s if wall_clock_s > 0 else None,
         "numerics_preset": spec.numerics.preset,
         "numerics_preset_measured": PRESETS[spec.numerics.preset]["measured"] if spec.numerics.preset else None,
         "mass_scaling": spec.numerics.mass_scaling,
