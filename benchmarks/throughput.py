@@ -15,7 +15,17 @@ Cases (each in its own process, so that peak memory and the thread count are cle
   thesis-330000 the thesis' network size, 3000 fibres x 110 spheres (1.98 mm), same areal density.
   result:PATH   the final state of a result file, under the spec that wrote it (its parameters): a real
                 run's deposit or compressed mat, e.g. ``result:benchmarks/.cache/thesis_patch.h5`` (the
-                thesis patch at 10 kPa after its second loading). Its walls hold still; no "+" toggles.
+                thesis patch at 10 kPa after its second loading). Its walls hold still, its body forces
+                are those of the run's last step (since 2026-12-15; before, the spec's body block, which
+                leaves out the damping the protocol sets: the same cost per step); no "+" toggles.
+  result-NXxNY:PATH  the same state tiled NX x NY times in x and y (``result-4x4:PATH``: the 2.5 mm
+                thesis patch as the thesis' 1 cm^2 network, 330,880 spheres): the rate of a real mat's
+                contacts at a size whose arrays no longer fit the cache. Every copy is the file's state,
+                its fibres joined across the tile boundaries, its pair list built for the larger box;
+                ``result-1x1:PATH`` is the untiled state built the same way, the baseline to compare it
+                with. These cases run as many steps per window as the untiled state would (not fewer
+                with size): a state's pair-list rebuilds come in bursts, and windows of other lengths
+                would sample other parts of them.
 A case name may carry feature toggles after "+" (OPTIONS), e.g. ``dilute-11200+nofriction``: the cost of
 a feature is the difference to the plain case measured in the same invocation.
 Prints a table, then one JSON line per case. Medians of ``--repeats`` timed windows; larger cases run
@@ -66,12 +76,31 @@ def layout(case):
     return n_fibres, per, 1.512e-3 * math.sqrt(n_fibres * per / 11200)
 
 
+def _result_case(case):
+    """(path, tiles in x, tiles in y) of a ``result:PATH`` or ``result-NXxNY:PATH`` case, else None.
+    Plain ``result:`` is (path, 0, 0): the file's state as it is, pair list and contact history included."""
+    if not case.startswith("result"):
+        return None
+    head, sep, path = case.partition(":")
+    if not sep or not path:
+        raise SystemExit(f"case {case!r}: give the result file as result:PATH or result-NXxNY:PATH")
+    if head == "result":
+        return path, 0, 0
+    tiles = head[len("result-"):].split("x") if head.startswith("result-") else []
+    if len(tiles) != 2 or not all(t.isdigit() and int(t) >= 1 for t in tiles):
+        raise SystemExit(f"case {case!r}: the tiling must read result-NXxNY:PATH with whole NX, NY >= 1 "
+                         f"(e.g. result-4x4:PATH)")
+    return path, int(tiles[0]), int(tiles[1])
+
+
 def case_spheres(case):
-    """Sphere count of a case (read from the file for result:PATH)."""
-    if case.startswith("result:"):
+    """Sphere count of a case (read from the file for result cases)."""
+    result = _result_case(case)
+    if result is not None:
         import h5py
-        with h5py.File(case[len("result:"):], "r") as f:
-            return int(f["particles/fibres/radius"].shape[0])
+        path, nx, ny = result
+        with h5py.File(path, "r") as f:
+            return int(f["particles/fibres/radius"].shape[0]) * max(nx, 1) * max(ny, 1)
     return math.prod(layout(case.split("+")[0])[:2])
 
 
@@ -87,17 +116,119 @@ def _result_simulation(path):
     doc["network"] = {"kind": "result", "path": path}
     doc["protocol"] = [{"kind": "hold", "steps": 1}]
     _, sim = make_simulation(Spec.model_validate(doc))
+    # The body forces of the run's last step (the stage's damping, which the protocol sets), not the
+    # spec's bare body block: undamped, the compressed patch rings for longer after the load (a sphere
+    # against the top wall at up to 8 m/s) and its pair list rebuilds every 80 steps meanwhile.
+    import h5py
+    with h5py.File(path, "r") as f:
+        body = f["state/body"][()]
+    sim.set_body(gravity=body[:3], damping=body[3], angular_damping=body[4])
     sim.options = ()
     return sim
+
+
+def _tiled_simulation(path, nx, ny):
+    """The final state of a result tiled ``nx`` x ``ny`` times over a box as many times larger in x and y.
+
+    Each fibre is first made whole (each sphere placed at the minimum image of its bonded predecessor),
+    so that a fibre crossing the patch's periodic boundary continues into the next copy, as it did into
+    its own image. Positions, velocities, orientations, bond rest frames and rest lengths, the walls'
+    and the contacts' tangential springs are the file's in every copy; the pair list is built anew for
+    the larger box (``result-1x1`` builds the untiled state the same way)."""
+    import dataclasses
+
+    import numpy as np
+
+    import engine
+
+    base = _result_simulation(path)
+    scene0, ps0 = base.scene, base.particles
+    n = ps0.position.shape[0]
+    pairs = np.asarray(scene0.bond_pairs, dtype=np.int64)
+    if np.any(pairs[:, 1] != pairs[:, 0] + 1) or np.any(np.diff(pairs[:, 0]) <= 0):
+        raise SystemExit(f"{path}: bonds are not chains in sphere order; cannot make its fibres whole")
+    length = base.box_length
+    periodic = base.periodic.astype(bool)
+    whole = ps0.position.copy()
+    for i, j in pairs:
+        d = ps0.position[j] - ps0.position[i]
+        for k in range(3):
+            if periodic[k]:
+                d[k] -= length[k] * np.round(d[k] / length[k])
+        whole[j] = whole[i] + d
+    copies = [(ix, iy) for iy in range(ny) for ix in range(nx)]
+    count = len(copies)
+
+    def tiled(a):
+        return None if a is None else np.concatenate([np.asarray(a)] * count)
+
+    n_fibres = int(scene0.fibre_id.max()) + 1
+    scene = dataclasses.replace(
+        scene0,
+        position=np.concatenate([whole + np.array([ix * length[0], iy * length[1], 0.0]) for ix, iy in copies]),
+        radius=tiled(scene0.radius), index_in_fibre=tiled(scene0.index_in_fibre),
+        fibre_id=np.concatenate([scene0.fibre_id + c * n_fibres for c in range(count)]),
+        bond_pairs=np.concatenate([pairs + c * n for c in range(count)]),
+        box=engine.Box(length=(nx * length[0], ny * length[1], length[2]), periodic=tuple(scene0.box.periodic)),
+        velocity=tiled(ps0.velocity), angular_velocity=tiled(ps0.angular_velocity),
+        bond_rest_length=tiled(base.bonds.length0), initial_state=None,
+        **{k: tiled(getattr(scene0, k)) for k in ("fixed_translation", "fixed_rotation", "prescribed_velocity",
+                                                  "prescribed_angular_velocity", "applied_force",
+                                                  "applied_torque")})
+    sim = engine.Simulation(scene, dt=base.dt, skin=base.skin, max_overlap_ratio=float(base.guard_limits[0]))
+    sim.particles.orientation[:] = tiled(ps0.orientation)
+    sim.bonds.rest_qi[:] = tiled(base.bonds.rest_qi)
+    sim.bonds.rest_qj[:] = tiled(base.bonds.rest_qj)
+    if sim.wall_history is not None:
+        sim.wall_history[:] = np.concatenate([base.wall_history] * count, axis=1)
+    if sim.history is not None and base.history is not None:
+        # Each listed pair of the copies is a pair of the file's spheres (indices modulo n); its spring
+        # is the file's, negated where the copy's pair lists the two spheres the other way round (the
+        # spring is j's contact point's travel relative to i's).
+        row = {(int(i), int(j)): r for r, (i, j) in enumerate(zip(base.pairs.i, base.pairs.j))}
+        for p, (a, b) in enumerate(zip(sim.pairs.i % n, sim.pairs.j % n)):
+            r = row.get((int(a), int(b)))
+            if r is not None:
+                sim.history[p] = base.history[r]
+            else:
+                r = row.get((int(b), int(a)))
+                if r is not None:
+                    sim.history[p] = -base.history[r]
+    sim.walls.origin[:] = base.walls.origin
+    sim.body = base.body
+    sim.guard_limits[:] = base.guard_limits
+    sim.options = ()
+    return sim
+
+
+def tiling_mismatch(path, sim):
+    """Largest difference between the loads on a sphere of any copy of a tiled state and on the same
+    sphere of the file's state (``result:PATH``), over the largest load of that component. Where the tiling
+    is right that is rounding only: positions moved by whole box lengths round differently in their last
+    bit, and the stiff bonds (k_n about 5.6e4 N/m) turn that 1e-18 m into 1e-14 N against loads of
+    1e-9 N (up to 2e-6 on the thesis patch's deposit). A fibre cut at a tile boundary or a rest frame out of
+    place shows as order 1 or more (1e7 with the rest frames shuffled, tried)."""
+    import numpy as np
+
+    one = _result_simulation(path)
+    one._initial_loads()
+    sim._initial_loads()
+    n = one.particles.position.shape[0]
+    mine = np.concatenate([sim.particles.force, sim.particles.torque], axis=1).reshape(-1, n, 6)
+    ref = np.concatenate([one.particles.force, one.particles.torque], axis=1)
+    scale = np.abs(ref).max(axis=0)
+    return float((np.abs(mine - ref[None]).max(axis=(0, 1)) / np.where(scale > 0, scale, 1.0)).max())
 
 
 def build(case, friction=0.3, top_wall=None):
     import engine
 
-    if case.startswith("result:"):
+    result = _result_case(case)
+    if result is not None:
         if "+" in case:
-            raise SystemExit("result:PATH takes no '+' toggles (the state is the file's, physics its spec's)")
-        return _result_simulation(case[len("result:"):])
+            raise SystemExit("result cases take no '+' toggles (the state is the file's, physics its spec's)")
+        path, nx, ny = result
+        return _result_simulation(path) if nx == 0 else _tiled_simulation(path, nx, ny)
     case, *options = case.split("+")
     for o in options:
         if o not in OPTIONS:
@@ -202,7 +333,7 @@ def _advance(sim, steps):
             sim.particles.position.astype("float32")
 
 
-def measure(case, threads, steps, repeats):
+def measure(case, threads, steps, repeats, warmup_steps=200):
     """Runs in a child process with NUMBA_NUM_THREADS set."""
     import numpy as np
 
@@ -210,7 +341,9 @@ def measure(case, threads, steps, repeats):
 
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     sim = build(case)
-    sim.run(200)  # compile and settle
+    result = _result_case(case)
+    mismatch = tiling_mismatch(result[0], sim) if result is not None and result[1] else None
+    sim.run(warmup_steps)  # compile and settle
     n = sim.particles.position.shape[0]
     windows = []
     rebuild_seconds = []
@@ -251,7 +384,7 @@ def measure(case, threads, steps, repeats):
         "share_neighbour_search": t_neigh / total, "share_contacts": t_pairs / total,
         "share_bonds": t_bonds / total, "share_integration": rest / total,
         "contacts": sim.contacts(), "pairs_listed": int(sim.pairs.i.shape[0]), "rebuilds": sim.rebuilds,
-        "windows_s": windows,
+        "windows_s": windows, "warmup_steps": warmup_steps, "tiling_load_mismatch": mismatch,
     }
 
 
@@ -261,20 +394,28 @@ def main():
     parser.add_argument("--threads", default="1,2")
     parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--warmup-steps", type=int, default=200,
+                        help="steps run before the timed windows (compile and settle). A compressed mat's "
+                             "result state wants 2000: its pair list rebuilds in a burst over the first "
+                             "~1,500 steps after the load (on the thesis patch at 10 kPa a sphere against "
+                             "the top wall rings at up to 8 m/s until the damping calms it)")
     parser.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
-        print(json.dumps(measure(args.child[0], int(args.child[1]), args.steps, args.repeats)))
+        print(json.dumps(measure(args.child[0], int(args.child[1]), args.steps, args.repeats, args.warmup_steps)))
         return
     results = []
     for case in args.cases.split(","):
         # About the same work per window whatever the size.
         spheres = case_spheres(case)
+        if (_result_case(case) or (None, 0))[1]:
+            spheres //= math.prod(_result_case(case)[1:])
         steps = max(int(args.steps * 11200 / spheres), 50) if spheres > 11200 else args.steps
         for threads in (int(t) for t in args.threads.split(",")):
             env = dict(os.environ, NUMBA_NUM_THREADS=str(threads))
             out = subprocess.run([sys.executable, __file__, "--child", case, str(threads), "--steps", str(steps),
-                                  "--repeats", str(args.repeats)], env=env, capture_output=True, text=True)
+                                  "--repeats", str(args.repeats), "--warmup-steps", str(args.warmup_steps)],
+                                 env=env, capture_output=True, text=True)
             if out.returncode != 0:
                 sys.stderr.write(out.stderr)
                 raise SystemExit(f"case {case} on {threads} threads failed")
@@ -293,6 +434,10 @@ def main():
         if (case, 1) in by and (case, 2) in by:
             print(f"{case}: 2 threads / 1 thread = "
                   f"{by[(case, 2)]['sphere_steps_per_s'] / by[(case, 1)]['sphere_steps_per_s']:.2f}x")
+    for r in results:
+        if r["tiling_load_mismatch"] is not None:
+            print(f"{r['scene']} ({r['threads']} threads): every copy's loads are the file state's to "
+                  f"{r['tiling_load_mismatch']:.1e} of the largest load")
     for r in results:
         print(json.dumps(r))
 
