@@ -252,6 +252,33 @@ def place_fibres(sphere_counts, diameter, box_xy, z_min, z_max, orientation, sha
     return fibres
 
 
+def spatial_order(fibres, box_xy, bits=10):
+    """Order of ``fibres`` (lists of centres) along a Z-order (Morton) curve of their mean centres,
+    wrapped into the periodic box and binned on a 2^bits x 2^bits grid; fibres in one bin keep their
+    placement order.
+
+    Why: the per-sphere pass of a step gathers each sphere's contact loads through its partners'
+    indices. Placed fibres are numbered in placement order, at random over the box, so a sphere's
+    contact partners lie anywhere in memory; at the thesis' 330,000 spheres (195 MB of state) every such
+    gather misses the caches. Numbered along a space-filling curve, a fibre's neighbours sit near it in
+    memory (Morton 1966; the usual particle sort of MD codes, e.g. HOOMD-blue's SFCPack updater, Anderson
+    et al. 2008, J. Comput. Phys. 227:5342). Measured on the thesis patch at 10 kPa tiled to 1 cm^2
+    (``benchmarks/throughput.py``, docs/performance.md): steps 12-24 % faster numbered along this curve
+    than with the fibres in random order. The network is the same; only its numbering, and with it the
+    order in which loads are summed, changes.
+    """
+    box = np.asarray(box_xy, dtype=float)
+    side = 1 << bits
+    centres = np.array([np.asarray(c, dtype=float).reshape(-1, 3)[:, :2].mean(axis=0) for c in fibres]
+                       ).reshape(-1, 2)
+    cells = np.floor(np.mod(centres, box) / box * side).astype(np.int64).clip(0, side - 1)
+    key = np.zeros(len(fibres), dtype=np.int64)
+    for b in range(bits):
+        key |= ((cells[:, 0] >> b) & 1) << (2 * b)
+        key |= ((cells[:, 1] >> b) & 1) << (2 * b + 1)
+    return np.lexsort((np.arange(len(fibres)), key))
+
+
 def fibre_directions(position, bond_pairs, fibre_id, box_length, periodic):
     """Unit end-to-end vector of each fibre [nf, 3]: the sum of its bond vectors, each by minimum image,
     so a fibre that crosses a periodic boundary is measured whole."""

@@ -166,6 +166,13 @@ class GeneratedNetwork(_Strict):
     fibres: FibresSpec = FibresSpec()
     spawn_svf: float = Field(0.03, gt=0, le=0.2, description="SVF of the layer the fibres spawn in")
     clearance: float = Field(1.05, ge=1.0, le=2.0, description="closest sphere approach at spawn, in D")
+    numbering: Literal["placement", "spatial"] = Field(
+        "placement",
+        description="how the fibres are numbered: 'placement' in the order they were placed (as every "
+                    "run before 2026-12-15), 'spatial' along a space-filling curve of their centres, so "
+                    "that touching fibres sit near each other in memory: the same network and physics, "
+                    "loads summed in another order; on a dense mat of the thesis' size, whose state "
+                    "no longer fits the caches, steps 12-24 % faster (docs/performance.md)")
 
 
 class ResultNetwork(_Strict):
@@ -479,7 +486,7 @@ def build_scene(spec: Spec) -> Scene:
 
 
 def _generated_scene(spec):
-    from .network import draw_lengths, place_fibres, spheres_per_fibre
+    from .network import draw_lengths, place_fibres, spatial_order, spheres_per_fibre
 
     net = spec.network
     d = spec.material.diameter
@@ -497,6 +504,8 @@ def _generated_scene(spec):
     z_max = z_min + max(height, 2.0 * d)
     fibres = place_fibres(counts, d, (lx, ly), z_min, z_max, net.fibres.orientation, net.fibres.shape, rng,
                           clearance=net.clearance)
+    if net.numbering == "spatial":
+        fibres = [fibres[k] for k in spatial_order(fibres, (lx, ly))]
     walls = _walls(spec)
     if not walls:
         walls = [Wall(origin=(0.0, 0.0, 0.0), normal=(0.0, 0.0, 1.0)),

@@ -396,3 +396,69 @@ def test_sphere_chains_placed_at_random_touch_as_toll_counts(orientation):
     f, g = orientation_scalars(u)
     toll = toll_contacts(phi, n, f, g)
     assert 0.85 < measured / toll < 0.95
+
+
+def _patch_spec(numbering, count=60, side=2.5e-3):
+    """A small curled planar mat of the thesis' fibres (110 spheres) in a periodic patch."""
+    from engine.spec import Spec
+    return Spec.model_validate({
+        "box": {"length": [side, side, 3e-3]}, "body": {"gravity": [0.0, 0.0, -200.0]},
+        "network": {"kind": "generated", "spawn_svf": 0.03, "numbering": numbering,
+                    "fibres": {"count": count, "length": {"kind": "fixed", "value": 1.98e-3},
+                               "orientation": {"kind": "planar", "tilt": 0.2}, "shape": {"curl": 0.05}}},
+        "protocol": [{"kind": "deposit"}], "seed": 21})
+
+
+def _fibres_of(scene):
+    return [scene.position[scene.fibre_id == f] for f in range(int(scene.fibre_id.max()) + 1)]
+
+
+def test_spatial_numbering_is_the_same_network_with_neighbours_near_in_order():
+    """network.numbering = spatial renumbers the placed fibres along a Z-order curve of their centres
+    (engine.network.spatial_order): every fibre is the placement's, bit for bit, and consecutive fibres
+    lie near each other (on the thesis patch, 188 fibres, 0.26 mm apart on average against 1.37 mm in
+    placement order); 'placement' stays the default, so earlier specs and checkpoints build what they built."""
+    from engine.spec import GeneratedNetwork, build_scene
+    assert GeneratedNetwork().numbering == "placement"
+    placed = _fibres_of(build_scene(_patch_spec("placement")))
+    spatial = _fibres_of(build_scene(_patch_spec("spatial")))
+    key = lambda c: tuple(c[0])    # noqa: E731 - a fibre by its first centre
+    assert sorted(map(key, placed)) == sorted(map(key, spatial))
+    by_start = {key(c): c for c in placed}
+    for c in spatial:
+        assert np.array_equal(by_start[key(c)], c)
+    side = 2.5e-3
+
+    def mean_step(fibres):
+        centres = np.array([c[:, :2].mean(axis=0) for c in fibres])
+        d = np.diff(centres, axis=0)
+        d -= side * np.round(d / side)
+        return np.linalg.norm(d, axis=1).mean()
+    # Random order: about 0.38 side apart (mean distance of two random points on a periodic square);
+    # a Z-order curve through 60 fibres steps about side / sqrt(60) = 0.13 side.
+    assert mean_step(spatial) < 0.5 * mean_step(placed)
+
+
+def test_spatial_numbering_runs_the_same_physics():
+    """The same mat numbered either way, thrown at 3 m/s down and sideways (a velocity field of the
+    position, so each sphere gets its twin's) for 3,000 steps, until fibres touch each other and the
+    wall: every sphere ends where its twin does, to rounding (measured 6e-17 m: the loads on a sphere are
+    summed in another order where contacts gather). Tolerance 1e-14 m, 5e-10 D."""
+    import engine
+    from engine.spec import build_scene
+    runs = []
+    for numbering in ("placement", "spatial"):
+        scene = build_scene(_patch_spec(numbering, count=40))
+        p = scene.position
+        scene.velocity = np.stack([3.0 * np.sin(2 * np.pi * p[:, 1] / 2.5e-4),
+                                   3.0 * np.cos(2 * np.pi * p[:, 0] / 2.5e-4), np.full(len(p), -3.0)], axis=1)
+        sim = engine.Simulation(scene, safety_factor=0.5)
+        sim.run(3000)
+        assert sim.contacts() > 0 and sim.walls.touching.sum() > 0
+        fibres = [sim.particles.position[scene.fibre_id == f] for f in range(int(scene.fibre_id.max()) + 1)]
+        starts = [tuple(c[0]) for c in _fibres_of(scene)]
+        runs.append(dict(zip(starts, fibres)))
+    placed, spatial = runs
+    assert placed.keys() == spatial.keys()
+    worst = max(float(np.abs(placed[k] - spatial[k]).max()) for k in placed)
+    assert worst < 1e-14
