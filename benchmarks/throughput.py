@@ -23,7 +23,11 @@ Cases (each in its own process, so that peak memory and the thread count are cle
                 contacts at a size whose arrays no longer fit the cache. Every copy is the file's state,
                 its fibres joined across the tile boundaries, its pair list built for the larger box;
                 ``result-1x1:PATH`` is the untiled state built the same way, the baseline to compare it
-                with. These cases run as many steps per window as the untiled state would (not fewer
+                with. ``result-NXxNY-shuffled:PATH`` numbers the tiled fibres in a random order, as
+                a generated network's are by default (placed at random over the whole box), so that a
+                sphere's contacts are no longer near it in memory; ``result-NXxNY-spatial:PATH`` along
+                the Z-order curve of ``network.numbering: spatial``. These cases run as many steps per window as the
+                untiled state would (not fewer
                 with size): a state's pair-list rebuilds come in bursts, and windows of other lengths
                 would sample other parts of them.
 A case name may carry feature toggles after "+" (OPTIONS), e.g. ``dilute-11200+nofriction``: the cost of
@@ -77,20 +81,23 @@ def layout(case):
 
 
 def _result_case(case):
-    """(path, tiles in x, tiles in y) of a ``result:PATH`` or ``result-NXxNY:PATH`` case, else None.
-    Plain ``result:`` is (path, 0, 0): the file's state as it is, pair list and contact history included."""
+    """(path, tiles in x, tiles in y, numbering) of a ``result:PATH``, ``result-NXxNY:PATH``,
+    ``result-NXxNY-shuffled:PATH`` or ``result-NXxNY-spatial:PATH`` case, else None. Plain ``result:``
+    is (path, 0, 0, "copies"): the file's state as it is, pair list and contact history included."""
     if not case.startswith("result"):
         return None
     head, sep, path = case.partition(":")
     if not sep or not path:
         raise SystemExit(f"case {case!r}: give the result file as result:PATH or result-NXxNY:PATH")
     if head == "result":
-        return path, 0, 0
-    tiles = head[len("result-"):].split("x") if head.startswith("result-") else []
-    if len(tiles) != 2 or not all(t.isdigit() and int(t) >= 1 for t in tiles):
-        raise SystemExit(f"case {case!r}: the tiling must read result-NXxNY:PATH with whole NX, NY >= 1 "
-                         f"(e.g. result-4x4:PATH)")
-    return path, int(tiles[0]), int(tiles[1])
+        return path, 0, 0, "copies"
+    tiling, dash, numbering = (head[len("result-"):] if head.startswith("result-") else "").partition("-")
+    tiles = tiling.split("x")
+    if len(tiles) != 2 or not all(t.isdigit() and int(t) >= 1 for t in tiles) or \
+            (dash and numbering not in ("shuffled", "spatial")):
+        raise SystemExit(f"case {case!r}: the tiling must read result-NXxNY:PATH, result-NXxNY-shuffled:PATH "
+                         f"or result-NXxNY-spatial:PATH with whole NX, NY >= 1 (e.g. result-4x4:PATH)")
+    return path, int(tiles[0]), int(tiles[1]), numbering or "copies"
 
 
 def case_spheres(case):
@@ -98,7 +105,7 @@ def case_spheres(case):
     result = _result_case(case)
     if result is not None:
         import h5py
-        path, nx, ny = result
+        path, nx, ny, _ = result
         with h5py.File(path, "r") as f:
             return int(f["particles/fibres/radius"].shape[0]) * max(nx, 1) * max(ny, 1)
     return math.prod(layout(case.split("+")[0])[:2])
@@ -127,14 +134,20 @@ def _result_simulation(path):
     return sim
 
 
-def _tiled_simulation(path, nx, ny):
+def _tiled_simulation(path, nx, ny, numbering="copies"):
     """The final state of a result tiled ``nx`` x ``ny`` times over a box as many times larger in x and y.
 
     Each fibre is first made whole (each sphere placed at the minimum image of its bonded predecessor),
     so that a fibre crossing the patch's periodic boundary continues into the next copy, as it did into
     its own image. Positions, velocities, orientations, bond rest frames and rest lengths, the walls'
     and the contacts' tangential springs are the file's in every copy; the pair list is built anew for
-    the larger box (``result-1x1`` builds the untiled state the same way)."""
+    the larger box (``result-1x1`` builds the untiled state the same way).
+
+    ``numbering`` "copies": copies follow one another in memory, so a sphere's contacts lie within its
+    own copy's spheres (a patch's worth, 12 MB for the thesis patch). "shuffled": the tiled fibres in a
+    random order (seed 0), as a generated network numbers them by default (``network.numbering:
+    placement``: in the order they were placed, at random over the whole box). "spatial": along the
+    Z-order curve of ``network.numbering: spatial`` (``engine.network.spatial_order``)."""
     import dataclasses
 
     import numpy as np
@@ -158,35 +171,58 @@ def _tiled_simulation(path, nx, ny):
         whole[j] = whole[i] + d
     copies = [(ix, iy) for iy in range(ny) for ix in range(nx)]
     count = len(copies)
-
-    def tiled(a):
-        return None if a is None else np.concatenate([np.asarray(a)] * count)
-
     n_fibres = int(scene0.fibre_id.max()) + 1
+    fibre_id = np.concatenate([scene0.fibre_id + c * n_fibres for c in range(count)])
+    # order[k]: the sphere of the tiling in copy order that becomes sphere k; fibres stay contiguous.
+    tiled_position = np.concatenate([whole + np.array([ix * length[0], iy * length[1], 0.0])
+                                     for ix, iy in copies])
+    if numbering == "copies":
+        order = np.arange(fibre_id.shape[0])
+    else:
+        if numbering == "shuffled":
+            fibre_order = np.random.default_rng(0).permutation(count * n_fibres)
+        else:
+            from engine.network import spatial_order
+            fibre_order = spatial_order([tiled_position[fibre_id == f] for f in range(count * n_fibres)],
+                                        (nx * length[0], ny * length[1]))
+        fibre_rank = np.empty_like(fibre_order)
+        fibre_rank[fibre_order] = np.arange(fibre_order.shape[0])
+        order = np.lexsort((np.arange(fibre_id.shape[0]), fibre_rank[fibre_id]))
+    new_index = np.empty_like(order)
+    new_index[order] = np.arange(order.shape[0])
+    bond_pairs = new_index[np.concatenate([pairs + c * n for c in range(count)])]
+    bond_order = np.argsort(bond_pairs[:, 0], kind="stable")
+
+    def tiled(a, axis=0):
+        return None if a is None else np.take(np.concatenate([np.asarray(a)] * count, axis=axis), order, axis=axis)
+
+    def tiled_bonds(a):
+        return np.concatenate([np.asarray(a)] * count)[bond_order]
+
     scene = dataclasses.replace(
         scene0,
-        position=np.concatenate([whole + np.array([ix * length[0], iy * length[1], 0.0]) for ix, iy in copies]),
+        position=tiled_position[order],
         radius=tiled(scene0.radius), index_in_fibre=tiled(scene0.index_in_fibre),
-        fibre_id=np.concatenate([scene0.fibre_id + c * n_fibres for c in range(count)]),
-        bond_pairs=np.concatenate([pairs + c * n for c in range(count)]),
+        fibre_id=np.unique(fibre_id[order], return_inverse=True)[1] if numbering != "copies" else fibre_id,
+        bond_pairs=bond_pairs[bond_order],
         box=engine.Box(length=(nx * length[0], ny * length[1], length[2]), periodic=tuple(scene0.box.periodic)),
         velocity=tiled(ps0.velocity), angular_velocity=tiled(ps0.angular_velocity),
-        bond_rest_length=tiled(base.bonds.length0), initial_state=None,
+        bond_rest_length=tiled_bonds(base.bonds.length0), initial_state=None,
         **{k: tiled(getattr(scene0, k)) for k in ("fixed_translation", "fixed_rotation", "prescribed_velocity",
                                                   "prescribed_angular_velocity", "applied_force",
                                                   "applied_torque")})
     sim = engine.Simulation(scene, dt=base.dt, skin=base.skin, max_overlap_ratio=float(base.guard_limits[0]))
     sim.particles.orientation[:] = tiled(ps0.orientation)
-    sim.bonds.rest_qi[:] = tiled(base.bonds.rest_qi)
-    sim.bonds.rest_qj[:] = tiled(base.bonds.rest_qj)
+    sim.bonds.rest_qi[:] = tiled_bonds(base.bonds.rest_qi)
+    sim.bonds.rest_qj[:] = tiled_bonds(base.bonds.rest_qj)
     if sim.wall_history is not None:
-        sim.wall_history[:] = np.concatenate([base.wall_history] * count, axis=1)
+        sim.wall_history[:] = tiled(base.wall_history, axis=1)
     if sim.history is not None and base.history is not None:
         # Each listed pair of the copies is a pair of the file's spheres (indices modulo n); its spring
         # is the file's, negated where the copy's pair lists the two spheres the other way round (the
         # spring is j's contact point's travel relative to i's).
         row = {(int(i), int(j)): r for r, (i, j) in enumerate(zip(base.pairs.i, base.pairs.j))}
-        for p, (a, b) in enumerate(zip(sim.pairs.i % n, sim.pairs.j % n)):
+        for p, (a, b) in enumerate(zip(order[sim.pairs.i] % n, order[sim.pairs.j] % n)):
             r = row.get((int(a), int(b)))
             if r is not None:
                 sim.history[p] = base.history[r]
@@ -198,6 +234,7 @@ def _tiled_simulation(path, nx, ny):
     sim.body = base.body
     sim.guard_limits[:] = base.guard_limits
     sim.options = ()
+    sim.tiling_order = order
     return sim
 
 
@@ -214,7 +251,10 @@ def tiling_mismatch(path, sim):
     one._initial_loads()
     sim._initial_loads()
     n = one.particles.position.shape[0]
-    mine = np.concatenate([sim.particles.force, sim.particles.torque], axis=1).reshape(-1, n, 6)
+    loads = np.concatenate([sim.particles.force, sim.particles.torque], axis=1)
+    in_copy_order = np.empty_like(loads)
+    in_copy_order[sim.tiling_order] = loads
+    mine = in_copy_order.reshape(-1, n, 6)
     ref = np.concatenate([one.particles.force, one.particles.torque], axis=1)
     scale = np.abs(ref).max(axis=0)
     return float((np.abs(mine - ref[None]).max(axis=(0, 1)) / np.where(scale > 0, scale, 1.0)).max())
@@ -227,8 +267,8 @@ def build(case, friction=0.3, top_wall=None):
     if result is not None:
         if "+" in case:
             raise SystemExit("result cases take no '+' toggles (the state is the file's, physics its spec's)")
-        path, nx, ny = result
-        return _result_simulation(path) if nx == 0 else _tiled_simulation(path, nx, ny)
+        path, nx, ny, numbering = result
+        return _result_simulation(path) if nx == 0 else _tiled_simulation(path, nx, ny, numbering)
     case, *options = case.split("+")
     for o in options:
         if o not in OPTIONS:
@@ -409,7 +449,7 @@ def main():
         # About the same work per window whatever the size.
         spheres = case_spheres(case)
         if (_result_case(case) or (None, 0))[1]:
-            spheres //= math.prod(_result_case(case)[1:])
+            spheres //= math.prod(_result_case(case)[1:3])
         steps = max(int(args.steps * 11200 / spheres), 50) if spheres > 11200 else args.steps
         for threads in (int(t) for t in args.threads.split(",")):
             env = dict(os.environ, NUMBA_NUM_THREADS=str(threads))
