@@ -235,10 +235,11 @@ def _tiled_simulation(path, nx, ny, numbering="copies"):
     sim.guard_limits[:] = base.guard_limits
     sim.options = ()
     sim.tiling_order = order
+    sim.tiling_base = base    # the file's state, for tiling_mismatch
     return sim
 
 
-def tiling_mismatch(path, sim):
+def tiling_mismatch(sim):
     """Largest difference between the loads on a sphere of any copy of a tiled state and on the same
     sphere of the file's state (``result:PATH``), over the largest load of that component. Where the tiling
     is right that is rounding only: positions moved by whole box lengths round differently in their last
@@ -247,7 +248,7 @@ def tiling_mismatch(path, sim):
     place shows as order 1 or more (1e7 with the rest frames shuffled, tried)."""
     import numpy as np
 
-    one = _result_simulation(path)
+    one = sim.tiling_base
     one._initial_loads()
     sim._initial_loads()
     n = one.particles.position.shape[0]
@@ -382,7 +383,7 @@ def measure(case, threads, steps, repeats, warmup_steps=200):
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     sim = build(case)
     result = _result_case(case)
-    mismatch = tiling_mismatch(result[0], sim) if result is not None and result[1] else None
+    mismatch = tiling_mismatch(sim) if result is not None and result[1] else None
     sim.run(warmup_steps)  # compile and settle
     n = sim.particles.position.shape[0]
     windows = []
