@@ -263,8 +263,8 @@ def spatial_order(fibres, box_xy, bits=10):
     gather misses the caches. Numbered along a space-filling curve, a fibre's neighbours sit near it in
     memory (Morton 1966; the usual particle sort of MD codes, e.g. HOOMD-blue's SFCPack updater, Anderson
     et al. 2008, J. Comput. Phys. 227:5342). Measured on the thesis patch at 10 kPa tiled to 1 cm^2
-    (``benchmarks/throughput.py``, docs/performance.md): steps 12-24 % faster numbered along this curve
-    than with the fibres in random order. The network is the same; only its numbering, and with it the
+    (``benchmarks/throughput.py``, docs/performance.md): steps 12-34 % faster numbered along this curve
+    than with the fibres in random order (12 and 24 % in one invocation, 31 and 34 % in two later ones). The network is the same; only its numbering, and with it the
     order in which loads are summed, changes.
     """
     box = np.asarray(box_xy, dtype=float)
