@@ -410,7 +410,7 @@ def measure(case, threads, steps, repeats, warmup_steps=200):
                                                     ps.angular_velocity, sim.bonds, sim.bond_damping,
                                                     sim.box_length))
     t_pairs = timed(lambda: itg.compute_pair_forces(ps.position, ps.velocity, ps.angular_velocity, ps.radius,
-                                                    ps.mass, sim.pairs, sim.law,
+                                                    ps.mass, itg.sphere_constants(ps), sim.pairs, sim.law,
                                                     None if sim.history is None else sim.history.copy(),
                                                     sim.box_length, 0.0))
     t_neigh = float(np.median(rebuild_seconds)) / steps

@@ -163,7 +163,7 @@ def hertz_mindlin(delta, nx, ny, nz, vx, vy, vz, r_eff, m_eff, law, history, row
 
 
 @njit(cache=True, _nrt=False, fastmath={"contract"})
-def _pair_forces_block(lo, hi, position, velocity, angular_velocity, radius, mass, pairs, law, history,
+def _pair_forces_block(lo, hi, position, velocity, angular_velocity, radius, mass, same, pairs, law, history,
                        box_length, dt):
     pi = pairs.i
     pj = pairs.j
@@ -177,7 +177,14 @@ def _pair_forces_block(lo, hi, position, velocity, angular_velocity, radius, mas
         dx = position[j, 0] - position[i, 0] + image[p, 0] * box_length[0]
         dy = position[j, 1] - position[i, 1] + image[p, 1] * box_length[1]
         dz = position[j, 2] - position[i, 2] + image[p, 2] * box_length[2]
-        rsum = radius[i] + radius[j]
+        # One radius and one mass for all (``same``, integrator.SphereConstants): no loads of j's
+        # entries, which lie anywhere in memory on a large mat.
+        if same.same:
+            ri = rj = same.radius
+        else:
+            ri = radius[i]
+            rj = radius[j]
+        rsum = ri + rj
         dist2 = dx * dx + dy * dy + dz * dz
         if dist2 >= rsum * rsum:
             for k in range(3):
@@ -195,8 +202,8 @@ def _pair_forces_block(lo, hi, position, velocity, angular_velocity, radius, mas
         ny = dy * inv
         nz = dz * inv
         delta = rsum - dist
-        ci = radius[i] - 0.5 * delta
-        cj = radius[j] - 0.5 * delta
+        ci = ri - 0.5 * delta
+        cj = rj - 0.5 * delta
         # Velocity of j's contact point minus i's: v + w x (c n) with the lever of each sphere.
         ax, ay, az = cross(angular_velocity[i, 0], angular_velocity[i, 1], angular_velocity[i, 2],
                            ci * nx, ci * ny, ci * nz)
@@ -205,8 +212,13 @@ def _pair_forces_block(lo, hi, position, velocity, angular_velocity, radius, mas
         vx = velocity[j, 0] + bx - velocity[i, 0] - ax
         vy = velocity[j, 1] + by - velocity[i, 1] - ay
         vz = velocity[j, 2] + bz - velocity[i, 2] - az
-        r_eff = radius[i] * radius[j] / rsum
-        m_eff = mass[i] * mass[j] / (mass[i] + mass[j])
+        if same.same:
+            mi = mj = same.mass
+        else:
+            mi = mass[i]
+            mj = mass[j]
+        r_eff = ri * rj / rsum
+        m_eff = mi * mj / (mi + mj)
         fx, fy, fz = hertz_mindlin(delta, nx, ny, nz, vx, vy, vz, r_eff, m_eff, law, history, p, dt)
         force_j[p, 0] = fx
         force_j[p, 1] = fy
@@ -222,13 +234,14 @@ def _pair_forces_block(lo, hi, position, velocity, angular_velocity, radius, mas
 
 
 @njit(cache=True, _nrt=False, parallel=True)
-def compute_pair_forces(position, velocity, angular_velocity, radius, mass, pairs, law, history,
+def compute_pair_forces(position, velocity, angular_velocity, radius, mass, same, pairs, law, history,
                         box_length, dt):
-    """Contact force and torques of every listed pair into ``pairs.force_j``/``torque_i``/``torque_j``."""
+    """Contact force and torques of every listed pair into ``pairs.force_j``/``torque_i``/``torque_j``.
+    ``same``: the radius and mass of every sphere when they share them (``integrator.sphere_constants``)."""
     npairs = pairs.i.shape[0]
     for blk in prange((npairs + BLOCK - 1) // BLOCK):
         _pair_forces_block(blk * BLOCK, min(npairs, (blk + 1) * BLOCK), position, velocity, angular_velocity,
-                           radius, mass, pairs, law, history, box_length, dt)
+                           radius, mass, same, pairs, law, history, box_length, dt)
 
 
 @njit(cache=True, _nrt=False, inline="always")

@@ -39,7 +39,7 @@ Particles = namedtuple(
     [
         "position", "velocity",              # [n, 3] m, m/s
         "orientation", "angular_velocity",   # [n, 4] unit quaternion (w, x, y, z), [n, 3] rad/s
-        "force", "torque",                   # [n, 3] N, N m: loads of the last force evaluation
+        "force", "torque",                   # [n, 3] N, N m: loads at the end of the last chunk
         "radius", "mass", "inertia",         # [n] m, kg, kg m^2
         "inv_mass", "inv_inertia",           # [n]
         "position_at_build",                 # [n, 3] positions at the last pair-list build
@@ -49,6 +49,21 @@ Particles = namedtuple(
 )
 
 Body = namedtuple("Body", ["gx", "gy", "gz", "damping", "angular_damping"])
+
+#: The radius, mass and inverse mass and inertia every sphere shares, when they all share them (one
+#: fibre material of one diameter: every scene a spec builds); ``same`` False: the per-sphere arrays
+#: of ``Particles`` hold them. The step kernels then read four numbers instead of 32 bytes a sphere:
+#: the same values, so the same arithmetic bit for bit, with less memory traffic on a large mat.
+SphereConstants = namedtuple("SphereConstants", ["same", "radius", "mass", "inv_mass", "inv_inertia"])
+
+
+def sphere_constants(ps):
+    """``SphereConstants`` of the particles: ``same`` when radius, mass, inverse mass and inverse inertia
+    are each one value, exactly, on every sphere."""
+    arrays = (ps.radius, ps.mass, ps.inv_mass, ps.inv_inertia)
+    if ps.radius.shape[0] and all(bool(np.all(a == a[0])) for a in arrays):
+        return SphereConstants(True, *(float(a[0]) for a in arrays))
+    return SphereConstants(False, 0.0, 0.0, 0.0, 0.0)
 
 Constraints = namedtuple(
     "Constraints",
@@ -72,7 +87,7 @@ GUARD_WALL_OVERLAP = 5
 
 
 @njit(cache=True, _nrt=False, inline="always")
-def _kick_drift_sphere(i, ps, constraints, fx, fy, fz, tx, ty, tz, kick, dt):
+def _kick_drift_sphere(i, ps, same, constraints, fx, fy, fz, tx, ty, tz, kick, dt):
     """Kick sphere i by ``kick`` seconds of the loads (fx .. tz), then drift it; returns its squared
     displacement since the last pair-list build.
 
@@ -80,8 +95,8 @@ def _kick_drift_sphere(i, ps, constraints, fx, fy, fz, tx, ty, tz, kick, dt):
     later step (``_gather_kick_drift_block``) run this same code, so a run split into chunks is
     bitwise one chunk.
     """
-    s = ps.inv_mass[i] * kick
-    r = ps.inv_inertia[i] * kick
+    s = (same.inv_mass if same.same else ps.inv_mass[i]) * kick
+    r = (same.inv_inertia if same.same else ps.inv_inertia[i]) * kick
     vx = ps.velocity[i, 0] + fx * s
     vy = ps.velocity[i, 1] + fy * s
     vz = ps.velocity[i, 2] + fz * s
@@ -131,30 +146,35 @@ def _kick_drift_sphere(i, ps, constraints, fx, fy, fz, tx, ty, tz, kick, dt):
 
 
 @njit(cache=True, _nrt=False, fastmath={"contract"})
-def _kick_drift_block(blk, lo, hi, ps, constraints, kick, dt):
+def _kick_drift_block(blk, lo, hi, ps, same, constraints, kick, dt):
     worst = 0.0
     force = ps.force
     torque = ps.torque
     for i in range(lo, hi):
-        worst = max(worst, _kick_drift_sphere(i, ps, constraints, force[i, 0], force[i, 1], force[i, 2],
+        worst = max(worst, _kick_drift_sphere(i, ps, same, constraints, force[i, 0], force[i, 1], force[i, 2],
                                               torque[i, 0], torque[i, 1], torque[i, 2], kick, dt))
     ps.block_displacement2[blk] = worst
 
 
 @njit(cache=True, _nrt=False, parallel=True)
-def kick_drift(ps, constraints, kick, dt):
+def kick_drift(ps, same, constraints, kick, dt):
     """Half kick with the stored loads, then drift: the first half of a chunk's first step."""
     n = ps.position.shape[0]
     for blk in prange((n + BLOCK - 1) // BLOCK):
-        _kick_drift_block(blk, blk * BLOCK, min(n, (blk + 1) * BLOCK), ps, constraints, kick, dt)
+        _kick_drift_block(blk, blk * BLOCK, min(n, (blk + 1) * BLOCK), ps, same, constraints, kick, dt)
 
 
 @njit(cache=True, _nrt=False, inline="always")
-def _sphere_load(i, ps, bonds, pairs, walls, wall_history, constraints, body, dt):
-    """Force and torque on sphere i: body forces, bonds, contacts, walls, applied loads, in that order."""
+def _sphere_load(i, ps, same, bonds, pairs, walls, wall_history, constraints, body, dt):
+    """Force and torque on sphere i: body forces, bonds, contacts, walls, applied loads, in that order.
+
+    Returned, not stored: only a chunk's last step keeps them in ``ps.force``/``ps.torque``
+    (``gather_kick``), for the next chunk's opening half kick. The steps between use them at once, and
+    storing 48 bytes a sphere a step nobody reads is memory traffic the thesis-size mat pays for.
+    """
     velocity = ps.velocity
     angular_velocity = ps.angular_velocity
-    m = ps.mass[i]
+    m = same.mass if same.same else ps.mass[i]
     fx = m * body.gx - body.damping * velocity[i, 0]
     fy = m * body.gy - body.damping * velocity[i, 1]
     fz = m * body.gz - body.damping * velocity[i, 2]
@@ -178,7 +198,7 @@ def _sphere_load(i, ps, bonds, pairs, walls, wall_history, constraints, body, dt
         ty += a[4]
         tz += a[5]
     if walls is not None:
-        a = wall_load(i, ps.position, ps.velocity, ps.angular_velocity, ps.radius, ps.mass, walls,
+        a = wall_load(i, ps.position, ps.velocity, ps.angular_velocity, ps.radius, ps.mass, same, walls,
                       wall_history, dt)
         fx += a[0]
         fy += a[1]
@@ -193,20 +213,14 @@ def _sphere_load(i, ps, bonds, pairs, walls, wall_history, constraints, body, dt
         tx += constraints.applied_torque[i, 0]
         ty += constraints.applied_torque[i, 1]
         tz += constraints.applied_torque[i, 2]
-    ps.force[i, 0] = fx
-    ps.force[i, 1] = fy
-    ps.force[i, 2] = fz
-    ps.torque[i, 0] = tx
-    ps.torque[i, 1] = ty
-    ps.torque[i, 2] = tz
     return fx, fy, fz, tx, ty, tz
 
 
 @njit(cache=True, _nrt=False, inline="always")
-def _kick_sphere(i, ps, constraints, fx, fy, fz, tx, ty, tz, kick):
+def _kick_sphere(i, ps, same, constraints, fx, fy, fz, tx, ty, tz, kick):
     """Kick sphere i by ``kick`` seconds of the loads; constrained velocities stay prescribed."""
-    s = ps.inv_mass[i] * kick
-    r = ps.inv_inertia[i] * kick
+    s = (same.inv_mass if same.same else ps.inv_mass[i]) * kick
+    r = (same.inv_inertia if same.same else ps.inv_inertia[i]) * kick
     ps.velocity[i, 0] += fx * s
     ps.velocity[i, 1] += fy * s
     ps.velocity[i, 2] += fz * s
@@ -223,46 +237,54 @@ def _kick_sphere(i, ps, constraints, fx, fy, fz, tx, ty, tz, kick):
 
 
 @njit(cache=True, _nrt=False, fastmath={"contract"})
-def _gather_kick_block(lo, hi, ps, bonds, pairs, walls, wall_history, constraints, body, kick, dt):
+def _gather_kick_block(lo, hi, ps, same, bonds, pairs, walls, wall_history, constraints, body, kick, dt):
     for i in range(lo, hi):
-        fx, fy, fz, tx, ty, tz = _sphere_load(i, ps, bonds, pairs, walls, wall_history, constraints, body, dt)
-        _kick_sphere(i, ps, constraints, fx, fy, fz, tx, ty, tz, kick)
+        fx, fy, fz, tx, ty, tz = _sphere_load(i, ps, same, bonds, pairs, walls, wall_history, constraints, body,
+                                              dt)
+        ps.force[i, 0] = fx
+        ps.force[i, 1] = fy
+        ps.force[i, 2] = fz
+        ps.torque[i, 0] = tx
+        ps.torque[i, 1] = ty
+        ps.torque[i, 2] = tz
+        _kick_sphere(i, ps, same, constraints, fx, fy, fz, tx, ty, tz, kick)
 
 
 @njit(cache=True, _nrt=False, parallel=True)
-def gather_kick(ps, bonds, pairs, walls, wall_history, constraints, body, kick, dt):
+def gather_kick(ps, same, bonds, pairs, walls, wall_history, constraints, body, kick, dt):
     """Loads on each sphere into ``ps.force``/``ps.torque``, then a kick of ``kick`` seconds: the
     second half of a chunk's last step (``kick`` 0: the loads of the current state only)."""
     n = ps.position.shape[0]
     for blk in prange((n + BLOCK - 1) // BLOCK):
-        _gather_kick_block(blk * BLOCK, min(n, (blk + 1) * BLOCK), ps, bonds, pairs, walls, wall_history,
-                           constraints, body, kick, dt)
+        _gather_kick_block(blk * BLOCK, min(n, (blk + 1) * BLOCK), ps, same, bonds, pairs, walls,
+                           wall_history, constraints, body, kick, dt)
 
 
 @njit(cache=True, _nrt=False, fastmath={"contract"})
-def _gather_kick_drift_block(blk, lo, hi, ps, bonds, pairs, walls, wall_history, constraints, body, kick,
-                             dt):
+def _gather_kick_drift_block(blk, lo, hi, ps, same, bonds, pairs, walls, wall_history, constraints, body,
+                             kick, dt):
     worst = 0.0
     for i in range(lo, hi):
-        fx, fy, fz, tx, ty, tz = _sphere_load(i, ps, bonds, pairs, walls, wall_history, constraints, body, dt)
-        _kick_sphere(i, ps, constraints, fx, fy, fz, tx, ty, tz, kick)
-        worst = max(worst, _kick_drift_sphere(i, ps, constraints, fx, fy, fz, tx, ty, tz, kick, dt))
+        fx, fy, fz, tx, ty, tz = _sphere_load(i, ps, same, bonds, pairs, walls, wall_history, constraints, body,
+                                              dt)
+        _kick_sphere(i, ps, same, constraints, fx, fy, fz, tx, ty, tz, kick)
+        worst = max(worst, _kick_drift_sphere(i, ps, same, constraints, fx, fy, fz, tx, ty, tz, kick, dt))
     ps.block_displacement2[blk] = worst
 
 
 @njit(cache=True, _nrt=False, parallel=True)
-def gather_kick_drift(ps, bonds, pairs, walls, wall_history, constraints, body, kick, dt):
+def gather_kick_drift(ps, same, bonds, pairs, walls, wall_history, constraints, body, kick, dt):
     """Loads, the closing half kick of this step, the next step's opening half kick and its drift, in
     one pass over the spheres: the same arithmetic, in the same order, as ``gather_kick`` followed by
     ``kick_drift``, with one read of each sphere instead of two."""
     n = ps.position.shape[0]
     for blk in prange((n + BLOCK - 1) // BLOCK):
-        _gather_kick_drift_block(blk, blk * BLOCK, min(n, (blk + 1) * BLOCK), ps, bonds, pairs, walls,
+        _gather_kick_drift_block(blk, blk * BLOCK, min(n, (blk + 1) * BLOCK), ps, same, bonds, pairs, walls,
                                  wall_history, constraints, body, kick, dt)
 
 
 @njit(cache=True, _nrt=False, parallel=True)
-def compute_interactions(ps, bonds, bond_damping, pairs, law, history, box_length, dt):
+def compute_interactions(ps, same, bonds, bond_damping, pairs, law, history, box_length, dt):
     """Bond and contact loads in one parallel pass: bond blocks first, then pair blocks."""
     nb = 0 if bonds is None else bonds.i.shape[0]
     npairs = 0 if pairs is None else pairs.i.shape[0]
@@ -277,7 +299,7 @@ def compute_interactions(ps, bonds, bond_damping, pairs, law, history, box_lengt
             if pairs is not None:
                 p = blk - bond_blocks
                 _pair_forces_block(p * BLOCK, min(npairs, (p + 1) * BLOCK), ps.position, ps.velocity,
-                                   ps.angular_velocity, ps.radius, ps.mass, pairs, law, history,
+                                   ps.angular_velocity, ps.radius, ps.mass, same, pairs, law, history,
                                    box_length, dt)
 
 
@@ -326,7 +348,7 @@ def check_guards(ps, bonds, pairs, walls, box_length, dt, max_overlap, max_step_
 
 
 @njit(cache=True)
-def run_chunk(ps, bonds, bond_damping, pairs, law, history, walls, wall_history, constraints, body,
+def run_chunk(ps, same, bonds, bond_damping, pairs, law, history, walls, wall_history, constraints, body,
               box_length, half_skin, dt, nsteps, mid_step, guard_every, guard_limits):
     """Advance up to ``nsteps`` steps. Returns (outcome, steps_done, guard_code, sphere, value).
 
@@ -336,7 +358,7 @@ def run_chunk(ps, bonds, bond_damping, pairs, law, history, walls, wall_history,
     the forces of step ``steps_done``; call again with ``mid_step=True``. GUARD: a stability guard failed.
     """
     if not mid_step:
-        kick_drift(ps, constraints, 0.5 * dt, dt)
+        kick_drift(ps, same, constraints, 0.5 * dt, dt)
         _move_walls(walls, dt)
     limit2 = half_skin * half_skin
     for s in range(nsteps):
@@ -351,16 +373,16 @@ def run_chunk(ps, bonds, bond_damping, pairs, law, history, walls, wall_history,
                 if code != 0:
                     return GUARD, s, code, sphere, value
                 return REBUILD, s, 0, -1, 0.0
-        compute_interactions(ps, bonds, bond_damping, pairs, law, history, box_length, dt)
+        compute_interactions(ps, same, bonds, bond_damping, pairs, law, history, box_length, dt)
         last = s == nsteps - 1
         # Closing half kick, then (unless last) the next step's opening half kick and drift in the
         # same pass, as two half kicks: a run split into chunks is bitwise the same as one chunk, so
         # a checkpoint at any chunk boundary resumes exactly. (One fused full kick would save an add
         # but round differently.)
         if last:
-            gather_kick(ps, bonds, pairs, walls, wall_history, constraints, body, 0.5 * dt, dt)
+            gather_kick(ps, same, bonds, pairs, walls, wall_history, constraints, body, 0.5 * dt, dt)
         else:
-            gather_kick_drift(ps, bonds, pairs, walls, wall_history, constraints, body, 0.5 * dt, dt)
+            gather_kick_drift(ps, same, bonds, pairs, walls, wall_history, constraints, body, 0.5 * dt, dt)
             _move_walls(walls, dt)
         if last or (s + 1) % guard_every == 0:
             code, sphere, value = check_guards(ps, bonds, pairs, walls, box_length, dt, guard_limits[0],

@@ -221,13 +221,14 @@ class Simulation:
     def _initial_loads(self):
         """Loads at the current state without advancing: a zero-length kick."""
         ps = self.particles
+        same = itg.sphere_constants(ps)
         if self.pairs is not None:
-            itg.compute_pair_forces(ps.position, ps.velocity, ps.angular_velocity, ps.radius, ps.mass,
+            itg.compute_pair_forces(ps.position, ps.velocity, ps.angular_velocity, ps.radius, ps.mass, same,
                                     self.pairs, self.law, self.history, self.box_length, 0.0)
         if self.bonds is not None:
             itg.compute_bond_forces(ps.position, ps.velocity, ps.orientation, ps.angular_velocity,
                                     self.bonds, self.bond_damping, self.box_length)
-        itg.gather_kick(ps, self.bonds, self.pairs, self.walls, self.wall_history, self.constraints,
+        itg.gather_kick(ps, same, self.bonds, self.pairs, self.walls, self.wall_history, self.constraints,
                         self.body, 0.0, 0.0)
         self._loads_known = True
 
@@ -240,6 +241,8 @@ class Simulation:
             return steps
         if not self._loads_known:
             self._initial_loads()
+        # Read each call: a state loaded since (load_state) may bring other arrays.
+        same = itg.sphere_constants(self.particles)
         done = 0
         while done < steps:
             todo = min(chunk, steps - done)
@@ -247,7 +250,7 @@ class Simulation:
             progressed = 0
             while True:
                 outcome, k, code, sphere, value = itg.run_chunk(
-                    self.particles, self.bonds, self.bond_damping, self.pairs, self.law, self.history,
+                    self.particles, same, self.bonds, self.bond_damping, self.pairs, self.law, self.history,
                     self.walls, self.wall_history, self.constraints, self.body, self.box_length,
                     0.5 * self.skin, self.dt, todo - progressed, mid, self.guard_every, self.guard_limits)
                 progressed += k
@@ -260,6 +263,8 @@ class Simulation:
             self.time += progressed * self.dt
             done += progressed
             if outcome == itg.GUARD:
+                # A guard stops mid-chunk, where ps.force still holds the last chunk's loads.
+                self._loads_known = False
                 limit = {itg.GUARD_OVERLAP: self.guard_limits[0], itg.GUARD_WALL_OVERLAP: self.guard_limits[0],
                          itg.GUARD_SPEED: self.guard_limits[1],
                          itg.GUARD_BOND: self.guard_limits[2]}.get(code, 0.0)

@@ -48,16 +48,23 @@ def make_walls(origins, normals, velocities, laws, n_spheres):
 
 
 @njit(cache=True, _nrt=False, inline="always")
-def wall_load(i, position, velocity, angular_velocity, radius, mass, walls, wall_history, dt):
-    """Force and torque of all walls on sphere i; stores the reaction in ``walls.force[:, i]``."""
+def wall_load(i, position, velocity, angular_velocity, radius, mass, same, walls, wall_history, dt):
+    """Force and torque of all walls on sphere i; stores the reaction in ``walls.force[:, i]``.
+    ``same``: the radius and mass of every sphere when they share them (``integrator.sphere_constants``)."""
     fx = fy = fz = tx = ty = tz = 0.0
+    if same.same:
+        r = same.radius
+        m = same.mass
+    else:
+        r = radius[i]
+        m = mass[i]
     for w in range(walls.origin.shape[0]):
         nx = walls.normal[w, 0]
         ny = walls.normal[w, 1]
         nz = walls.normal[w, 2]
         height = ((position[i, 0] - walls.origin[w, 0]) * nx + (position[i, 1] - walls.origin[w, 1]) * ny
                   + (position[i, 2] - walls.origin[w, 2]) * nz)
-        delta = radius[i] - height
+        delta = r - height
         if delta <= 0.0:
             # Clear a contact that just ended; spheres far from the wall touch no memory but a flag.
             if walls.touching[w, i]:
@@ -71,7 +78,7 @@ def wall_load(i, position, velocity, angular_velocity, radius, mass, walls, wall
                     wall_history[w, i, 2] = 0.0
             continue
         walls.touching[w, i] = 1
-        lever = radius[i] - 0.5 * delta
+        lever = r - 0.5 * delta
         ax, ay, az = cross(angular_velocity[i, 0], angular_velocity[i, 1], angular_velocity[i, 2],
                            -lever * nx, -lever * ny, -lever * nz)
         vx = velocity[i, 0] + ax - walls.velocity[w, 0]
@@ -79,10 +86,10 @@ def wall_load(i, position, velocity, angular_velocity, radius, mass, walls, wall
         vz = velocity[i, 2] + az - walls.velocity[w, 2]
         law = ContactLaw(walls.e_eff[w], walls.g_eff[w], walls.friction[w], walls.damping_coefficient[w])
         if wall_history is not None:
-            gx, gy, gz = hertz_mindlin(delta, nx, ny, nz, vx, vy, vz, radius[i], mass[i], law,
+            gx, gy, gz = hertz_mindlin(delta, nx, ny, nz, vx, vy, vz, r, m, law,
                                        wall_history[w], i, dt)
         else:
-            gx, gy, gz = hertz_mindlin(delta, nx, ny, nz, vx, vy, vz, radius[i], mass[i], law,
+            gx, gy, gz = hertz_mindlin(delta, nx, ny, nz, vx, vy, vz, r, m, law,
                                        None, i, dt)
         walls.force[w, i, 0] = -gx
         walls.force[w, i, 1] = -gy

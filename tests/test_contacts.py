@@ -5,22 +5,26 @@ import numpy as np
 import pytest
 
 import engine
+from engine import integrator
 from engine.contact_hertz_mindlin import effective_moduli
 from conftest import D, R, relax
 
 MASS = 1000.0 * 4 / 3 * math.pi * R**3
 
 
-def _collision(speed, restitution, dt=None):
-    """Two free spheres approaching head-on at relative speed ``speed``; returns (duration, peak overlap,
-    measured restitution)."""
+def _collision(speed, restitution, dt=None, radius_ratio=1.0):
+    """Two free spheres (radii R and ``radius_ratio`` R) approaching head-on at relative speed ``speed``;
+    returns (duration, peak overlap, measured restitution)."""
     gap = 0.02 * D
-    centres = [np.array([[0.0, 0.0, 0.0]]), np.array([[D + gap, 0.0, 0.0]])]
+    r2 = radius_ratio * R
+    centres = [np.array([[0.0, 0.0, 0.0]]), np.array([[R + r2 + gap, 0.0, 0.0]])]
     scene = engine.Scene.from_fibres(centres, gravity=(0, 0, 0),
                                      material=engine.FibreMaterial(restitution=restitution, friction=0.0))
+    scene.radius[1] = r2
     scene.velocity = np.array([[speed / 2, 0, 0], [-speed / 2, 0, 0]])
     e_eff, _ = effective_moduli(1e9, 0.3, 1e9, 0.3)
-    m_eff, r_eff = MASS / 2, R / 2
+    m2 = MASS * radius_ratio**3
+    m_eff, r_eff = MASS * m2 / (MASS + m2), R * r2 / (R + r2)
     t_hertz = 2.868 * (m_eff**2 / (r_eff * e_eff**2 * speed)) ** 0.2
     sim = engine.Simulation(scene, dt=dt or t_hertz / 500)
     # Run up to first touch, then record overlap every step.
@@ -29,7 +33,7 @@ def _collision(speed, restitution, dt=None):
     while True:
         sim.run(1)
         x = sim.particles.position
-        overlaps.append(D - (x[1, 0] - x[0, 0]))
+        overlaps.append(R + r2 - (x[1, 0] - x[0, 0]))
         times.append(sim.time)
         if len(overlaps) > 10 and overlaps[-1] < 0 and max(overlaps) > 0:
             break
@@ -53,6 +57,19 @@ def test_hertz_collision_duration_and_peak_overlap(speed):
     assert duration == pytest.approx(t_hertz, rel=0.01)
     assert peak == pytest.approx((15 * m_eff * speed**2 / (16 * e_eff * math.sqrt(r_eff))) ** 0.4, rel=0.01)
     assert e == pytest.approx(1.0, abs=1e-3)
+
+
+@pytest.mark.parametrize("radius_ratio", [0.5, 2.0])
+def test_unequal_spheres_collide_by_their_effective_radius_and_mass(radius_ratio):
+    """Spheres of radii R and R/2 (or 2R), masses in the ratio of their volumes: the same closed forms
+    (Johnson 1985, eq. 11.24-11.25) with R* = R1 R2 / (R1 + R2) and m* = m1 m2 / (m1 + m2), within 1 %.
+    Such a scene takes the kernels' per-sphere radius and mass (not ``SphereConstants``), and the
+    damped restitution still depends on the dashpot coefficient alone (2 %)."""
+    duration, peak, e, t_hertz, m_eff, r_eff, e_eff = _collision(0.1, 1.0, radius_ratio=radius_ratio)
+    assert duration == pytest.approx(t_hertz, rel=0.01)
+    assert peak == pytest.approx((15 * m_eff * 0.1**2 / (16 * e_eff * math.sqrt(r_eff))) ** 0.4, rel=0.01)
+    assert e == pytest.approx(1.0, abs=1e-3)
+    assert _collision(0.1, 0.5, radius_ratio=radius_ratio)[2] == pytest.approx(0.5, rel=0.02)
 
 
 @pytest.mark.parametrize("speed", [0.01, 0.1, 1.0])
@@ -83,6 +100,24 @@ def test_sphere_resting_on_a_wall_sits_at_the_hertz_static_overlap():
     delta = (3 * MASS * g / (4 * e_eff * math.sqrt(R))) ** (2 / 3)
     assert R - sim.particles.position[0, 2] == pytest.approx(delta, rel=1e-6)
     assert sim.wall_forces()[0, 2] == pytest.approx(-MASS * g, rel=1e-9)
+
+
+def test_spheres_of_two_sizes_rest_on_a_wall_at_their_own_hertz_overlap():
+    """Two spheres far apart, radii R and R/2, each resting on the wall under its own weight: each at
+    m g = 4/3 E* sqrt(R) delta^(3/2) for its own m and R (Hertz), within 1e-6 relative."""
+    g = 2e5
+    scene = engine.Scene.from_fibres([np.array([[0.0, 0.0, 0.999 * R]]), np.array([[8 * D, 0.0, 0.499 * R]])],
+                                     gravity=(0, 0, -g), walls=[engine.Wall(friction=0.3, restitution=0.3)],
+                                     material=engine.FibreMaterial(restitution=0.3))
+    scene.radius[1] = 0.5 * R
+    sim = engine.Simulation(scene)
+    assert not integrator.sphere_constants(sim.particles).same
+    relax(sim, tol=1e-13, probe=lambda s: s.particles.position[:, 2].copy())
+    e_eff, _ = effective_moduli(1e9, 0.3, 10e9, 0.3)
+    for sphere, radius in ((0, R), (1, 0.5 * R)):
+        mass = 1000.0 * 4 / 3 * math.pi * radius**3
+        delta = (3 * mass * g / (4 * e_eff * math.sqrt(radius))) ** (2 / 3)
+        assert radius - sim.particles.position[sphere, 2] == pytest.approx(delta, rel=1e-6)
 
 
 @pytest.mark.parametrize("ratio, slides", [(0.98, False), (1.02, True)])

@@ -65,6 +65,26 @@ def test_a_run_split_into_chunks_is_bitwise_the_same_as_one_chunk():
     assert np.array_equal(whole.history, split.history)
 
 
+def test_shared_sphere_constants_give_the_per_sphere_arithmetic_bit_for_bit(monkeypatch):
+    """Where every sphere has one radius and mass (every scene a spec builds) the step kernels read
+    them once (``integrator.SphereConstants``) instead of per sphere: the same values, so the same
+    trajectory to the last bit as the per-sphere arrays give. Here the settling mat (bonds, friction,
+    a wall, rebuilds) both ways."""
+    from engine import integrator
+    shared = _settling_mat()
+    assert integrator.sphere_constants(shared.particles).same
+    shared.run(8000)
+    monkeypatch.setattr(integrator, "sphere_constants",
+                        lambda ps: integrator.SphereConstants(False, 0.0, 0.0, 0.0, 0.0))
+    per_sphere = _settling_mat()
+    per_sphere.run(8000)
+    assert shared.contacts() > 0 and shared.rebuilds > 0 and np.abs(shared.wall_forces()).sum() > 0
+    for field in ("position", "velocity", "orientation", "angular_velocity", "force", "torque"):
+        assert np.array_equal(getattr(shared.particles, field), getattr(per_sphere.particles, field)), field
+    assert np.array_equal(shared.history, per_sphere.history)
+    assert np.array_equal(shared.wall_forces(), per_sphere.wall_forces())
+
+
 def test_parallel_kernels_keep_their_writes():
     """numba 0.68 drops writes made through a namedtuple attribute inside a parfor body (see
     engine/_jit.py); our kernels write from serial block workers. Every sphere of a falling mat must
