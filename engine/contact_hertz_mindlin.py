@@ -170,7 +170,8 @@ def _pair_forces_block(lo, hi, position, velocity, angular_velocity, radius, mas
     image = pairs.image
     force_j = pairs.force_j
     torque_i = pairs.torque_i
-    torque_j = pairs.torque_j
+    rev_slot = pairs.rev_slot
+    rev_load = pairs.rev_load
     for p in range(lo, hi):
         i = pi[p]
         j = pj[p]
@@ -190,7 +191,9 @@ def _pair_forces_block(lo, hi, position, velocity, angular_velocity, radius, mas
             for k in range(3):
                 force_j[p, k] = 0.0
                 torque_i[p, k] = 0.0
-                torque_j[p, k] = 0.0
+            q = rev_slot[p]
+            for k in range(6):
+                rev_load[q, k] = 0.0
             if history is not None:
                 history[p, 0] = 0.0
                 history[p, 1] = 0.0
@@ -228,15 +231,20 @@ def _pair_forces_block(lo, hi, position, velocity, angular_velocity, radius, mas
         torque_i[p, 0] = -ci * tx
         torque_i[p, 1] = -ci * ty
         torque_i[p, 2] = -ci * tz
-        torque_j[p, 0] = -cj * tx
-        torque_j[p, 1] = -cj * ty
-        torque_j[p, 2] = -cj * tz
+        q = rev_slot[p]
+        rev_load[q, 0] = fx
+        rev_load[q, 1] = fy
+        rev_load[q, 2] = fz
+        rev_load[q, 3] = -cj * tx
+        rev_load[q, 4] = -cj * ty
+        rev_load[q, 5] = -cj * tz
 
 
 @njit(cache=True, _nrt=False, parallel=True)
 def compute_pair_forces(position, velocity, angular_velocity, radius, mass, same, pairs, law, history,
                         box_length, dt):
-    """Contact force and torques of every listed pair into ``pairs.force_j``/``torque_i``/``torque_j``.
+    """Contact force and torques of every listed pair into ``pairs.force_j``/``torque_i`` (pair order)
+    and ``pairs.rev_load`` (j's force and torque, in the order the gather reads them).
     ``same``: the radius and mass of every sphere when they share them (``integrator.sphere_constants``)."""
     npairs = pairs.i.shape[0]
     for blk in prange((npairs + BLOCK - 1) // BLOCK):
@@ -255,14 +263,14 @@ def gather_pair_load(sphere, pairs):
         tx += pairs.torque_i[p, 0]
         ty += pairs.torque_i[p, 1]
         tz += pairs.torque_i[p, 2]
+    rev_load = pairs.rev_load
     for e in range(pairs.rev_start[sphere], pairs.rev_start[sphere + 1]):
-        p = pairs.rev_pair[e]
-        fx += pairs.force_j[p, 0]
-        fy += pairs.force_j[p, 1]
-        fz += pairs.force_j[p, 2]
-        tx += pairs.torque_j[p, 0]
-        ty += pairs.torque_j[p, 1]
-        tz += pairs.torque_j[p, 2]
+        fx += rev_load[e, 0]
+        fy += rev_load[e, 1]
+        fz += rev_load[e, 2]
+        tx += rev_load[e, 3]
+        ty += rev_load[e, 4]
+        tz += rev_load[e, 5]
     return fx, fy, fz, tx, ty, tz
 
 

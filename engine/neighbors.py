@@ -25,9 +25,17 @@ Pairs = namedtuple(
         "start",           # [n + 1] CSR rows by i
         "rev_start",       # [n + 1] CSR of pairs by j ...
         "rev_pair",        # [P] ... listing pair indices in increasing order
-        "force_j", "torque_i", "torque_j",  # [P, 3] per-pair outputs
+        "rev_slot",        # [P] the slot of pair p in that listing: rev_pair[rev_slot[p]] == p
+        "force_j", "torque_i",  # [P, 3] per-pair outputs: force on j, torque on i, in pair order
+        "rev_load",        # [P, 6] force on j and torque on j, in the order of rev_pair
     ],
 )
+# Why ``rev_load``: the gather sums a sphere's loads as i (its own rows, contiguous) and as j (rows
+# anywhere in the list). Read by pair index, the j side costs two loads at random places per pair,
+# and each stalls the gather on a large mat; the pair kernel instead writes j's share once, into the
+# slot the gather then reads in sequence. A write does not stall: it waits in the store buffer. Each
+# pair owns its slot (rev_slot is a permutation), so blocks of pairs write disjoint rows on any number
+# of threads.
 
 
 @njit(cache=True)
@@ -226,11 +234,27 @@ def build_pairs(position, radius, skin, bonds, box_length, periodic):
         rev_start[i + 1] += rev_start[i]
     fill = rev_start[:-1].copy()
     rev_pair = np.empty(npairs, dtype=np.int64)
+    rev_slot = np.empty(npairs, dtype=np.int64)
     for p in range(npairs):
         rev_pair[fill[pj[p]]] = p
+        rev_slot[p] = fill[pj[p]]
         fill[pj[p]] += 1
-    return Pairs(pi, pj, image, start, rev_start, rev_pair,
-                 np.zeros((npairs, 3)), np.zeros((npairs, 3)), np.zeros((npairs, 3)))
+    return Pairs(pi, pj, image, start, rev_start, rev_pair, rev_slot,
+                 np.zeros((npairs, 3)), np.zeros((npairs, 3)), np.zeros((npairs, 6)))
+
+
+def pairs_from_state(state, prefix="pairs/"):
+    """``Pairs`` from a ``Simulation.state()`` mapping; a state saved before ``rev_slot`` and
+    ``rev_load`` existed (it has ``torque_j`` in pair order) gets them derived from its reverse index."""
+    if prefix + "rev_slot" in state:
+        return Pairs(*[np.array(state[prefix + k]) for k in Pairs._fields])
+    rev_pair = np.array(state[prefix + "rev_pair"])
+    rev_slot = np.empty_like(rev_pair)
+    rev_slot[rev_pair] = np.arange(rev_pair.shape[0])
+    rev_load = np.concatenate([np.array(state[prefix + "force_j"])[rev_pair],
+                               np.array(state[prefix + "torque_j"])[rev_pair]], axis=1).reshape(-1, 6)
+    fields = {k: np.array(state[prefix + k]) for k in Pairs._fields if k not in ("rev_slot", "rev_load")}
+    return Pairs(**fields, rev_slot=rev_slot, rev_load=rev_load)
 
 
 @njit(cache=True, parallel=True)

@@ -387,7 +387,7 @@ class Simulation:
             return cls(*[np.array(state[f"{name}/{k}"]) for k in cls._fields])
 
         from .bonds import Bonds
-        from .neighbors import Pairs
+        from .neighbors import pairs_from_state
         from .walls import Walls
         material = self.particles
         self.particles = rebuild(itg.Particles, "particles")
@@ -401,7 +401,7 @@ class Simulation:
             if not same_dt:
                 self.bonds.stiffness[:] = stiffness   # rest frames from the state, material from the scene
         if "pairs/i" in state:
-            self.pairs = rebuild(Pairs, "pairs")
+            self.pairs = pairs_from_state(state)
         if self.walls is not None:
             laws = self.walls
             self.walls = rebuild(Walls, "walls")

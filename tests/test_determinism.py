@@ -85,6 +85,32 @@ def test_shared_sphere_constants_give_the_per_sphere_arithmetic_bit_for_bit(monk
     assert np.array_equal(shared.wall_forces(), per_sphere.wall_forces())
 
 
+def test_a_state_written_before_the_reverse_load_slots_resumes_bitwise():
+    """Checkpoints and result files written before 2026-12-15 hold the pair list with ``torque_j`` in
+    pair order and no ``rev_slot``/``rev_load`` (engine.neighbors); they load, the slots derived from
+    the reverse index, and the run goes on to the last bit as from today's state."""
+    a = _settling_mat()
+    a.run(4000)
+    today = {k: np.array(v) for k, v in a.state().items()}
+    assert a.contacts() > 0 and np.abs(today["pairs/rev_load"]).max() > 0.0
+    older = {k: v for k, v in today.items() if k not in ("pairs/rev_slot", "pairs/rev_load")}
+    older["pairs/torque_j"] = np.empty((today["pairs/i"].shape[0], 3))
+    older["pairs/torque_j"][today["pairs/rev_pair"]] = today["pairs/rev_load"][:, 3:]
+    ends = []
+    for state in (today, older):
+        c = _settling_mat()
+        c.load_state(state)
+        assert np.array_equal(c.pairs.rev_slot, today["pairs/rev_slot"])
+        assert np.array_equal(c.pairs.rev_load, today["pairs/rev_load"])
+        c.run(4000)
+        ends.append(c)
+    a.run(4000)
+    assert a.rebuilds > int(today["counters"][1])
+    for c in ends:
+        for field in ("position", "velocity", "angular_velocity", "force", "torque"):
+            assert np.array_equal(getattr(c.particles, field), getattr(a.particles, field)), field
+
+
 def test_parallel_kernels_keep_their_writes():
     """numba 0.68 drops writes made through a namedtuple attribute inside a parfor body (see
     engine/_jit.py); our kernels write from serial block workers. Every sphere of a falling mat must
@@ -130,3 +156,10 @@ def test_pair_list_holds_every_touching_pair():
     missing = [(a, b) for a, b in zip(i.tolist(), j.tolist()) if (a, b) not in bonded and (a, b) not in listed]
     assert sim.contacts() > 0
     assert missing == []
+    # The reverse index and the slots the pair kernel writes j's loads to are each other's inverse,
+    # and j's force in its slot is the pair's force on j.
+    pairs = sim.pairs
+    assert np.array_equal(pairs.rev_pair[pairs.rev_slot], np.arange(pairs.i.shape[0]))
+    assert np.array_equal(pairs.j[pairs.rev_pair], np.repeat(np.arange(ps.position.shape[0]),
+                                                             np.diff(pairs.rev_start)))
+    assert np.array_equal(pairs.rev_load[pairs.rev_slot, :3], pairs.force_j)
