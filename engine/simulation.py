@@ -354,6 +354,10 @@ class Simulation:
         for name, part in (("bonds", self.bonds), ("pairs", self.pairs), ("walls", self.walls)):
             if part is not None:
                 out.update({f"{name}/{k}": v for k, v in part._asdict().items()})
+        if self.pairs is not None:
+            # j's torques in pair order too, as states before 2026-12-15 had them: a checkpoint or
+            # result file of this build still loads in an engine of before (a worker not yet updated).
+            out["pairs/torque_j"] = self.pairs.rev_load[self.pairs.rev_slot, 3:]
         for name in ("history", "wall_history", "bond_damping"):
             value = getattr(self, name)
             if value is not None:

@@ -96,6 +96,10 @@ def test_a_state_written_before_the_reverse_load_slots_resumes_bitwise():
     older = {k: v for k, v in today.items() if k not in ("pairs/rev_slot", "pairs/rev_load")}
     older["pairs/torque_j"] = np.empty((today["pairs/i"].shape[0], 3))
     older["pairs/torque_j"][today["pairs/rev_pair"]] = today["pairs/rev_load"][:, 3:]
+    # Today's state carries that older layout too, for an engine of before to load it.
+    assert np.array_equal(today["pairs/torque_j"], older["pairs/torque_j"])
+    assert all(f"pairs/{k}" in today for k in ("i", "j", "image", "start", "rev_start", "rev_pair", "force_j",
+                                                "torque_i", "torque_j"))
     ends = []
     for state in (today, older):
         c = _settling_mat()
