@@ -264,7 +264,10 @@ def spatial_order(fibres, box_xy, bits=10):
     memory (Morton 1966; the usual particle sort of MD codes, e.g. HOOMD-blue's SFCPack updater, Anderson
     et al. 2008, J. Comput. Phys. 227:5342). Measured on the thesis patch at 10 kPa tiled to 1 cm^2
     (``benchmarks/throughput.py``, docs/performance.md): steps 12-34 % faster numbered along this curve
-    than with the fibres in random order (12 and 24 % in one invocation, 31 and 34 % in two later ones). The network is the same; only its numbering, and with it the
+    than with the fibres in random order (12 and 24 % in one invocation, 31 and 34 % in two later ones),
+    with the engine before 2026-12-15; since, the gather reads j's loads in sequence (engine.neighbors,
+    ``rev_load``), which sped up the random order most (1.62x against 1.28x), so the gap is smaller.
+    The network is the same; only its numbering, and with it the
     order in which loads are summed, changes.
     """
     box = np.asarray(box_xy, dtype=float)
