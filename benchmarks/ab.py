@@ -10,9 +10,17 @@ those ratios is what to quote, and their spread says how far to trust it.
 
     python benchmarks/ab.py --base HEAD --cases result-4x4-shuffled:OUT.h5 --threads 2 --steps 300 --rounds 9
 
+With ``--base-cases`` the base side runs other cases than ``--cases`` (one for one), and ``--base
+worktree`` makes it the working tree's build too: that times two states of one build against each other
+the same way, e.g. the fibres in random order against the Z-order of ``network.numbering: spatial``:
+
+    python benchmarks/ab.py --base worktree --base-cases result-4x4-shuffled:OUT.h5 \
+        --cases result-4x4-spatial:OUT.h5
+
 The base revision's tree is unpacked once into ``~/.cache/fibredem/ab/<commit>`` (numba caches its
 kernels there). After the rounds the two states are compared: "bitwise" says whether the builds still
-agree to the last bit (positions, velocities, orientations, angular velocities, loads).
+agree to the last bit (positions, velocities, orientations, angular velocities, loads); where the two
+sides ran different cases it is not asked (null).
 
 Prints a table, then one JSON line per case.
 """
@@ -70,12 +78,16 @@ def worker(root, case, warmup_steps):
             print(h.hexdigest(), flush=True)
 
 
-def measure(case, roots, threads, steps, rounds, warmup_steps):
+def measure(cases, roots, threads, steps, rounds, warmup_steps):
+    """Time ``cases[name]`` on the build in ``roots[name]`` for name in base, new (see the module
+    docstring); one row."""
     import numpy as np
 
     env = dict(os.environ, NUMBA_NUM_THREADS=str(threads))
     procs = {}
+    sizes = {}
     for name, root in roots.items():
+        case = cases[name]
         procs[name] = subprocess.Popen(
             [sys.executable, os.path.abspath(__file__), "--worker", root, "--cases", case,
              "--warmup-steps", str(warmup_steps)],
@@ -84,7 +96,11 @@ def measure(case, roots, threads, steps, rounds, warmup_steps):
         reply = procs[name].stdout.readline().split()
         if not reply or reply[0] != "ready":
             raise SystemExit(f"{name} build did not start on {case}")
-        n = int(reply[1])
+        sizes[name] = int(reply[1])
+    if sizes["base"] != sizes["new"]:
+        raise SystemExit(f"the two cases hold {sizes['base']} and {sizes['new']} spheres: not one scene")
+    n = sizes["new"]
+    case = cases["new"] if cases["new"] == cases["base"] else f"{cases['base']} -> {cases['new']}"
 
     def ask(name, line):
         procs[name].stdin.write(line + "\n")
@@ -101,7 +117,8 @@ def measure(case, roots, threads, steps, rounds, warmup_steps):
         ratios.append(this["base"] / this["new"])
         print(f"{case}: round {r + 1}/{rounds}: base {this['base']:.3f} s, new {this['new']:.3f} s, "
               f"new/base {ratios[-1]:.3f}", file=sys.stderr, flush=True)
-    bitwise = ask("base", "digest") == ask("new", "digest")
+    # Two different cases (another numbering: the same spheres in another order) cannot agree bitwise.
+    bitwise = ask("base", "digest") == ask("new", "digest") if cases["new"] == cases["base"] else None
     for p in procs.values():
         p.stdin.close()
         p.wait()
@@ -111,14 +128,18 @@ def measure(case, roots, threads, steps, rounds, warmup_steps):
         "new_sphere_steps_per_s": n * steps / float(np.median(seconds["new"])),
         "speedup_median": float(np.median(ratios)), "speedup_min": float(np.min(ratios)),
         "speedup_max": float(np.max(ratios)), "ratios": ratios,
-        "windows_s": seconds, "bitwise": bool(bitwise),
+        "windows_s": seconds, "bitwise": bitwise,
+        "base_case": cases["base"], "new_case": cases["new"],
     }
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--base", default="HEAD", help="git revision of the base build (default HEAD)")
+    parser.add_argument("--base", default="HEAD",
+                        help="git revision of the base build (default HEAD), or 'worktree' for the working tree's")
     parser.add_argument("--cases", required=True, help="comma-separated cases of throughput.py")
+    parser.add_argument("--base-cases", help="comma-separated cases for the base side, one per --cases entry "
+                                             "(default: the same cases)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--steps", type=int, default=300, help="steps per window")
     parser.add_argument("--rounds", type=int, default=9, help="rounds of one window per build")
@@ -129,17 +150,25 @@ def main():
         return worker(args.worker, args.cases, args.warmup_steps)
     if args.rounds < 1 or args.steps < 1:
         raise SystemExit("--rounds and --steps must be at least 1")
-    base_root, commit = base_tree(args.base)
+    cases = args.cases.split(",")
+    base_cases = cases if args.base_cases is None else args.base_cases.split(",")
+    if len(base_cases) != len(cases):
+        raise SystemExit(f"--base-cases names {len(base_cases)} cases, --cases {len(cases)}: give one for each")
+    if args.base == "worktree":
+        base_root, commit = ROOT, "worktree"
+    else:
+        base_root, commit = base_tree(args.base)
     roots = {"base": base_root, "new": ROOT}
-    rows = [measure(case, roots, args.threads, args.steps, args.rounds, args.warmup_steps)
-            for case in args.cases.split(",")]
+    rows = [measure({"base": b, "new": c}, roots, args.threads, args.steps, args.rounds, args.warmup_steps)
+            for b, c in zip(base_cases, cases)]
     print(f"base {args.base} = {commit[:10]}, new = the working tree; {args.threads} threads")
-    print(f"{'scene':40s} {'spheres':>8s} {'steps':>6s} {'rounds':>6s} {'base M/s':>9s} {'new M/s':>8s} "
+    print(f"{'scene':60s} {'spheres':>8s} {'steps':>6s} {'rounds':>6s} {'base M/s':>9s} {'new M/s':>8s} "
           f"{'new/base':>9s} {'min':>6s} {'max':>6s} bitwise")
     for r in rows:
-        print(f"{r['scene'][:40]:40s} {r['spheres']:8d} {r['steps']:6d} {r['rounds']:6d} "
+        print(f"{r['scene'][:60]:60s} {r['spheres']:8d} {r['steps']:6d} {r['rounds']:6d} "
               f"{r['base_sphere_steps_per_s'] / 1e6:9.2f} {r['new_sphere_steps_per_s'] / 1e6:8.2f} "
-              f"{r['speedup_median']:9.3f} {r['speedup_min']:6.3f} {r['speedup_max']:6.3f} {r['bitwise']}")
+              f"{r['speedup_median']:9.3f} {r['speedup_min']:6.3f} {r['speedup_max']:6.3f} "
+              f"{'-' if r['bitwise'] is None else r['bitwise']}")
     for r in rows:
         print(json.dumps({**r, "base": args.base, "base_commit": commit}))
 
