@@ -266,7 +266,9 @@ def spatial_order(fibres, box_xy, bits=10):
     (``benchmarks/throughput.py``, docs/performance.md): steps 12-34 % faster numbered along this curve
     than with the fibres in random order (12 and 24 % in one invocation, 31 and 34 % in two later ones),
     with the engine before 2026-12-15; since, the gather reads j's loads in sequence (engine.neighbors,
-    ``rev_load``), which sped up the random order most (1.62x against 1.28x), so the gap is smaller.
+    ``rev_load``), which sped up the random order most (1.62x against 1.28x), and the gap is about
+    1 %, within the machine's noise (1.014x and 0.988 in two alternating-window runs of
+    ``benchmarks/ab.py``, docs/performance.md "Numbering gap, remeasured").
     The network is the same; only its numbering, and with it the
     order in which loads are summed, changes.
     """

@@ -172,8 +172,9 @@ class GeneratedNetwork(_Strict):
                     "run before 2026-12-15), 'spatial' along a space-filling curve of their centres, so "
                     "that touching fibres sit near each other in memory: the same network and physics, "
                     "loads summed in another order; on a dense mat of the thesis' size, whose state "
-                    "no longer fits the caches, steps were 12-34 % faster (docs/performance.md; less since the "
-                    "contact gather's change of 2026-12-15, which sped up the random order most)")
+                    "no longer fits the caches, steps were 12-34 % faster before the contact gather's "
+                    "change of 2026-12-15 and are about 1 % faster since, within the machine's noise "
+                    "(docs/performance.md, 'Numbering gap, remeasured')")
 
 
 class ResultNetwork(_Strict):
