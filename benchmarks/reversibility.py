@@ -14,7 +14,8 @@ wall loses contact and compresses to 5 kPa again, under the ``balanced`` preset 
 (x20) replaced by real gravity for the cycle, the fibre-fibre friction switched off for the cycle, or
 the deposit itself (``MATS``): the same fibres at the same areal density in a box 1.41x or 2x as wide
 (the thesis-like box is 1.25 fibre lengths wide, the thesis' 5), twice as thick, deposited without
-friction, or spawned in 3D random orientations instead of in plane; or a third loading
+friction, spawned in 3D random orientations instead of in plane, or of fibres 1e3 to 1e6 times as
+flexible (deposits only: ``--deposits flexible-1e5x --deposits-only``); or a third loading
 (``three-loadings``: does a mat one cycle has pressed retrace?). The numerics' share is read off the
 accuracy study instead (its reference's own loading and unloading, at dt 0.1 x critical, 1/32 m/s and
 strict relaxation).
@@ -66,6 +67,14 @@ MATS = {
     "isotropic-spawn": {"scale": 1.0, "count": 150, "orientation": {"kind": "isotropic"}},
     # ... and its twin from another seed (other fibre shapes and spawn positions)
     "isotropic-spawn-seed-22": {"scale": 1.0, "count": 150, "orientation": {"kind": "isotropic"}, "seed": 22},
+    # fibres 1e3x to 1e6x as flexible in bending (the bond modulus 4 GPa -> 4 MPa ... 4 kPa; the contacts
+    # unchanged): does a mat of fibres that drape over the ones they land on (a half fibre overhanging a
+    # crossing sags q l^4 / 8 EI = 3.5 nm at 4 GPa under gravity x20; 3.5 um, 35 um = 2 D, 350 um and
+    # 3.5 mm, more than the fibre's length, softened) make the crossings Toll counts?
+    "flexible-1e3x": {"scale": 1.0, "count": 150, "material": {"bond_modulus": 4.0e6}},
+    "flexible-1e4x": {"scale": 1.0, "count": 150, "material": {"bond_modulus": 4.0e5}},
+    "flexible-1e5x": {"scale": 1.0, "count": 150, "material": {"bond_modulus": 4.0e4}},
+    "flexible-1e6x": {"scale": 1.0, "count": 150, "material": {"bond_modulus": 4.0e3}},
 }
 #: name -> overrides of spec blocks (merged into the block), on top of the balanced cycle; the key "mat"
 #: names the deposit (default thesis-like)
