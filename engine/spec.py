@@ -183,6 +183,13 @@ class ResultNetwork(_Strict):
 
     kind: Literal["result"] = "result"
     path: str = Field(min_length=1, description="path of an earlier fibredem HDF5 result")
+    rest_shape: Literal["kept", "current"] = Field(
+        "kept",
+        description="the fibres' rest shape: 'kept', the earlier run's (a fibre it bent is stressed and "
+                    "springs back as far as its contacts let it); 'current', their shape in its final "
+                    "state, unstressed: fibres set as they lie, e.g. deposited flexible (a low "
+                    "material.bond_modulus, so that they drape onto the mat) and given this spec's stiffer "
+                    "material, as a wet-formed web sets when it dries (docs/validation.md)")
 
 
 class _Steps(_Strict):
@@ -536,9 +543,29 @@ def _result_scene(spec):
                   walls=walls, **_body(spec))
     scene.velocity = np.zeros((n, 3))
     scene.initial_state = state
-    if "bonds/length0" in state:
+    if spec.network.rest_shape == "current":
+        _rest_state_of_the_current_shape(state, arrays)
+    elif "bonds/length0" in state:
         scene.bond_rest_length = np.array(state["bonds/length0"])
     return scene
+
+
+def _rest_state_of_the_current_shape(state, arrays):
+    """Replace the bond rest state of ``state`` (an earlier result's final state) by the fibres' shape in
+    it: the rest frames and lengths ``make_bonds`` takes from the current positions and orientations, so
+    that every bond starts unstrained (its relative rotation and its chord in the mid frame are those of
+    its rest state: zero bending, twist, shear and stretch). The scene then measures the same rest lengths
+    from the same positions, and the stiffnesses k = E A / l_0 follow from them."""
+    from .bonds import make_bonds
+
+    if "bonds/i" not in state:
+        return
+    pairs = np.stack([np.asarray(state["bonds/i"]), np.asarray(state["bonds/j"])], axis=1)
+    fresh = make_bonds(pairs, np.asarray(state["particles/position"], dtype=np.float64),
+                       np.asarray(state["particles/orientation"], dtype=np.float64), np.zeros((len(pairs), 4)),
+                       np.asarray(arrays["box_length"], dtype=np.float64), list(arrays["periodic"]))
+    for name in ("rest_qi", "rest_qj", "length0", "image"):
+        state[f"bonds/{name}"] = getattr(fresh, name)
 
 
 def _explicit_scene(spec):

@@ -567,6 +567,46 @@ def test_a_result_network_takes_this_specs_material_and_mass_scaling(tiny_run):
     assert s["sphere_steps_per_s"] == pytest.approx(s["spheres"] * 3000 / s["wall_clock_s"], rel=1e-12)
 
 
+BOND_MODES = ("bond_normal", "bond_shear", "bond_twist", "bond_bending")
+
+
+def test_a_result_network_set_in_its_current_shape_starts_unstrained(tiny_run):
+    """``rest_shape: current``: the fibres take their shape in the earlier run's final state as their
+    rest shape. A bond at its rest frames has zero relative rotation (theta = log(f_i* f_j) = 0: no
+    bending, no twist) and its chord along the mid frame's axis at the rest length (s = 0: no shear, no
+    stretch; engine.bonds), so all four bond energies vanish (to rounding: below 1e-9 of what the
+    bonds hold); ``kept`` starts with the earlier run's bond energies (to 1e-9, the same formula on the
+    same state). The rest lengths are the chords' and the stiffness is this spec's: k_n = E_b pi r^2 / l_0
+    (thesis Appendix I), here with E_b ten times the earlier run's."""
+    spec, outcome, out = tiny_run
+
+    def follow(rest_shape, bond_modulus):
+        return Spec.model_validate({**TINY, "network": {"kind": "result", "path": str(out), "rest_shape": rest_shape},
+                                    "material": {**TINY["material"], "bond_modulus": bond_modulus},
+                                    "protocol": [{"kind": "run", "steps": 10}]})
+
+    before = outcome.sim.energies()
+    held = sum(before[m] for m in BOND_MODES)
+    assert held > 0.0 and before["bond_bending"] > 0.0     # the deposit and the cycle bent the fibres
+    e_b = spec.material.bond_modulus
+    _, kept = make_simulation(follow("kept", e_b))
+    for m in BOND_MODES:
+        assert kept.energies()[m] == pytest.approx(before[m], rel=1e-9, abs=1e-9 * held)
+    _, current = make_simulation(follow("current", 10.0 * e_b))
+    for m in BOND_MODES:
+        assert abs(current.energies()[m]) <= 1e-9 * held, m
+    b, ps = current.bonds, current.particles
+    chord = ps.position[b.j] - ps.position[b.i] + b.image * current.box_length
+    assert np.allclose(b.length0, np.linalg.norm(chord, axis=1), rtol=1e-12, atol=0.0)
+    r = ps.radius[b.i]
+    assert np.allclose(b.stiffness[:, 0], 10.0 * e_b * math.pi * r**2 / b.length0, rtol=1e-12)
+    # The earlier run's rest lengths differ from the chords (its fibres are stretched a little): the
+    # test would not see a 'current' that kept them.
+    assert not np.allclose(kept.bonds.length0, current.bonds.length0, rtol=1e-13, atol=0.0)
+    again = run_spec(follow("current", 10.0 * e_b))
+    assert again.summary["status"] == "completed", again.summary["reason"]
+
+
 def test_a_checkpoint_resumes_bitwise(tmp_path):
     spec = Spec.model_validate({**TINY, "protocol": [{"kind": "run", "steps": 10}]})
     _, a = make_simulation(spec)
@@ -764,6 +804,8 @@ def test_cli_run_without_an_output_says_that_nothing_is_saved(tmp_path, capsys):
                                                     "length": {"kind": "fixed", "value": 0.1e-3}}},
       "numerics": {"max_spheres": 1000}}, "above numerics.max_spheres = 1000"),
     ({"protocol": [{"kind": "unload", "ke_ratio": 0.0}]}, r"protocol\.0\.unload\.ke_ratio\n.*greater than 0"),
+    ({"network": {"kind": "result", "path": "out.h5", "rest_shape": "straight"}},
+     r"network\.result\.rest_shape\n.*'kept' or 'current'"),
 ])
 def test_bad_protocol_and_network_specs_are_refused(change, message):
     with pytest.raises(ValidationError, match=message):
