@@ -230,6 +230,43 @@ def contact_counts(path):
             "sphere_pairs": 2.0 * len(pairs) / n_fibres}
 
 
+#: surface gaps (in D) at which ``fibres_within`` counts two fibres' spheres as touching
+NEAR_GAPS = (0.0, 0.001, 0.01, 0.05, 0.1)
+
+
+def fibres_within(path, gaps=NEAR_GAPS):
+    """Fibres touched per fibre of a result's final state if spheres of two fibres whose surfaces are
+    less than ``gap`` x D apart counted as touching, for each gap: 0 is the contact count (overlap >= 0
+    counts there, as ``contact_counts``' fibres touched), larger gaps add the near misses. Does a mat
+    miss Toll's crossings by nanometres (fibres lifted off the ones they rest on) or by more?"""
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    from engine.results import read_final_state
+
+    state, scene = read_final_state(path)
+    box = np.asarray(scene["box_length"], dtype=float)
+    periodic = np.asarray(scene["periodic"], dtype=bool)
+    pos = state["particles/position"].copy()
+    pos[:, periodic] %= box[periodic]
+    pos[:, ~periodic] -= pos[:, ~periodic].min(axis=0)
+    period = np.where(periodic, box, 10.0 * (pos.max(axis=0) + 1e-3))
+    radius, fibre = scene["radius"], scene["fibre_id"]
+    d = 2.0 * radius.max()
+    pairs = cKDTree(pos, boxsize=period).query_pairs(d * (1.0 + max(gaps)), output_type="ndarray")
+    r = pos[pairs[:, 0]] - pos[pairs[:, 1]]
+    r -= period * np.round(r / period)
+    gap = np.sqrt((r**2).sum(axis=1)) - (radius[pairs[:, 0]] + radius[pairs[:, 1]])
+    other = fibre[pairs[:, 0]] != fibre[pairs[:, 1]]
+    n_fibres = int(fibre.max()) + 1
+    out = {}
+    for g in gaps:
+        near = pairs[other & ((gap <= 0.0) if g == 0.0 else (gap < g * d))]
+        fibre_pairs = {(min(fibre[a], fibre[b]), max(fibre[a], fibre[b])) for a, b in near}
+        out[str(g)] = 2.0 * len(fibre_pairs) / n_fibres
+    return out
+
+
 def random_placement_contacts(path, bulk_svf, copies=8, seed=0):
     """Contacts per fibre (fibres touched) of the deposit's own fibres, shapes and orientations kept,
     moved to random positions in a cube periodic in all three axes at the deposit's bulk SVF: the
@@ -302,7 +339,73 @@ def deposit_row(mat):
             "toll_contacts_per_fibre": summary["deposited_toll_contacts_per_fibre"],
             "toll_contacts_per_fibre_around": toll_contacts(around, summary["aspect_ratio"], final["toll_f"],
                                                             final["toll_g"]),
-            "toll_f": final["toll_f"], "toll_g": final["toll_g"]}
+            "toll_f": final["toll_f"], "toll_g": final["toll_g"], "fibres_within_gap": fibres_within(path)}
+
+
+def set_spec(mat, rest_shape):
+    """The mat's deposit given the thesis-like material (so the thesis' bond modulus) with its fibres'
+    rest shape ``rest_shape`` (``network.rest_shape``: 'current', set as they lie; 'kept', springing
+    back to their spawned shape), relaxed under the same gravity until quasi-static."""
+    spec = mat_deposit_spec("thesis-like")
+    spec["network"] = {"kind": "result", "path": mat_deposit_path(mat), "rest_shape": rest_shape}
+    spec["protocol"] = [{"kind": "relax", "max_steps": 2_000_000}]
+    return spec
+
+
+def set_path(mat, rest_shape):
+    return os.path.join(CACHE, f"set-{mat}-{rest_shape}.h5")
+
+
+def set_row(mat, rest_shape):
+    """A set mat after its relaxation: steps, SVF, bulk SVF, SVF around the fibres, contacts per fibre
+    counted three ways, Toll there, and its largest bond energy share (is it unstressed?)."""
+    import wall_speed
+    from engine.analysis import toll_contacts
+
+    path = set_path(mat, rest_shape)
+    summary, curves = wall_speed.curve(path)
+    if summary["status"] != "completed":      # e.g. fibres springing back through their neighbours
+        return {"mat": mat, "rest_shape": rest_shape, "status": summary["status"], "reason": summary["reason"],
+                "steps_computed": summary["steps_computed"]}
+    last = {k: float(v[-1]) for k, v in curves.items()}
+    around = svf_around(path)
+    bond = sum(last[f"energy_bond_{m}_j"] for m in ("normal", "shear", "twist", "bending"))
+    return {"mat": mat, "rest_shape": rest_shape, "status": summary["status"], "converged": bool(last["converged"]),
+            "relax_steps": int(last["relax_steps"]), **contact_counts(path), "svf": last["svf"],
+            "bulk_svf": last["bulk_svf"], "svf_around_fibres": around,
+            "bond_energy_j": bond, "contact_energy_j": last["energy_contact_j"] + last["energy_wall_contact_j"],
+            "toll_contacts_per_fibre": last["toll_contacts_per_fibre"],
+            "toll_contacts_per_fibre_around": toll_contacts(around, summary["aspect_ratio"], last["toll_f"],
+                                                            last["toll_g"]),
+            "fibres_within_gap": fibres_within(path)}
+
+
+def print_near(named_rows):
+    """Fibres touched per fibre if near misses counted (``fibres_within``), one line per (name, row)."""
+    print(f"{'fibres within a gap of (D)':<28}" + "".join(f"{g:>8}" for g in NEAR_GAPS))
+    for name, r in named_rows:
+        if "fibres_within_gap" in r:
+            print(f"{name:<28}" + "".join(f"{r['fibres_within_gap'][str(g)]:>8.2f}" for g in NEAR_GAPS))
+
+
+def print_sets(rows):
+    header = (f"{'set mat':<16}{'rest shape':>11}{'steps':>9}{'SVF':>8}{'bulk':>8}{'around':>8}{'fibres':>8}"
+              f"{'sph.pairs':>10}{'Toll':>7}{'vs':>8}{'Toll':>7}{'vs':>8}{'bond E/contact E':>18}")
+    print(header)
+    print("-" * len(header))
+    for r in rows:
+        if r["status"] != "completed":
+            print(f"{r['mat']:<16}{r['rest_shape']:>11}{r['steps_computed']:>9}  {r['status']}: {r['reason']}")
+            continue
+        print(f"{r['mat']:<16}{r['rest_shape']:>11}{r['relax_steps']:>9}{r['svf']:>8.4f}{r['bulk_svf']:>8.4f}"
+              f"{r['svf_around_fibres']:>8.4f}{r['fibres_touched']:>8.2f}{r['sphere_pairs']:>10.2f}"
+              f"{r['toll_contacts_per_fibre']:>7.2f}{100 * (r['fibres_touched'] / r['toll_contacts_per_fibre'] - 1):>7.1f}%"
+              f"{r['toll_contacts_per_fibre_around']:>7.2f}"
+              f"{100 * (r['fibres_touched'] / r['toll_contacts_per_fibre_around'] - 1):>7.1f}%"
+              f"{r['bond_energy_j'] / max(r['contact_energy_j'], 1e-300):>18.3g}")
+    print("(set mat: a flexible deposit given the thesis' bond modulus, 4 GPa, and relaxed under the same\n"
+          "gravity; rest shape 'current': the fibres set as they lie; 'kept': their spawned shape; Toll at the\n"
+          "bulk SVF, then around the fibres; vs: fibres touched against it; issue 3: within 15 %)")
 
 
 def main():
@@ -313,6 +416,10 @@ def main():
     parser.add_argument("--deposits", help="comma-separated mats (MATS) whose deposits the table shows too")
     parser.add_argument("--deposits-only", action="store_true",
                         help="make and report the named variants' deposits, no cycles")
+    parser.add_argument("--set-stiff", metavar="MATS",
+                        help="comma-separated (flexible) mats to give the thesis' bond modulus, set as they lie "
+                             "and springing back (network.rest_shape 'current' and 'kept'), and relax; "
+                             "prints their table (set_row) too")
     parser.add_argument("--json", help="write the table as JSON here")
     args = parser.parse_args()
     names = args.only.split(",") if args.only else list(VARIANTS)
@@ -324,6 +431,8 @@ def main():
     paths = {n: os.path.join(CACHE, f"{n}.h5") for n in names}
     todo = [] if args.deposits_only else [n for n in names if args.fresh or not os.path.exists(paths[n])]
     extra = args.deposits.split(",") if args.deposits else []
+    # a mat to set needs its deposit: made with the others
+    extra += [m for m in (args.set_stiff.split(",") if args.set_stiff else []) if m not in extra]
     unknown = [m for m in extra if m not in MATS]
     if unknown:
         raise SystemExit(f"unknown mat(s) {', '.join(unknown)}; known: {', '.join(MATS)}")
@@ -341,15 +450,28 @@ def main():
         todo.sort(key=lambda n: -MATS[mat_of(n)]["count"])
         for n, status in zip(todo, pool.map(_deposit_and_cycle, todo, [paths[n] for n in todo])):
             print(f"{n}: {status}", file=sys.stderr)
+        sets = [(m, shape) for m in (args.set_stiff.split(",") if args.set_stiff else [])
+                for shape in ("current", "kept")]
+        todo_sets = [ms for ms in sets if args.fresh or not os.path.exists(set_path(*ms))]
+        for (m, shape), status in zip(todo_sets, pool.map(_run, [set_spec(*ms) for ms in todo_sets],
+                                                         [set_path(*ms) for ms in todo_sets])):
+            print(f"set {m} ({shape}): {status}", file=sys.stderr)
     rows = [] if args.deposits_only else [row_of(n, paths[n]) for n in names]
     deposits = {m: deposit_row(m) for m in mats}
+    set_rows = [set_row(*ms) for ms in sets]
     if rows:
         print_cycles(rows)
     print_deposits(deposits)
+    if set_rows:
+        print()
+        print_sets(set_rows)
+        print()
+        print_near([(m, d) for m, d in deposits.items()]
+                   + [(f"{r['mat']} set ({r['rest_shape']})", r) for r in set_rows])
     if args.json:
         tmp = args.json + ".tmp"
         with open(tmp, "w") as f:
-            json.dump({"target_pa": TARGET_PA, "rows": rows, "deposits": deposits}, f, indent=1)
+            json.dump({"target_pa": TARGET_PA, "rows": rows, "deposits": deposits, "sets": set_rows}, f, indent=1)
         os.replace(tmp, args.json)
 
 
