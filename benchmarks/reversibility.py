@@ -75,6 +75,9 @@ MATS = {
     "flexible-1e4x": {"scale": 1.0, "count": 150, "material": {"bond_modulus": 4.0e5}},
     "flexible-1e5x": {"scale": 1.0, "count": 150, "material": {"bond_modulus": 4.0e4}},
     "flexible-1e6x": {"scale": 1.0, "count": 150, "material": {"bond_modulus": 4.0e3}},
+    # the 40 kPa deposit set in its shape at the thesis' 4 GPa and relaxed (``set_spec``, rest shape
+    # 'current'): does a mat formed flexible compress and retrace as the sedimented one does?
+    "set-flexible-1e5x": {"scale": 1.0, "count": 150, "set_from": "flexible-1e5x"},
 }
 #: name -> overrides of spec blocks (merged into the block), on top of the balanced cycle; the key "mat"
 #: names the deposit (default thesis-like)
@@ -93,6 +96,7 @@ VARIANTS = {
     "isotropic-spawn": {"mat": "isotropic-spawn"},
     "isotropic-spawn-seed-22": {"mat": "isotropic-spawn-seed-22"},
     "thick-2x": {"mat": "thick-2x"},
+    "set-flexible-1e5x": {"mat": "set-flexible-1e5x"},
 }
 #: variant keys that are not spec blocks
 NOT_BLOCKS = ("mat", "loadings")
@@ -104,9 +108,12 @@ def mat_of(name):
 
 
 def mat_deposit_spec(mat):
-    """The thesis-like deposit spec with the box side scaled and the fibre count set (``MATS``)."""
+    """The thesis-like deposit spec with the box side scaled and the fibre count set (``MATS``); for a set
+    mat (``set_from``), the ``set_spec`` of its flexible deposit, which must have been made first."""
     import wall_speed
 
+    if "set_from" in MATS[mat]:
+        return set_spec(MATS[mat]["set_from"], "current")
     mat = MATS[mat]
     spec = wall_speed.deposit_spec()
     lx, ly, lz = spec["box"]["length"]
@@ -124,6 +131,8 @@ def mat_deposit_path(mat):
 
     if mat == "thesis-like":
         return os.path.join(wall_speed.CACHE, "deposit.h5")
+    if "set_from" in MATS[mat]:
+        return set_path(MATS[mat]["set_from"], "current")
     return os.path.join(CACHE, f"deposit-{mat}.h5")
 
 
@@ -185,11 +194,9 @@ def row_of(name, path):
 POINT_GAP_SPHERES = 3
 
 
-def contact_counts(path):
-    """Contacts per fibre of a result's final state, counted three ways: the fibres each touches (the
-    engine's, the thesis' definition), contact points (runs of touching sphere pairs between one pair of
-    fibres, split where the index along either fibre jumps by more than POINT_GAP_SPHERES: what Toll's
-    equation counts for fibres that may cross twice), and touching sphere pairs."""
+def _pairs_of_fibres_within(path, reach):
+    """(pairs [m, 2] of spheres of different fibres whose surfaces are less than ``reach`` x D apart,
+    their surface gaps in D (negative: overlap), scene arrays) of a result's final state."""
     import numpy as np
     from scipy.spatial import cKDTree
 
@@ -203,12 +210,23 @@ def contact_counts(path):
     # cKDTree is periodic in every axis or none: the open axis gets a period far beyond the mat.
     pos[:, ~periodic] -= pos[:, ~periodic].min(axis=0)
     period = np.where(periodic, box, 10.0 * (pos.max(axis=0) + 1e-3))
-    radius, fibre, index = scene["radius"], scene["fibre_id"], scene["index_in_fibre"]
-    pairs = cKDTree(pos, boxsize=period).query_pairs(2.0 * radius.max(), output_type="ndarray")
+    radius, fibre = scene["radius"], scene["fibre_id"]
+    diameter = 2.0 * float(radius.max())
+    pairs = cKDTree(pos, boxsize=period).query_pairs(diameter * (1.0 + reach), output_type="ndarray")
     d = pos[pairs[:, 0]] - pos[pairs[:, 1]]
     d -= period * np.round(d / period)
-    touching = np.sqrt((d**2).sum(axis=1)) < radius[pairs[:, 0]] + radius[pairs[:, 1]]
-    pairs = pairs[touching & (fibre[pairs[:, 0]] != fibre[pairs[:, 1]])]
+    gap = (np.sqrt((d**2).sum(axis=1)) - (radius[pairs[:, 0]] + radius[pairs[:, 1]])) / diameter
+    keep = (gap < reach) & (fibre[pairs[:, 0]] != fibre[pairs[:, 1]])
+    return pairs[keep], gap[keep], scene
+
+
+def contact_counts(path):
+    """Contacts per fibre of a result's final state, counted three ways: the fibres each touches (the
+    engine's, the thesis' definition), contact points (runs of touching sphere pairs between one pair of
+    fibres, split where the index along either fibre jumps by more than POINT_GAP_SPHERES: what Toll's
+    equation counts for fibres that may cross twice), and touching sphere pairs."""
+    pairs, _, scene = _pairs_of_fibres_within(path, 0.0)
+    fibre, index = scene["fibre_id"], scene["index_in_fibre"]
     n_fibres = int(fibre.max()) + 1
     by_fibre_pair = {}
     for a, b in pairs:
@@ -236,33 +254,15 @@ NEAR_GAPS = (0.0, 0.001, 0.01, 0.05, 0.1)
 
 def fibres_within(path, gaps=NEAR_GAPS):
     """Fibres touched per fibre of a result's final state if spheres of two fibres whose surfaces are
-    less than ``gap`` x D apart counted as touching, for each gap: 0 is the contact count (overlap >= 0
-    counts there, as ``contact_counts``' fibres touched), larger gaps add the near misses. Does a mat
-    miss Toll's crossings by nanometres (fibres lifted off the ones they rest on) or by more?"""
-    import numpy as np
-    from scipy.spatial import cKDTree
-
-    from engine.results import read_final_state
-
-    state, scene = read_final_state(path)
-    box = np.asarray(scene["box_length"], dtype=float)
-    periodic = np.asarray(scene["periodic"], dtype=bool)
-    pos = state["particles/position"].copy()
-    pos[:, periodic] %= box[periodic]
-    pos[:, ~periodic] -= pos[:, ~periodic].min(axis=0)
-    period = np.where(periodic, box, 10.0 * (pos.max(axis=0) + 1e-3))
-    radius, fibre = scene["radius"], scene["fibre_id"]
-    d = 2.0 * radius.max()
-    pairs = cKDTree(pos, boxsize=period).query_pairs(d * (1.0 + max(gaps)), output_type="ndarray")
-    r = pos[pairs[:, 0]] - pos[pairs[:, 1]]
-    r -= period * np.round(r / period)
-    gap = np.sqrt((r**2).sum(axis=1)) - (radius[pairs[:, 0]] + radius[pairs[:, 1]])
-    other = fibre[pairs[:, 0]] != fibre[pairs[:, 1]]
+    less than ``gap`` x D apart counted as touching, for each gap: 0 is the contact count (as
+    ``contact_counts``' fibres touched), larger gaps add the near misses. Does a mat miss Toll's
+    crossings by nanometres (fibres lifted off the ones they rest on) or by more?"""
+    pairs, gap, scene = _pairs_of_fibres_within(path, max(gaps))
+    fibre = scene["fibre_id"]
     n_fibres = int(fibre.max()) + 1
     out = {}
     for g in gaps:
-        near = pairs[other & ((gap <= 0.0) if g == 0.0 else (gap < g * d))]
-        fibre_pairs = {(min(fibre[a], fibre[b]), max(fibre[a], fibre[b])) for a, b in near}
+        fibre_pairs = {(min(fibre[a], fibre[b]), max(fibre[a], fibre[b])) for a, b in pairs[gap < g]}
         out[str(g)] = 2.0 * len(fibre_pairs) / n_fibres
     return out
 
@@ -457,7 +457,7 @@ def main():
                                                          [set_path(*ms) for ms in todo_sets])):
             print(f"set {m} ({shape}): {status}", file=sys.stderr)
     rows = [] if args.deposits_only else [row_of(n, paths[n]) for n in names]
-    deposits = {m: deposit_row(m) for m in mats}
+    deposits = {m: deposit_row(m) for m in mats if "set_from" not in MATS[m]}   # set mats: set_row
     set_rows = [set_row(*ms) for ms in sets]
     if rows:
         print_cycles(rows)
