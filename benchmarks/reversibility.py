@@ -15,7 +15,9 @@ wall loses contact and compresses to 5 kPa again, under the ``balanced`` preset 
 the deposit itself (``MATS``): the same fibres at the same areal density in a box 1.41x or 2x as wide
 (the thesis-like box is 1.25 fibre lengths wide, the thesis' 5), twice as thick, deposited without
 friction, spawned in 3D random orientations instead of in plane, or of fibres 1e3 to 1e6 times as
-flexible (deposits only: ``--deposits flexible-1e5x --deposits-only``); or a third loading
+flexible (deposits only: ``--deposits flexible-1e5x --deposits-only``; ``--set-stiff flexible-1e5x``
+gives such a deposit the thesis' bond modulus, its fibres set in their shape or springing back, and
+the variant ``set-flexible-1e5x`` takes the set mat through the cycle); or a third loading
 (``three-loadings``: does a mat one cycle has pressed retrace?). The numerics' share is read off the
 accuracy study instead (its reference's own loading and unloading, at dt 0.1 x critical, 1/32 m/s and
 strict relaxation).
