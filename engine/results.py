@@ -335,7 +335,14 @@ def check_checkpoint(path, spec):
         raise CheckpointError(f"{path}: not a readable checkpoint ({err})") from None
     if written_by is None:
         raise CheckpointError(f"{path}: not a fibredem checkpoint (no spec attribute)")
-    if written_by != spec.model_dump_json():
+    # Compared as specs, not as text: a checkpoint written by an earlier build lacks the fields added
+    # since (e.g. network.rest_shape), whose defaults are what every run did before, so it is the same
+    # spec and resumes; a job requeued across an upgrade must not lose its hours of steps.
+    try:
+        theirs = type(spec).model_validate_json(written_by)
+    except ValueError:                  # a field since removed or renamed, or not a spec at all
+        theirs = None
+    if theirs != spec:
         raise CheckpointError(f"{path}: the checkpoint belongs to a different spec (remove it to start "
                               "afresh)")
 

@@ -812,6 +812,34 @@ def test_bad_protocol_and_network_specs_are_refused(change, message):
         Spec.model_validate({**TINY, **change})
 
 
+def test_a_checkpoint_of_an_earlier_build_without_the_fields_added_since_is_the_same_spec(tmp_path):
+    """A job requeued across an upgrade resumes: its checkpoint's spec, written by a build that did not
+    have a field added since (here network.numbering, 2026-12-15, and network.rest_shape, 2026-12-20,
+    whose defaults are what every run did before), is the same spec. One that differs in a value, or
+    has a field this build does not know, is refused."""
+    from engine.results import CheckpointError, check_checkpoint
+
+    def checkpoint_of(doc):
+        path = tmp_path / f"ck{len(list(tmp_path.iterdir()))}.h5"
+        with h5py.File(path, "w") as f:
+            f.attrs["spec"] = json.dumps(doc)
+        return path
+
+    generated = Spec.model_validate(TINY)
+    older = json.loads(generated.model_dump_json())
+    del older["network"]["numbering"]
+    check_checkpoint(checkpoint_of(older), generated)
+    result = Spec.model_validate({**TINY, "network": {"kind": "result", "path": "out.h5"}})
+    older = json.loads(result.model_dump_json())
+    del older["network"]["rest_shape"]
+    check_checkpoint(checkpoint_of(older), result)
+    for other in ({**older, "seed": older["seed"] + 1},
+                  {**older, "network": {**older["network"], "rest_shape": "current"}},
+                  {**older, "network": {**older["network"], "smoothing": 1}}):
+        with pytest.raises(CheckpointError, match="belongs to a different spec"):
+            check_checkpoint(checkpoint_of(other), result)
+
+
 def test_a_run_resumed_from_its_stage_checkpoint_matches_an_uninterrupted_run(tiny_run, tmp_path):
     """A job stopped after its first stage and started again from the checkpoint (as a redelivered
     worker task does) ends bitwise where the uninterrupted run ended."""
