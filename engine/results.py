@@ -339,10 +339,10 @@ def check_checkpoint(path, spec):
     # since (e.g. network.rest_shape), whose defaults are what every run did before, so it is the same
     # spec and resumes; a job requeued across an upgrade must not lose its hours of steps.
     try:
-        theirs = type(spec).model_validate_json(written_by)
+        theirs = type(spec).model_validate_json(written_by).model_dump()
     except ValueError:                  # a field since removed or renamed, or not a spec at all
         theirs = None
-    if theirs != spec:
+    if theirs != spec.model_dump():     # (the values; not which fields each document happened to set)
         raise CheckpointError(f"{path}: the checkpoint belongs to a different spec (remove it to start "
                               "afresh)")
 
