@@ -360,9 +360,11 @@ def set_path(mat, rest_shape):
 
 def set_row(mat, rest_shape):
     """A set mat after its relaxation: steps, SVF, bulk SVF, SVF around the fibres, contacts per fibre
-    counted three ways, Toll there, and its largest bond energy share (is it unstressed?)."""
+    counted three ways and within near-miss gaps, Toll there, and the elastic energy its bonds and its
+    contacts hold (how much of the load the set fibres' bending takes up once stiff)."""
     import wall_speed
     from engine.analysis import toll_contacts
+    from engine.bonds import MODES
 
     path = set_path(mat, rest_shape)
     summary, curves = wall_speed.curve(path)
@@ -371,7 +373,7 @@ def set_row(mat, rest_shape):
                 "steps_computed": summary["steps_computed"]}
     last = {k: float(v[-1]) for k, v in curves.items()}
     around = svf_around(path)
-    bond = sum(last[f"energy_bond_{m}_j"] for m in ("normal", "shear", "twist", "bending"))
+    bond = sum(last[f"energy_bond_{m}_j"] for m in MODES)
     return {"mat": mat, "rest_shape": rest_shape, "status": summary["status"], "converged": bool(last["converged"]),
             "relax_steps": int(last["relax_steps"]), **contact_counts(path), "svf": last["svf"],
             "bulk_svf": last["bulk_svf"], "svf_around_fibres": around,
@@ -433,8 +435,8 @@ def main():
     paths = {n: os.path.join(CACHE, f"{n}.h5") for n in names}
     todo = [] if args.deposits_only else [n for n in names if args.fresh or not os.path.exists(paths[n])]
     extra = args.deposits.split(",") if args.deposits else []
-    # a mat to set needs its deposit: made with the others
-    extra += [m for m in (args.set_stiff.split(",") if args.set_stiff else []) if m not in extra]
+    to_set = args.set_stiff.split(",") if args.set_stiff else []
+    extra += [m for m in to_set if m not in extra]      # a mat to set needs its deposit: made with the others
     unknown = [m for m in extra if m not in MATS]
     if unknown:
         raise SystemExit(f"unknown mat(s) {', '.join(unknown)}; known: {', '.join(MATS)}")
@@ -452,8 +454,7 @@ def main():
         todo.sort(key=lambda n: -MATS[mat_of(n)]["count"])
         for n, status in zip(todo, pool.map(_deposit_and_cycle, todo, [paths[n] for n in todo])):
             print(f"{n}: {status}", file=sys.stderr)
-        sets = [(m, shape) for m in (args.set_stiff.split(",") if args.set_stiff else [])
-                for shape in ("current", "kept")]
+        sets = [(m, shape) for m in to_set for shape in ("current", "kept")]
         todo_sets = [ms for ms in sets if args.fresh or not os.path.exists(set_path(*ms))]
         for (m, shape), status in zip(todo_sets, pool.map(_run, [set_spec(*ms) for ms in todo_sets],
                                                          [set_path(*ms) for ms in todo_sets])):
@@ -468,8 +469,7 @@ def main():
         print()
         print_sets(set_rows)
         print()
-        print_near([(m, d) for m, d in deposits.items()]
-                   + [(f"{r['mat']} set ({r['rest_shape']})", r) for r in set_rows])
+        print_near(list(deposits.items()) + [(f"{r['mat']} set ({r['rest_shape']})", r) for r in set_rows])
     if args.json:
         tmp = args.json + ".tmp"
         with open(tmp, "w") as f:

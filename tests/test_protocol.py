@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
+from engine.bonds import MODES
 from engine.results import read_state, read_summary, write_state
 from engine.runner import make_simulation, run_spec
 from conftest import TINY_MAT
@@ -567,7 +568,7 @@ def test_a_result_network_takes_this_specs_material_and_mass_scaling(tiny_run):
     assert s["sphere_steps_per_s"] == pytest.approx(s["spheres"] * 3000 / s["wall_clock_s"], rel=1e-12)
 
 
-BOND_MODES = ("bond_normal", "bond_shear", "bond_twist", "bond_bending")
+BOND_MODES = tuple(f"bond_{mode}" for mode in MODES)     # the energies' names of the bond modes
 
 
 def test_a_result_network_set_in_its_current_shape_starts_unstrained(tiny_run):
