@@ -14,6 +14,12 @@ and checks on those bonds that both give the same steps to the last bit (np.roun
 batched one replaced is kept as ``tests/test_integrator.py``'s reference; per call it cost about
 the same (3.0 ms a bond in the loop before, 2026-12-14). Medians of ``--repeats``.
 Prints a table, then one JSON line per size.
+
+    python benchmarks/startup.py --spec examples/thesis_size_mat.json
+
+times instead what a spec's run costs before its first step: building its scene (placing the fibres)
+and setting up the ``Simulation`` (bond table, stiffness, critical step, pair list), medians of
+``--repeats``, with the bond-table build (``make_bonds``) timed on its own.
 """
 import argparse
 import json
@@ -73,13 +79,44 @@ def measure(n_bonds, loop_bonds, repeats):
             "critical_dt_s": sim.critical_dt}
 
 
+def measure_spec(path, repeats):
+    import engine
+    from engine.bonds import make_bonds
+    from engine.spec import Spec, build_scene
+
+    spec = Spec.model_validate_json(open(path).read())
+    scene_s, setup_s, bonds_s = [], [], []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        scene = build_scene(spec)
+        scene_s.append(time.perf_counter() - started)
+        started = time.perf_counter()
+        sim = engine.Simulation(scene)
+        setup_s.append(time.perf_counter() - started)
+        started = time.perf_counter()
+        make_bonds(np.asarray(scene.bond_pairs), sim.particles.position, sim.particles.orientation,
+                   sim.bonds.stiffness, sim.box_length, sim.periodic)
+        bonds_s.append(time.perf_counter() - started)
+    return {"spec": path, "spheres": int(scene.n_spheres), "bonds": int(sim.bonds.i.shape[0]),
+            "build_scene_s": statistics.median(scene_s), "simulation_setup_s": statistics.median(setup_s),
+            "make_bonds_s": statistics.median(bonds_s), "critical_dt_s": sim.critical_dt}
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--bonds", default="100,1000,10000", help="comma-separated bond counts")
     parser.add_argument("--loop-bonds", type=int, default=300, help="bonds the per-bond loop times")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--json", help="write the rows as JSON here")
+    parser.add_argument("--spec", help="time this spec's scene building and Simulation set-up instead")
     args = parser.parse_args()
+    if args.spec:
+        row = measure_spec(args.spec, args.repeats)
+        print(f"{'spheres':>8}{'bonds':>8}{'scene s':>9}{'setup s':>9}{'of it bonds s':>15}")
+        print(f"{row['spheres']:>8}{row['bonds']:>8}{row['build_scene_s']:>9.2f}{row['simulation_setup_s']:>9.2f}"
+              f"{row['make_bonds_s']:>15.2f}")
+        print(json.dumps(row))
+        return
     measure(10, 10, 1)          # imports and first calls out of the timings
     rows = [measure(int(b), args.loop_bonds, args.repeats) for b in args.bonds.split(",")]
     print(f"{'bonds':>8}{'distinct':>10}{'setup s':>10}{'loop s':>10}{'ratio':>8}  same dt (bonds checked)")

@@ -39,7 +39,7 @@ import numpy as np
 from numba import njit, prange
 
 from ._jit import BLOCK
-from ._quaternion import cross, mat_t_vec, mat_vec, qconj_mul, qlog, qmatrix, qmul, vector_norm
+from ._quaternion import cross, fma, mat_t_vec, mat_vec, qconj_mul, qlog, qmatrix, qmul
 
 MODES = ("normal", "shear", "twist", "bending")
 
@@ -77,65 +77,107 @@ def section_stiffness(radius, length, youngs_modulus, poisson_ratio):
     )
 
 
-def _frame_along(n):
-    """Unit quaternion rotating e_z onto the unit vector n (shortest arc)."""
-    c = n[2]
-    if c < -1.0 + 1e-12:
-        return np.array([0.0, 1.0, 0.0, 0.0])
-    axis = np.array([-n[1], n[0], 0.0])
-    q = np.array([1.0 + c, axis[0], axis[1], axis[2]])
-    return q / vector_norm(q)
+@njit(cache=True)
+def _rest_state(bond_i, bond_j, position, orientation, box_length, periodic, rest_qi, rest_qj, length0, image):
+    """Fill the rest state of each bond from the current geometry; returns -1, or the first bad bond.
+
+    Per bond: the vector d from i to j by minimum image in periodic axes, its length, the frame
+    ``f0`` rotating e_z onto d / |d| by the shortest arc (((1 + c), -n_y, n_x, 0) normalised, or
+    (0, 1, 0, 0) where d points down -z), and f0 in each end's body frame, ``q_i* f0`` and ``q_j* f0``.
+    Norms are summed in ``vector_norm``'s fused order, so the bits do not depend on the machine.
+    """
+    for b in range(bond_i.shape[0]):
+        i = bond_i[b]
+        j = bond_j[b]
+        if i == j:
+            return b
+        d0 = position[j, 0] - position[i, 0]
+        d1 = position[j, 1] - position[i, 1]
+        d2 = position[j, 2] - position[i, 2]
+        if periodic[0]:
+            image[b, 0] = -int(np.rint(d0 / box_length[0]))
+            d0 += image[b, 0] * box_length[0]
+        if periodic[1]:
+            image[b, 1] = -int(np.rint(d1 / box_length[1]))
+            d1 += image[b, 1] * box_length[1]
+        if periodic[2]:
+            image[b, 2] = -int(np.rint(d2 / box_length[2]))
+            d2 += image[b, 2] * box_length[2]
+        length = math.sqrt(fma(d2, d2, fma(d1, d1, d0 * d0)))
+        if length == 0.0:
+            return b
+        nx = d0 / length
+        ny = d1 / length
+        nz = d2 / length
+        if nz < -1.0 + 1e-12:
+            fw, fx, fy, fz = 0.0, 1.0, 0.0, 0.0
+        else:
+            qw = 1.0 + nz
+            qx = -ny
+            qy = nx
+            norm = math.sqrt(fma(qy, qy, fma(qx, qx, qw * qw)))
+            fw, fx, fy, fz = qw / norm, qx / norm, qy / norm, 0.0
+        rest_qi[b, 0], rest_qi[b, 1], rest_qi[b, 2], rest_qi[b, 3] = qmul(
+            orientation[i, 0], -orientation[i, 1], -orientation[i, 2], -orientation[i, 3], fw, fx, fy, fz)
+        rest_qj[b, 0], rest_qj[b, 1], rest_qj[b, 2], rest_qj[b, 3] = qmul(
+            orientation[j, 0], -orientation[j, 1], -orientation[j, 2], -orientation[j, 3], fw, fx, fy, fz)
+        length0[b] = length
+    return -1
 
 
-def _qmul_np(a, b):
-    return np.array(qmul(a[0], a[1], a[2], a[3], b[0], b[1], b[2], b[3]))
+@njit(cache=True)
+def _sphere_bonds(bond_i, bond_j, n):
+    """CSR of each sphere's bonds, in bond order: start [n + 1], bond index and is-j flag [2 nb]."""
+    nb = bond_i.shape[0]
+    start = np.zeros(n + 1, dtype=np.int64)
+    for b in range(nb):
+        start[bond_i[b] + 1] += 1
+        start[bond_j[b] + 1] += 1
+    for s in range(n):
+        start[s + 1] += start[s]
+    fill = start[:-1].copy()
+    sphere_bond = np.zeros(2 * nb, dtype=np.int64)
+    sphere_is_j = np.zeros(2 * nb, dtype=np.uint8)
+    for b in range(nb):
+        i = bond_i[b]
+        j = bond_j[b]
+        sphere_bond[fill[i]] = b
+        fill[i] += 1
+        sphere_bond[fill[j]] = b
+        sphere_is_j[fill[j]] = 1
+        fill[j] += 1
+    return start, sphere_bond, sphere_is_j
 
 
 def make_bonds(pairs, position, orientation, stiffness, box_length, periodic):
     """Bond table for ``pairs`` [nb, 2] with the current geometry as rest state.
 
     ``stiffness`` is [nb, 4] (see ``MODES``). Bond vectors use the minimum image in periodic axes.
+    Raises ValueError naming the first bond that joins a sphere to itself or two spheres at one place.
     """
     pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
     nb = pairs.shape[0]
     n = position.shape[0]
+    bond_i = pairs[:, 0].copy()
+    bond_j = pairs[:, 1].copy()
+    if nb and (min(bond_i.min(), bond_j.min()) < 0 or max(bond_i.max(), bond_j.max()) >= n):
+        raise ValueError(f"bond pairs name spheres outside 0..{n - 1}")
     rest_qi = np.zeros((nb, 4))
     rest_qj = np.zeros((nb, 4))
     length0 = np.zeros(nb)
     image = np.zeros((nb, 3), dtype=np.int8)
-    for b, (i, j) in enumerate(pairs):
+    bad = _rest_state(bond_i, bond_j, np.ascontiguousarray(position, dtype=np.float64),
+                      np.ascontiguousarray(orientation, dtype=np.float64),
+                      np.asarray(box_length, dtype=np.float64), np.asarray(periodic, dtype=np.uint8),
+                      rest_qi, rest_qj, length0, image)
+    if bad >= 0:
+        i, j = int(bond_i[bad]), int(bond_j[bad])
         if i == j:
-            raise ValueError(f"bond {b} joins sphere {i} to itself")
-        d = position[j] - position[i]
-        for k in range(3):
-            if periodic[k]:
-                image[b, k] = -int(np.round(d[k] / box_length[k]))
-                d[k] += image[b, k] * box_length[k]
-        length = vector_norm(d)
-        if length == 0.0:
-            raise ValueError(f"bond {b} joins spheres {i} and {j} at the same position")
-        f0 = _frame_along(d / length)
-        qi_conj = orientation[i] * np.array([1.0, -1.0, -1.0, -1.0])
-        qj_conj = orientation[j] * np.array([1.0, -1.0, -1.0, -1.0])
-        rest_qi[b] = _qmul_np(qi_conj, f0)
-        rest_qj[b] = _qmul_np(qj_conj, f0)
-        length0[b] = length
-    counts = np.zeros(n + 1, dtype=np.int64)
-    for i, j in pairs:
-        counts[i + 1] += 1
-        counts[j + 1] += 1
-    start = np.cumsum(counts)
-    fill = start[:-1].copy()
-    sphere_bond = np.zeros(2 * nb, dtype=np.int64)
-    sphere_is_j = np.zeros(2 * nb, dtype=np.uint8)
-    for b, (i, j) in enumerate(pairs):
-        sphere_bond[fill[i]] = b
-        fill[i] += 1
-        sphere_bond[fill[j]] = b
-        sphere_is_j[fill[j]] = 1
-        fill[j] += 1
+            raise ValueError(f"bond {bad} joins sphere {i} to itself")
+        raise ValueError(f"bond {bad} joins spheres {i} and {j} at the same position")
+    start, sphere_bond, sphere_is_j = _sphere_bonds(bond_i, bond_j, n)
     return Bonds(
-        pairs[:, 0].copy(), pairs[:, 1].copy(), rest_qi, rest_qj, length0,
+        bond_i, bond_j, rest_qi, rest_qj, length0,
         np.ascontiguousarray(stiffness, dtype=np.float64).reshape(nb, 4), image,
         np.zeros((nb, 3)), np.zeros((nb, 3)), np.zeros((nb, 3)),
         start, sphere_bond, sphere_is_j,

@@ -96,8 +96,12 @@ class Simulation:
                                      f"bonds, each must be a positive length (m)")
                 self.bonds.length0[:] = rest
             # Stiffness from the rest length (make_bonds measures it by minimum image, or the scene's).
-            for b, (r, l) in enumerate(zip(r_bond, self.bonds.length0)):
-                self.bonds.stiffness[b] = section_stiffness(r, l, mat.bond_modulus, mat.poisson_ratio)
+            # Once per distinct (radius, rest length): a generated network has a handful, not one per bond.
+            sections, which = np.unique(np.column_stack([r_bond, self.bonds.length0]), axis=0,
+                                        return_inverse=True)
+            per_section = np.array([section_stiffness(r, l, mat.bond_modulus, mat.poisson_ratio)
+                                    for r, l in sections]).reshape(-1, 4)
+            self.bonds.stiffness[:] = per_section[which.reshape(-1)]
             if mat.bond_damping_ratio > 0.0:
                 self.bond_damping = bond_damping(self.bonds, mass, inertia, mat.bond_damping_ratio)
 
@@ -167,13 +171,15 @@ class Simulation:
             return math.inf, "nothing (empty scene)"
         if self.bonds is not None:
             # One estimate per distinct bond (sphere pair and stiffness); fibres share a few.
+            # Rows (m, I, l_0, k x 4, c x 4) made unique exactly first, then keyed with l_0 rounded to 1e-15 m.
+            i, j = self.bonds.i, self.bonds.j
+            dashpots = (np.zeros((i.shape[0], 4)) if self.bond_damping is None else self.bond_damping)
+            rows = np.unique(np.column_stack([np.minimum(ps.mass[i], ps.mass[j]),
+                                              np.minimum(ps.inertia[i], ps.inertia[j]),
+                                              self.bonds.length0, self.bonds.stiffness, dashpots]), axis=0)
             keys = {}
-            for b in range(self.bonds.i.shape[0]):
-                i, j = self.bonds.i[b], self.bonds.j[b]
-                c = (0.0,) * 4 if self.bond_damping is None else tuple(self.bond_damping[b])
-                key = (min(ps.mass[i], ps.mass[j]), min(ps.inertia[i], ps.inertia[j]),
-                       round(self.bonds.length0[b], 15), tuple(self.bonds.stiffness[b]), c)
-                keys[key] = True
+            for row in rows:
+                keys[(row[0], row[1], round(row[2], 15), tuple(row[3:7]), tuple(row[7:11]))] = True
             # All distinct bonds in one batched call (the same numbers as one call per bond).
             m, inertia, length, stiffness, dashpots = (np.array(column) for column in zip(*keys))
             candidates["bonds (chain modes)"] = float(bond_critical_time_steps(

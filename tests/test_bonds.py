@@ -280,3 +280,96 @@ def test_a_scene_with_rest_lengths_takes_its_stiffness_and_rest_state_from_them(
     scene.bond_rest_length = np.array([D, D])
     with pytest.raises(ValueError, match="bond_rest_length"):
         engine.Simulation(scene)
+
+
+def _rest_state_by_python_loop(pairs, position, orientation, box_length, periodic):
+    """The Python loop ``make_bonds`` ran until 2026-12-20 (7 s for the thesis' 327,000 bonds), kept as the
+    reference of its compiled replacement: rest frames, rest lengths and images, bond by bond."""
+    from engine._quaternion import qmul, vector_norm
+
+    def frame_along(n):
+        if n[2] < -1.0 + 1e-12:
+            return np.array([0.0, 1.0, 0.0, 0.0])
+        q = np.array([1.0 + n[2], -n[1], n[0], 0.0])
+        return q / vector_norm(q)
+
+    nb = pairs.shape[0]
+    rest_qi, rest_qj, length0 = np.zeros((nb, 4)), np.zeros((nb, 4)), np.zeros(nb)
+    image = np.zeros((nb, 3), dtype=np.int8)
+    for b, (i, j) in enumerate(pairs):
+        d = position[j] - position[i]
+        for k in range(3):
+            if periodic[k]:
+                image[b, k] = -int(np.round(d[k] / box_length[k]))
+                d[k] += image[b, k] * box_length[k]
+        length = vector_norm(d)
+        f0 = frame_along(d / length)
+        rest_qi[b] = qmul(*(orientation[i] * np.array([1.0, -1.0, -1.0, -1.0])), *f0)
+        rest_qj[b] = qmul(*(orientation[j] * np.array([1.0, -1.0, -1.0, -1.0])), *f0)
+        length0[b] = length
+    return rest_qi, rest_qj, length0, image
+
+
+def test_the_compiled_rest_state_is_the_python_loop_it_replaced_to_the_last_bit(rng):
+    """A result's run depends on the last bit of every rest length and frame: the compiled make_bonds
+    gives exactly what the Python loop gave, on curled fibres across periodic boundaries, with random
+    sphere orientations, bonds listed both ways and a bond pointing straight down (the frame's special
+    case). Its geometry against the closed form: the rest frame turns e_z onto the bond's direction
+    (R(q_i q_i0) e_z = d / |d|, to 1e-15), and the sphere lists hold every bond at both its ends."""
+    from engine.bonds import make_bonds
+    from engine.network import place_fibres
+    from engine.spec import FibresSpec, ShapeSpec
+    from engine._quaternion import qmatrix, qmul
+
+    box = np.array([0.4e-3, 0.4e-3, 1e-3])
+    fibres = place_fibres([30] * 40, D, box[:2], D, 40 * D, FibresSpec(orientation={"kind": "isotropic"}).orientation,
+                          ShapeSpec(curl=0.2, kink_probability=0.1, kink_angle=0.8), rng)
+    position = np.concatenate(fibres + [np.array([[1e-4, 1e-4, 5e-4], [1e-4, 1e-4, 5e-4 - D]])])
+    pairs = np.array([(30 * f + s, 30 * f + s + 1) for f in range(40) for s in range(29)] + [(1200, 1201)])
+    pairs[::7] = pairs[::7, ::-1]
+    q = rng.normal(size=(position.shape[0], 4))
+    q /= np.sqrt((q**2).sum(axis=1))[:, None]
+    for periodic in ((1, 1, 0), (1, 1, 1), (0, 0, 0)):
+        periodic = np.array(periodic, dtype=np.uint8)
+        bonds = make_bonds(pairs, position, q, np.ones((len(pairs), 4)), box, periodic)
+        for name, value in zip(("rest_qi", "rest_qj", "length0", "image"),
+                               _rest_state_by_python_loop(pairs, position, q, box, periodic)):
+            assert np.array_equal(getattr(bonds, name), value) and getattr(bonds, name).dtype == value.dtype, name
+    for b in (0, 7, len(pairs) - 1):
+        i, j = pairs[b]
+        d = position[j] - position[i] + bonds.image[b] * box
+        frame = qmatrix(*qmul(*q[i], *bonds.rest_qi[b]))
+        assert np.allclose(np.array(frame).reshape(3, 3)[:, 2], d / np.linalg.norm(d), rtol=0, atol=1e-15)
+    for s in (0, 15, 1201):
+        listed = bonds.sphere_bond[bonds.sphere_start[s]:bonds.sphere_start[s + 1]]
+        assert sorted(listed) == [b for b, (i, j) in enumerate(pairs) if s in (i, j)]
+
+
+def test_a_bond_joining_a_sphere_to_itself_to_its_twin_or_to_no_sphere_is_refused():
+    from engine.bonds import make_bonds
+
+    position = np.array([[0.0, 0.0, 0.0], [D, 0.0, 0.0], [D, 0.0, 0.0]])
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (3, 1))
+    box, periodic = np.ones(3), np.zeros(3, dtype=np.uint8)
+    for pairs, message in (([(0, 1), (1, 1)], "bond 1 joins sphere 1 to itself"),
+                           ([(0, 1), (1, 2)], "bond 1 joins spheres 1 and 2 at the same position"),
+                           ([(0, 3)], r"outside 0\.\.2"), ([(-1, 0)], r"outside 0\.\.2")):
+        with pytest.raises(ValueError, match=message):
+            make_bonds(np.array(pairs), position, q, np.zeros((len(pairs), 4)), box, periodic)
+
+
+def test_every_bond_gets_the_stiffness_of_its_own_section_and_rest_length():
+    """Simulation computes k once per distinct (radius, rest length) and hands it to every bond of that
+    section: each bond's four stiffnesses are exactly section_stiffness of its own r and l_0 (thesis
+    Appendix I), on fibres of two diameters with every segment a little different."""
+    rng = np.random.default_rng(11)
+    fibres = [np.cumsum(np.column_stack([d * (1 + 0.01 * rng.random(8)), np.zeros(8), np.zeros(8)]), axis=0)
+              + [1e-4, 1e-4 + 4 * D * f, 1e-4] for f, d in enumerate((D, D, 0.8 * D))]
+    scene = engine.Scene.from_fibres(fibres, gravity=(0, 0, 0))
+    scene.radius[16:] = 0.4 * D
+    sim = engine.Simulation(scene)
+    mat = scene.material
+    for b, (i, j) in enumerate(zip(sim.bonds.i, sim.bonds.j)):
+        r = min(scene.radius[i], scene.radius[j])
+        assert np.array_equal(sim.bonds.stiffness[b], engine.bonds.section_stiffness(
+            r, sim.bonds.length0[b], mat.bond_modulus, mat.poisson_ratio)), b
