@@ -29,7 +29,8 @@ on the unloading rows above 10 Pa); per deposit, its settled SVF, bulk SVF and S
 (``engine.analysis.svf_around_fibres``, which fibres standing above a 3D-spawned mat do not dilute), its
 contacts per fibre counted three ways (``contact_counts``) and as the same fibres placed at random at
 the SVF around them would have them (``random_placement_contacts``), against Toll's equation at the
-bulk SVF and at the SVF around the fibres (issue 3: within 15 %). (``balanced`` changed
+bulk SVF and at the SVF around the fibres (issue 3: within 15 %), and its bonds' largest and median
+stretch (``bond_stretch``: how far soft fibres are from inextensible). (``balanced`` changed
 in the sixth session of 2026-12-13, engine.presets: results files written before it,
 ``reversibility.*``, ``reversibility_width.*``, are of the earlier preset;
 ``reversibility_balanced_ke.*`` is its ``balanced`` cycle rerun with the new.) Runs are cached in
@@ -322,6 +323,22 @@ def svf_around(path):
                              scene["fibre_id"], float(box[0] * box[1]), 2.0 * float(radius.max()))
 
 
+def bond_stretch(path):
+    """(largest, median) relative stretch |d| / l_0 - 1 of a result's bonds in its final state, d the
+    bond vector by the bond's own periodic image: how far a soft fibre's bonds are from the
+    inextensible chain of the thesis."""
+    import numpy as np
+
+    from engine.results import read_final_state
+
+    state, scene = read_final_state(path)
+    i, j = state["bonds/i"], state["bonds/j"]
+    position = state["particles/position"]
+    d = position[j] - position[i] + state["bonds/image"] * np.asarray(scene["box_length"], dtype=float)
+    stretch = np.abs(np.sqrt((d**2).sum(axis=1)) / state["bonds/length0"] - 1.0)
+    return float(stretch.max()), float(np.median(stretch))
+
+
 def deposit_row(mat):
     """The mat's settled deposit: fibres, steps, SVF (and bulk SVF, and the SVF around the fibres),
     contacts per fibre (``contact_counts``) against Toll's count at the bulk SVF and at the SVF around
@@ -333,6 +350,7 @@ def deposit_row(mat):
     summary, _ = wall_speed.curve(path)
     final = next(s for s in summary["stages"] if s["kind"] == "deposit")["final"]
     around = svf_around(path)
+    stretch = bond_stretch(path)
     return {"fibres": MATS[mat]["count"], **contact_counts(path), "steps": summary["steps"],
             "random_placement": random_placement_contacts(path, around),
             "settled_svf": summary["settled_svf"], "settled_bulk_svf": final["bulk_svf"],
@@ -341,7 +359,8 @@ def deposit_row(mat):
             "toll_contacts_per_fibre": summary["deposited_toll_contacts_per_fibre"],
             "toll_contacts_per_fibre_around": toll_contacts(around, summary["aspect_ratio"], final["toll_f"],
                                                             final["toll_g"]),
-            "toll_f": final["toll_f"], "toll_g": final["toll_g"], "fibres_within_gap": fibres_within(path)}
+            "toll_f": final["toll_f"], "toll_g": final["toll_g"], "fibres_within_gap": fibres_within(path),
+            "bond_stretch_max": stretch[0], "bond_stretch_median": stretch[1]}
 
 
 def set_spec(mat, rest_shape):
@@ -524,6 +543,10 @@ def print_deposits(deposits):
                      "dilutes the SVF and bulk SVF over the mat's 99th-percentile height; random: fibres touched",
                      "by the same fibres placed at random at that SVF (random_placement_contacts); Toll with the",
                      "measured f, g; vs: fibres touched against it; issue 3: within 15 %)"]))
+    print(f"\n{'deposit of':<25}{'bond stretch: largest':>22}{'median':>10}")
+    for name, d in deposits.items():
+        print(f"{name:<25}{100 * d['bond_stretch_max']:>21.3g}%{100 * d['bond_stretch_median']:>9.3g}%")
+    print("(|d| / l_0 - 1 over the bonds of the settled deposit: bond_stretch)")
 
 
 if __name__ == "__main__":
