@@ -117,10 +117,10 @@ def _rest_state(bond_i, bond_j, position, orientation, box_length, periodic, res
             qy = nx
             norm = math.sqrt(fma(qy, qy, fma(qx, qx, qw * qw)))
             fw, fx, fy, fz = qw / norm, qx / norm, qy / norm, 0.0
-        rest_qi[b, 0], rest_qi[b, 1], rest_qi[b, 2], rest_qi[b, 3] = qmul(
-            orientation[i, 0], -orientation[i, 1], -orientation[i, 2], -orientation[i, 3], fw, fx, fy, fz)
-        rest_qj[b, 0], rest_qj[b, 1], rest_qj[b, 2], rest_qj[b, 3] = qmul(
-            orientation[j, 0], -orientation[j, 1], -orientation[j, 2], -orientation[j, 3], fw, fx, fy, fz)
+        rest_qi[b, 0], rest_qi[b, 1], rest_qi[b, 2], rest_qi[b, 3] = qconj_mul(
+            orientation[i, 0], orientation[i, 1], orientation[i, 2], orientation[i, 3], fw, fx, fy, fz)
+        rest_qj[b, 0], rest_qj[b, 1], rest_qj[b, 2], rest_qj[b, 3] = qconj_mul(
+            orientation[j, 0], orientation[j, 1], orientation[j, 2], orientation[j, 3], fw, fx, fy, fz)
         length0[b] = length
     return -1
 
