@@ -12,7 +12,8 @@ from a normal of spread ``tilt``, as air-laid pulp) or ``isotropic`` (uniform on
 
 Placement: each fibre gets a random centre in the layer and is kept only if no sphere comes closer than
 ``clearance`` x D to a sphere of an earlier fibre or a non-neighbour sphere of its own (minimum image in
-the periodic x and y). A hash grid of cell D keeps each try local, so placing N spheres costs O(N).
+the periodic x and y). A hash grid of cell D keeps each try local, so placing N spheres costs O(N). The
+tries run compiled and draw from the caller's ``numpy.random.Generator`` as numpy's own calls would.
 """
 import math
 
@@ -47,55 +48,75 @@ def draw_lengths(distribution, count, rng):
 
 
 def first_direction(orientation, rng):
-    if orientation.kind == "isotropic":
-        v = rng.normal(size=3)
-        return v / vector_norm(v)
-    angle = rng.uniform(0.0, math.pi)
-    tilt = rng.normal(0.0, orientation.tilt) if orientation.tilt > 0.0 else 0.0
-    return np.array([math.cos(angle) * math.cos(tilt), math.sin(angle) * math.cos(tilt), math.sin(tilt)])
+    """Unit direction of a fibre's first segment drawn from an orientation spec (``_first_direction``)."""
+    return _first_direction(rng, orientation.kind == "isotropic", float(getattr(orientation, "tilt", 0.0)))
 
 
 def fibre_shape(k, diameter, direction, shape, rng):
-    """Centres [k, 3] of a fibre with its centroid at the origin.
-
-    The random turns are drawn first, in the order a sphere-by-sphere walk draws them (at each inner
-    sphere: the curl turn, the kink draw, then the turn axis: three normals), and the chain is then
-    built by a compiled kernel (``_chain``): the placement's tries (54,000 for the 188 fibres of
-    ``examples/thesis_patch_mat.json``) cost 26 us each instead of 2.7 ms in numpy. Where only curl
-    turns (no kinks), the draws are one call for the whole fibre, the same stream (``normal(0, s)``
-    is ``s`` times a standard normal).
-    """
-    t = direction / vector_norm(np.asarray(direction, dtype=np.float64))
-    turns, axes = _turn_draws(k, shape, rng)
-    centres = _chain(t, diameter, turns, axes)
-    return centres - centres.mean(axis=0)
+    """Centres [k, 3] of a fibre with its centroid at the origin (``_centred_fibre``)."""
+    return _centred_fibre(rng, int(k), float(diameter), np.asarray(direction, dtype=np.float64),
+                          float(shape.curl), float(shape.kink_probability), float(shape.kink_angle))
 
 
-def _turn_draws(k, shape, rng):
-    """Turn angle (rad) at each sphere ([k], 0 where none) and the raw normal draws of its axis
-    ([k, 3])."""
+# The draws below are numba's numpy.random.Generator, on the generator passed in: the same bit
+# generator, the same algorithms (ziggurat normals, ``low + (high - low) * next_double`` uniforms), so
+# the same stream as numpy's own calls to the last bit, and the caller's generator moves on as if
+# numpy had drawn (tests/test_network.py holds the numpy code these replaced and compares).
+
+@njit(cache=True)
+def _first_direction(rng, isotropic, tilt):
+    """Unit vector: uniform on the sphere (three normals, normalised), or in-plane angle uniform in
+    [0, pi) with an out-of-plane angle drawn from a normal of spread ``tilt`` (none when 0)."""
+    if isotropic:
+        v = np.empty(3)
+        for c in range(3):
+            v[c] = rng.normal(0.0, 1.0)
+        return v / vector_norm(v)
+    angle = rng.uniform(0.0, math.pi)
+    out_of_plane = rng.normal(0.0, tilt) if tilt > 0.0 else 0.0
+    return np.array([math.cos(angle) * math.cos(out_of_plane), math.sin(angle) * math.cos(out_of_plane),
+                     math.sin(out_of_plane)])
+
+
+@njit(cache=True)
+def _turn_draws(rng, k, curl, kink_probability, kink_angle):
+    """Turn angle (rad) at each sphere ([k], 0 where none) and the raw normal draws of its axis ([k, 3]),
+    drawn sphere by sphere: at each inner sphere the curl turn, the kink draw, then (for a turn above
+    0) the axis, three normals."""
     turns = np.zeros(k)
     axes = np.zeros((k, 3))
-    if k <= 2 or not (shape.curl > 0.0 or shape.kink_probability > 0.0):
+    if k <= 2 or not (curl > 0.0 or kink_probability > 0.0):
         return turns, axes
-    if shape.kink_probability == 0.0:
-        state = rng.bit_generator.state
-        z = rng.standard_normal(4 * (k - 2)).reshape(k - 2, 4)
-        curl_turns = np.abs(shape.curl * z[:, 0])
-        if np.all(curl_turns > 0.0):
-            turns[2:] = curl_turns
-            axes[2:] = z[:, 1:]
-            return turns, axes
-        # A turn of exactly zero draws no axis: the batch would run ahead of the walk's stream.
-        rng.bit_generator.state = state
     for s in range(2, k):
-        turn = abs(rng.normal(0.0, shape.curl)) if shape.curl > 0.0 else 0.0
-        if shape.kink_probability > 0.0 and rng.uniform() < shape.kink_probability:
-            turn += shape.kink_angle
+        turn = abs(rng.normal(0.0, curl)) if curl > 0.0 else 0.0
+        if kink_probability > 0.0 and rng.uniform(0.0, 1.0) < kink_probability:
+            turn += kink_angle
         if turn > 0.0:
-            axes[s] = rng.normal(size=3)
+            for c in range(3):
+                axes[s, c] = rng.normal(0.0, 1.0)
         turns[s] = turn
     return turns, axes
+
+
+@njit(cache=True)
+def _centred_fibre(rng, k, diameter, direction, curl, kink_probability, kink_angle):
+    """Centres [k, 3] of a fibre whose first segment points along ``direction``, centroid at the origin.
+    The centroid is the rows summed in order and divided by k, as numpy's ``mean(axis=0)`` of a
+    C-ordered [k, 3] array sums them."""
+    t = direction / vector_norm(direction)
+    turns, axes = _turn_draws(rng, k, curl, kink_probability, kink_angle)
+    centres = _chain(t, diameter, turns, axes)
+    sx, sy, sz = centres[0, 0], centres[0, 1], centres[0, 2]
+    for s in range(1, k):
+        sx += centres[s, 0]
+        sy += centres[s, 1]
+        sz += centres[s, 2]
+    mx, my, mz = sx / k, sy / k, sz / k
+    for s in range(k):
+        centres[s, 0] -= mx
+        centres[s, 1] -= my
+        centres[s, 2] -= mz
+    return centres
 
 
 @njit(cache=True)
@@ -137,7 +158,8 @@ def _chain(t0, diameter, turns, axes):
 
 class _HashGrid:
     """Placed sphere centres binned in cells of edge >= D (periodic in x and y, a slab in z), as linked
-    lists in arrays so that the overlap test of a candidate fibre runs compiled (``_grid_clear``)."""
+    lists in arrays that the compiled placement (``_place``) fills and tests (``_grid_add``,
+    ``_grid_clear``)."""
 
     def __init__(self, box_xy, diameter, z_min, z_max, capacity):
         self.box = np.asarray(box_xy, dtype=float)
@@ -151,14 +173,6 @@ class _HashGrid:
         self.next = np.full(capacity, -1, dtype=np.int64)
         self.points = np.zeros((capacity, 3))
         self.count = 0
-
-    def clear(self, spheres, limit2):
-        return _grid_clear(spheres, limit2, self.points, self.head, self.next, self.box, self.cell,
-                           self.n, self.dz, self.z0)
-
-    def add(self, spheres):
-        self.count = _grid_add(spheres, self.points, self.head, self.next, self.cell, self.n, self.dz,
-                               self.z0, self.count)
 
 
 @njit(cache=True, inline="always")
@@ -225,31 +239,64 @@ def place_fibres(sphere_counts, diameter, box_xy, z_min, z_max, orientation, sha
                  clearance=1.05, max_tries=20000):
     """Fibres (list of [k, 3] centre arrays) placed without overlap with centres in [z_min, z_max].
 
-    Raises ValueError naming the fibre when no free place is found in ``max_tries`` tries (the layer is
-    too dense for the requested fibres: make it taller).
+    The tries run compiled (``_place``), drawing from ``rng`` as numpy would: a thesis-size network
+    (3,000 fibres, some 685,000 tries) was placed at 45-80 us a try in Python around the compiled
+    chain and overlap tests. Raises ValueError naming the fibre when no free place is found in
+    ``max_tries`` tries (the layer is too dense for the requested fibres: make it taller).
     """
-    box_xy = np.asarray(box_xy, dtype=float)
-    grid = _HashGrid(box_xy, diameter, z_min, z_max, int(np.sum(sphere_counts)))
-    limit2 = (clearance * diameter) ** 2
-    fibres = []
-    for f, k in enumerate(sphere_counts):
+    box_xy = np.asarray(box_xy, dtype=np.float64)
+    counts = np.asarray(sphere_counts, dtype=np.int64).reshape(-1)
+    if counts.size == 0:
+        return []
+    grid = _HashGrid(box_xy, diameter, z_min, z_max, int(np.sum(counts)))
+    failed, grid.count = _place(rng, counts, float(diameter), box_xy, float(z_min), float(z_max),
+                                orientation.kind == "isotropic", float(getattr(orientation, "tilt", 0.0)),
+                                float(shape.curl), float(shape.kink_probability), float(shape.kink_angle),
+                                (clearance * diameter) ** 2, int(max_tries), grid.points, grid.head, grid.next,
+                                grid.cell, grid.n, grid.dz, grid.z0)
+    if failed >= 0:
+        raise ValueError(f"could not place fibre {failed} of {counts[failed]} spheres without overlap in "
+                         f"{max_tries} tries: the spawn layer [{z_min:.3g}, {z_max:.3g}] m is too dense")
+    return np.split(grid.points, np.cumsum(counts)[:-1])
+
+
+@njit(cache=True)
+def _place(rng, counts, diameter, box_xy, z_min, z_max, isotropic, tilt, curl, kink_probability, kink_angle,
+           limit2, max_tries, points, head, nxt, cell, n, dz, z0):
+    """Place fibres of ``counts`` spheres one after another into the hash grid (``points`` in placement
+    order); (index of the first fibre that found no place in ``max_tries`` tries or -1, spheres placed).
+
+    A try: a shape (``_centred_fibre``), skipped without further draws when it is taller than the
+    layer; a centre drawn uniform in x, y and in the heights that keep it inside [z_min, z_max]; kept
+    when no sphere comes within sqrt(limit2) of a placed one or of a non-neighbour of its own."""
+    count = 0
+    for f in range(counts.shape[0]):
+        k = counts[f]
+        placed = False
         for _ in range(max_tries):
-            centres = fibre_shape(int(k), diameter, first_direction(orientation, rng), shape, rng)
-            lo, hi = centres[:, 2].min(), centres[:, 2].max()
+            centres = _centred_fibre(rng, k, diameter, _first_direction(rng, isotropic, tilt), curl,
+                                     kink_probability, kink_angle)
+            lo = centres[:, 2].min()
+            hi = centres[:, 2].max()
             if hi - lo > z_max - z_min:
                 continue
-            offset = np.array([rng.uniform(0.0, box_xy[0]), rng.uniform(0.0, box_xy[1]),
-                               rng.uniform(z_min - lo, z_max - hi)])
-            spheres = centres + offset
-            if not grid.clear(spheres, limit2) or not _self_clear(spheres, limit2, box_xy):
+            ox = rng.uniform(0.0, box_xy[0])
+            oy = rng.uniform(0.0, box_xy[1])
+            oz = rng.uniform(z_min - lo, z_max - hi)
+            for s in range(k):
+                centres[s, 0] += ox
+                centres[s, 1] += oy
+                centres[s, 2] += oz
+            if not _grid_clear(centres, limit2, points, head, nxt, box_xy, cell, n, dz, z0):
                 continue
-            grid.add(spheres)
-            fibres.append(spheres)
+            if not _self_clear(centres, limit2, box_xy):
+                continue
+            count = _grid_add(centres, points, head, nxt, cell, n, dz, z0, count)
+            placed = True
             break
-        else:
-            raise ValueError(f"could not place fibre {f} of {k} spheres without overlap in {max_tries} "
-                             f"tries: the spawn layer [{z_min:.3g}, {z_max:.3g}] m is too dense")
-    return fibres
+        if not placed:
+            return f, count
+    return -1, count
 
 
 def spatial_order(fibres, box_xy, bits=10):

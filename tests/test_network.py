@@ -148,6 +148,110 @@ def test_networks_and_bond_rest_states_call_no_blas(monkeypatch):
         assert np.allclose(bonds.length0, D, rtol=1e-12)
 
 
+def _place_fibres_by_python_loop(sphere_counts, diameter, box_xy, z_min, z_max, orientation, shape, rng,
+                                 clearance=1.05, max_tries=20000):
+    """The placement that ``engine.network.place_fibres`` compiled (2026-12-21), kept as the reference:
+    Python tries around the compiled chain and overlap tests, numpy's own draws (one call for a curled
+    fibre's turns where it has no kinks), ``mean(axis=0)`` for the centroid."""
+    from engine._quaternion import vector_norm
+    from engine.network import _chain, _grid_add, _grid_clear, _HashGrid, _self_clear
+
+    def first_direction():
+        if orientation.kind == "isotropic":
+            v = rng.normal(size=3)
+            return v / vector_norm(v)
+        angle = rng.uniform(0.0, math.pi)
+        tilt = rng.normal(0.0, orientation.tilt) if orientation.tilt > 0.0 else 0.0
+        return np.array([math.cos(angle) * math.cos(tilt), math.sin(angle) * math.cos(tilt), math.sin(tilt)])
+
+    def turn_draws(k):
+        turns, axes = np.zeros(k), np.zeros((k, 3))
+        if k <= 2 or not (shape.curl > 0.0 or shape.kink_probability > 0.0):
+            return turns, axes
+        if shape.kink_probability == 0.0:
+            state = rng.bit_generator.state
+            z = rng.standard_normal(4 * (k - 2)).reshape(k - 2, 4)
+            curl_turns = np.abs(shape.curl * z[:, 0])
+            if np.all(curl_turns > 0.0):
+                turns[2:], axes[2:] = curl_turns, z[:, 1:]
+                return turns, axes
+            rng.bit_generator.state = state
+        for s in range(2, k):
+            turn = abs(rng.normal(0.0, shape.curl)) if shape.curl > 0.0 else 0.0
+            if shape.kink_probability > 0.0 and rng.uniform() < shape.kink_probability:
+                turn += shape.kink_angle
+            if turn > 0.0:
+                axes[s] = rng.normal(size=3)
+            turns[s] = turn
+        return turns, axes
+
+    def fibre_shape(k, direction):
+        t = direction / vector_norm(np.asarray(direction, dtype=np.float64))
+        centres = _chain(t, diameter, *turn_draws(k))
+        return centres - centres.mean(axis=0)
+
+    box_xy = np.asarray(box_xy, dtype=float)
+    g = _HashGrid(box_xy, diameter, z_min, z_max, int(np.sum(sphere_counts)))
+    limit2 = (clearance * diameter) ** 2
+    fibres = []
+    for f, k in enumerate(sphere_counts):
+        for _ in range(max_tries):
+            centres = fibre_shape(int(k), first_direction())
+            lo, hi = centres[:, 2].min(), centres[:, 2].max()
+            if hi - lo > z_max - z_min:
+                continue
+            offset = np.array([rng.uniform(0.0, box_xy[0]), rng.uniform(0.0, box_xy[1]),
+                               rng.uniform(z_min - lo, z_max - hi)])
+            spheres = centres + offset
+            if not _grid_clear(spheres, limit2, g.points, g.head, g.next, g.box, g.cell, g.n, g.dz, g.z0) \
+                    or not _self_clear(spheres, limit2, box_xy):
+                continue
+            g.count = _grid_add(spheres, g.points, g.head, g.next, g.cell, g.n, g.dz, g.z0, g.count)
+            fibres.append(spheres)
+            break
+        else:
+            raise ValueError(f"could not place fibre {f}")
+    return fibres
+
+
+@pytest.mark.parametrize("orientation, curl, kink_probability, layer_d, repeats", [
+    ({"kind": "planar", "tilt": 0.2}, 0.05, 0.0, 24, 30),  # the thesis examples' fibres
+    ({"kind": "planar", "tilt": 0.0}, 0.0, 0.0, 6, 12),    # straight, in the plane: no turn or tilt draws
+    ({"kind": "isotropic"}, 0.2, 0.1, 50, 30),             # curled and kinked, some too tall for the layer
+    ({"kind": "planar", "tilt": 0.3}, 0.0, 0.3, 30, 30),   # kinks only
+])
+def test_the_compiled_placement_is_the_python_loop_it_replaced_to_the_last_bit(orientation, curl,
+                                                                               kink_probability, layer_d,
+                                                                               repeats):
+    """Every generated network of a recorded run must come out as it did: the compiled tries against the
+    Python loop they replaced, same seed, fibres of 2-90 spheres at SVF 0.01-0.035 (1.8-23 overlap
+    tests a fibre; tries refused for overlap with others, with themselves, or as taller than the layer): the same
+    centres to the last bit, fibre by fibre, and the generator left in the same state, so the draws
+    after the placement are the same too."""
+    shape = ShapeSpec(curl=curl, kink_probability=kink_probability, kink_angle=0.8)
+    spec = FibresSpec(orientation=orientation).orientation
+    counts = np.array([2, 3, 30, 90, 7, 55] * repeats)
+    box = (1.7e-3, 1.6e-3)
+    ours, loop = np.random.default_rng(42), np.random.default_rng(42)
+    a = place_fibres(counts, D, box, D, layer_d * D, spec, shape, ours)
+    b = _place_fibres_by_python_loop(counts, D, box, D, layer_d * D, spec, shape, loop)
+    assert len(a) == len(b) == len(counts)
+    for f, (x, y) in enumerate(zip(a, b)):
+        assert x.shape == (counts[f], 3) and np.array_equal(x, y), f
+    assert ours.bit_generator.state == loop.bit_generator.state
+    assert ours.uniform() == loop.uniform()
+
+
+def test_a_layer_too_dense_for_the_fibres_is_refused_naming_the_fibre():
+    """Four fibres of 30 spheres cannot lie apart in a 0.2 mm x 0.2 mm layer one diameter thick."""
+    shape = ShapeSpec()
+    spec = FibresSpec(orientation={"kind": "planar", "tilt": 0.0}).orientation
+    with pytest.raises(ValueError, match=r"could not place fibre \d+ of 30 spheres without overlap in 200 "
+                                         r"tries: the spawn layer .* is too dense"):
+        place_fibres([30] * 40, D, (0.2e-3, 0.2e-3), D, D, spec, shape, np.random.default_rng(0),
+                     max_tries=200)
+
+
 def test_placed_fibres_do_not_overlap_and_keep_their_bond_length():
     rng = np.random.default_rng(2)
     shape = ShapeSpec(curl=0.2, kink_probability=0.1, kink_angle=0.8)
