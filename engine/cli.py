@@ -70,6 +70,16 @@ class _ProgressBar:
         self.bar.set_description_str(description)
         return self.stop
 
+    def activity(self, message):
+        """What the run does outside its stages: a line of its own before the bar starts (setting up),
+        the bar's description once it has (writing the result)."""
+        if not self.enabled:
+            return
+        if self.bar is None:
+            print(f"  {message}", file=sys.stderr, flush=True)
+        else:
+            self.bar.set_description_str(message[:60])
+
     def close(self):
         if self.bar is not None:
             self.bar.close()
@@ -134,7 +144,7 @@ def _run(args):
     previous = {sig: signal.signal(sig, on_stop_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         outcome = run_spec(spec, output=args.output, progress=bar, checkpoint=checkpoint,
-                           checkpoint_every_s=args.checkpoint_every_s)
+                           checkpoint_every_s=args.checkpoint_every_s, activity=bar.activity)
     except TimeStepError as err:
         print(f"\nnumerics.dt: {err}", file=sys.stderr)
         return 2

@@ -47,7 +47,7 @@ def run_demo(directory="fibredem-demo"):
     from .cli import _ProgressBar
     bar = _ProgressBar(spec)
     try:
-        outcome = run_spec(spec, output=output, progress=bar)
+        outcome = run_spec(spec, output=output, progress=bar, activity=bar.activity)
     finally:
         bar.close()
     _print_summary(outcome.summary, outcome.paths)

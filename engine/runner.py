@@ -1,7 +1,10 @@
 """Run a Spec: build the scene, run its protocol, and write one result file.
 
 One entry point for every door (CLI, the service's workers). ``progress(stage_index, fraction, message)``
-is called between chunks and may return True to stop. A stop, a stability failure or a cancellation
+is called between chunks and may return True to stop; ``activity(message)`` hears what the run does
+outside its stages (building the network, setting up, resuming, writing the result), which moves no
+percent and no ETA: a thesis-size network takes some seconds to build and set up, and a first run on
+a machine compiles its kernels for a minute before the first report. A stop, a stability failure or a cancellation
 keeps everything recorded so far: the result file is still written (``completed = false`` and the
 reason in its summary), atomically. A suspension (``protocol.SUSPEND``) writes no result file: the run
 is not over, and its checkpoint holds everything; status ``suspended``.
@@ -17,15 +20,33 @@ from .simulation import Simulation
 from .spec import Spec, build_scene
 
 
-def make_simulation(spec: Spec):
-    """(scene, simulation) of a spec, with an earlier result's state loaded for ``result`` networks."""
+def make_simulation(spec: Spec, activity=None):
+    """(scene, simulation) of a spec, with an earlier result's state loaded for ``result`` networks;
+    ``activity(message)`` is told each part as it starts."""
+    say = activity or _silent
+    say(_building_in_words(spec.network))
     scene = build_scene(spec)
+    # The kernels compile here and in the first chunk on a machine's first run: this message stands
+    # until the first progress report.
+    say(f"setting up {scene.n_spheres} spheres and {len(scene.bond_pairs)} bonds")
     n = spec.numerics
     sim = Simulation(scene, dt=None if n.dt == "auto" else n.dt, safety_factor=n.safety_factor, skin=n.skin,
                      max_overlap_ratio=n.max_overlap_ratio)
     if scene.initial_state is not None:
         sim.load_state(scene.initial_state, same_dt=False)
     return scene, sim
+
+
+def _silent(message):
+    return None
+
+
+def _building_in_words(net):
+    if net.kind == "generated":
+        return f"building the network: placing {net.fibres.count} fibres"
+    if net.kind == "result":
+        return f"reading the network: the final state of {net.path}"
+    return f"building the network: {len(net.fibres)} fibres given"
 
 
 class RunOutcome:
@@ -39,19 +60,23 @@ class RunOutcome:
         self.paths = paths
 
 
-def run_spec(spec: Spec, output=None, progress=None, plots=None, checkpoint=None, checkpoint_every_s=300.0):
+def run_spec(spec: Spec, output=None, progress=None, plots=None, checkpoint=None, checkpoint_every_s=300.0,
+             activity=None):
     """Run ``spec``; with ``output`` write the HDF5 result (+ XDMF, + PNG plots unless disabled).
+    ``activity(message)``: see the module docstring.
 
     With ``checkpoint`` (a path), the full state and everything recorded are saved there (atomically)
     after every completed stage and, inside deposit, compress and unload stages, after the first
     increment (deposit: check) that ends ``checkpoint_every_s`` after the last save; a run that finds the file resumes from it: a redelivered
     job gives the same result as an uninterrupted one (bitwise: chunked runs are exact).
     """
-    scene, sim = make_simulation(spec)
+    say = activity or _silent
+    scene, sim = make_simulation(spec, say)
     runner = ProtocolRunner(spec, scene, sim, progress=progress)
     if checkpoint is not None:
         from .results import load_checkpoint, save_checkpoint
         if os.path.exists(checkpoint):
+            say("loading the checkpoint")
             load_checkpoint(checkpoint, spec, runner)
         runner.on_stage_end = lambda r: save_checkpoint(checkpoint, spec, r)
         runner.on_checkpoint = runner.on_stage_end
@@ -70,11 +95,13 @@ def run_spec(spec: Spec, output=None, progress=None, plots=None, checkpoint=None
     paths = {}
     if output is not None and status != "suspended":
         from .results import write_result
+        say(f"writing the result file {os.path.basename(output)}")
         paths["hdf5"] = os.path.abspath(output)
         paths["xdmf"] = write_result(output, spec=spec, scene=scene, sim=sim, recorder=runner.recorder,
                                      stages=runner.stage_results, summary=summary)
         if (spec.outputs.plots if plots is None else plots) and len(runner.recorder):
             from .plots import write_plots
+            say("drawing the plots")
             paths["plots"] = write_plots(output, runner.recorder.columns(), summary, runner.stage_results)
     return RunOutcome(scene, sim, runner, summary, paths)
 

@@ -32,13 +32,15 @@ TINY = {
 
 @pytest.fixture(scope="module")
 def tiny_run_and_progress(tmp_path_factory):
-    """The tiny run, and its progress reports as (stage, fraction, message)."""
+    """The tiny run, its progress reports as (stage, fraction, message), and what it said it was doing
+    outside its stages as (progress reports before, message)."""
     out = tmp_path_factory.mktemp("run") / "tiny.h5"
     spec = Spec.model_validate(TINY)
-    reports = []
+    reports, activities = [], []
     outcome = run_spec(spec, output=str(out),
-                       progress=lambda stage, fraction, message: reports.append((stage, fraction, message)))
-    return (spec, outcome, out), reports
+                       progress=lambda stage, fraction, message: reports.append((stage, fraction, message)),
+                       activity=lambda message: activities.append((len(reports), message)))
+    return (spec, outcome, out), reports, activities
 
 
 @pytest.fixture(scope="module")
@@ -128,9 +130,36 @@ def test_an_unloading_s_relaxations_move_its_progress_towards_what_the_row_reads
 def test_every_progress_report_says_what_the_stage_is_doing(tiny_run_and_progress):
     """Between a move's (or a deposit check's) chunks the runner reports with the last message, not an
     empty one: until 2026-12-14 the bar of `fibredem demo` read "compress :" between "compressing"s."""
-    _, reports = tiny_run_and_progress
+    _, reports, _ = tiny_run_and_progress
     assert reports and all(message for _, _, message in reports), \
         sorted({(stage, message) for stage, _, message in reports})[:5]
+
+
+def test_a_run_says_what_it_does_before_its_first_report_and_after_its_last(tiny_run_and_progress):
+    """Building the network, setting up and writing the result are outside every stage: the run says
+    so through ``activity`` (the CLI prints it, a worker writes it as the job's message), before the
+    first progress report and after the last, so that neither moves the percent or the ETA."""
+    (_, outcome, out), reports, activities = tiny_run_and_progress
+    scene = outcome.scene
+    assert activities == [
+        (0, "building the network: placing 24 fibres"),
+        (0, f"setting up {scene.n_spheres} spheres and {scene.n_spheres - 24} bonds"),
+        (len(reports), f"writing the result file {out.name}"),
+        (len(reports), "drawing the plots"),
+    ]
+
+
+def test_setting_up_names_the_network_it_builds(tiny_run):
+    """A result network is read from its file, an explicit one is given: the first message says which."""
+    _, _, out = tiny_run
+    said = []
+    doc = {k: v for k, v in TINY.items() if k != "network"}
+    make_simulation(Spec.model_validate({**doc, "network": {"kind": "result", "path": str(out)}}), said.append)
+    fibre = {"centres": [[k * 18e-6, 0.0, 5e-4] for k in range(5)]}
+    make_simulation(Spec.model_validate({**doc, "network": {"kind": "explicit", "fibres": [fibre, fibre]}}),
+                    said.append)
+    assert said[0] == f"reading the network: the final state of {out}"
+    assert said[2] == "building the network: 2 fibres given"
 
 
 def test_a_compression_to_a_pressure_reports_the_wall_s_approach_as_progress(tiny_run_and_progress):
@@ -138,7 +167,7 @@ def test_a_compression_to_a_pressure_reports_the_wall_s_approach_as_progress(tin
     (on the highest sphere) down to the mat's height, then the rise of the top pressure on a log scale
     (engine.protocol.compress_fraction). Until 2026-12-14 it reported the pressure alone, so it read 0
     while the wall crossed the sparse top: here for 8 of the 9 moves, 94 % of the stage's steps."""
-    (_, _, out), reports = tiny_run_and_progress
+    (_, _, out), reports, _ = tiny_run_and_progress
     _, _, c = read_summary(out)
     rows = np.flatnonzero(c["stage"] == 1)
     first_load = int(rows[np.argmax(c["pressure_top_pa"][rows] >= 1.0)])
@@ -843,7 +872,8 @@ def test_a_checkpoint_of_an_earlier_build_without_the_fields_added_since_is_the_
 
 def test_a_run_resumed_from_its_stage_checkpoint_matches_an_uninterrupted_run(tiny_run, tmp_path):
     """A job stopped after its first stage and started again from the checkpoint (as a redelivered
-    worker task does) ends bitwise where the uninterrupted run ended."""
+    worker task does) ends bitwise where the uninterrupted run ended (and said it loaded the
+    checkpoint)."""
     spec, whole, _ = tiny_run
     checkpoint = tmp_path / "job.ckpt.h5"
 
@@ -852,7 +882,10 @@ def test_a_run_resumed_from_its_stage_checkpoint_matches_an_uninterrupted_run(ti
 
     first = run_spec(spec, progress=stop_after_deposit, checkpoint=str(checkpoint))
     assert first.summary["status"] == "cancelled" and checkpoint.exists()
-    resumed = run_spec(spec, output=str(tmp_path / "resumed.h5"), checkpoint=str(checkpoint), plots=False)
+    said = []
+    resumed = run_spec(spec, output=str(tmp_path / "resumed.h5"), checkpoint=str(checkpoint), plots=False,
+                       activity=said.append)
+    assert said[2:] == ["loading the checkpoint", "writing the result file resumed.h5"]
     assert resumed.summary["status"] == "completed"
     assert resumed.sim.step == whole.sim.step
     assert np.array_equal(resumed.sim.particles.position, whole.sim.particles.position)

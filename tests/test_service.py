@@ -536,6 +536,40 @@ def test_a_run_that_loses_its_claim_after_its_last_report_cannot_overwrite_the_r
     assert not os.path.exists(os.path.join(settings.job_dir(job), "checkpoint.h5"))   # its late checkpoint too
 
 
+def test_a_job_that_sets_up_or_writes_says_so_in_its_message_without_moving_its_progress(tmp_path,
+                                                                                          monkeypatch):
+    """Building a thesis-size network and setting it up takes seconds, and minutes where the worker
+    compiles its kernels first; the job's message says what it is doing meanwhile, and its progress
+    and ETA stay as they were. Seen from the catalog while the real run builds its scene and writes its
+    result file."""
+    import engine.results
+    import engine.runner
+    from service.catalog import Job
+    from worker.execute import execute_job
+
+    settings = Settings(data_dir=str(tmp_path / "data"), database_url="sqlite:///" + str(tmp_path / "c.db"),
+                        auth=False)
+    app = create_app(settings)
+    catalog = app.state.catalog
+    job = TestClient(app).post("/jobs", json={"spec": FAST}).json()["jobID"]
+    seen = {}
+
+    def row_while(name, real):
+        def wrapped(*args, **kwargs):
+            with catalog.session() as s:
+                row = s.get(Job, job)
+                seen[name] = (row.status, row.message, row.progress, row.eta_s)
+            return real(*args, **kwargs)
+        return wrapped
+
+    monkeypatch.setattr(engine.runner, "build_scene", row_while("building", engine.runner.build_scene))
+    monkeypatch.setattr(engine.results, "write_result", row_while("writing", engine.results.write_result))
+    assert execute_job(job, settings, catalog) == "successful"
+    assert seen["building"][:2] == ("running", "building the network: placing 24 fibres")
+    assert seen["building"][2] in (None, 0.0) and seen["building"][3] is None
+    assert seen["writing"][:3] == ("running", "writing the result file result.h5", 100.0)
+
+
 def test_a_suspended_job_that_is_cancelled_keeps_what_its_checkpoint_holds(tmp_path):
     """Cancelling a job while it waits, suspended, for a worker: the worker that takes it writes the
     rows its checkpoint holds as the job's result (status dismissed), rather than dropping them."""

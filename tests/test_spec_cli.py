@@ -176,3 +176,21 @@ def test_an_unknown_preset_is_refused_with_the_names_allowed():
         Spec.model_validate(doc)
     text = str(err.value)
     assert "numerics.preset" in text and "'accurate', 'balanced' or 'fast'" in text
+
+
+def test_the_cli_prints_what_a_run_does_before_its_bar_and_shows_it_on_the_bar_after(capsys):
+    """`fibredem run` and `fibredem demo`: the set-up messages come on lines of their own before the
+    progress bar starts (a first run compiles its kernels for a minute there), a later one (writing the
+    result) on the bar itself; with -q nothing."""
+    from engine.cli import _ProgressBar
+    spec = Spec.model_validate_json((ROOT / "examples" / "demo.json").read_text())
+    bar = _ProgressBar(spec)
+    bar.activity("building the network: placing 60 fibres")
+    assert capsys.readouterr().err == "  building the network: placing 60 fibres\n"
+    bar(2, 1.0, "unloading")
+    bar.activity("writing the result file demo.h5")
+    assert bar.bar.n == 1000 and bar.bar.desc == "writing the result file demo.h5"
+    bar.close()
+    quiet = _ProgressBar(spec, enabled=False)
+    quiet.activity("building the network: placing 60 fibres")
+    assert "building" not in capsys.readouterr().err

@@ -191,9 +191,20 @@ def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
             state["limit"] = True
         return answer()
 
+    def activity(message):
+        """What the run does outside its stages (building, setting up, resuming, writing) as the job's
+        message, so a job that sets up for a minute does not read as stuck; its progress and ETA stay."""
+        with catalog.session() as s, s.begin():
+            job = s.get(Job, job_id, with_for_update=True)
+            if job.attempts != attempt or job.status != "running":
+                state["superseded"] = True
+                return
+            job.message = message
+            job.updated = now()
+
     try:
         outcome = run_spec(spec, output=output, progress=progress, checkpoint=checkpoint,
-                           checkpoint_every_s=settings.checkpoint_every_s)
+                           checkpoint_every_s=settings.checkpoint_every_s, activity=activity)
     except (TimeStepError, ValueError) as err:
         _finish(catalog, job_id, attempt, "failed", f"{type(err).__name__}: {err}")
         return "failed"
