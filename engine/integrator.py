@@ -74,6 +74,12 @@ Constraints = namedtuple(
     ],
 )
 
+
+def free_constraints(n):
+    """Constraints of ``n`` spheres that constrain nothing and apply nothing (to be filled in)."""
+    return Constraints(np.zeros(n, np.uint8), np.zeros(n, np.uint8), np.zeros((n, 3)), np.zeros((n, 3)),
+                       np.zeros((n, 3)), np.zeros((n, 3)))
+
 # Outcomes of a chunk.
 DONE = 0
 REBUILD = 1

@@ -708,9 +708,7 @@ class ProtocolRunner:
         fid = geo.fibre_id
         had_constraints = sim.constraints is not None
         if not had_constraints:
-            n = len(fid)
-            sim.constraints = itg.Constraints(np.zeros(n, np.uint8), np.zeros(n, np.uint8), np.zeros((n, 3)),
-                                              np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3)))
+            sim.constraints = itg.free_constraints(len(fid))
         carrier = sim.constraints.applied_force
         base_force = carrier.copy()
         # Under mass scaling s the deposit is the real-density deposit in slow motion (time x sqrt(s)):

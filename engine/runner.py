@@ -14,6 +14,7 @@ import os
 from . import __version__
 from .analysis import summarize
 from .errors import StabilityError
+from .integrator import free_constraints
 from .presets import PRESETS
 from .protocol import Cancelled, ProtocolRunner, Suspended
 from .simulation import Simulation
@@ -26,14 +27,17 @@ def make_simulation(spec: Spec, activity=None):
     say = activity or _silent
     say(_building_in_words(spec.network))
     scene = build_scene(spec)
-    # The kernels compile here and in the first chunk on a machine's first run: this message stands
-    # until the first progress report.
+    # On a machine's first run the step's kernels compile here too (compile_step): this message
+    # stands until the first progress report.
     say(f"setting up {scene.n_spheres} spheres and {len(scene.bond_pairs)} bonds")
     n = spec.numerics
     sim = Simulation(scene, dt=None if n.dt == "auto" else n.dt, safety_factor=n.safety_factor, skin=n.skin,
                      max_overlap_ratio=n.max_overlap_ratio)
     if scene.initial_state is not None:
         sim.load_state(scene.initial_state, same_dt=False)
+    sim.compile_step()
+    if sim.constraints is None and any(stage.kind == "deposit" for stage in spec.protocol):
+        sim.compile_step(free_constraints(scene.n_spheres))     # the fall's carrier forces
     return scene, sim
 
 

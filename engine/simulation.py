@@ -13,6 +13,7 @@ no wall loop; no contact partners: no pair kernel).
 import math
 import time
 
+import numba
 import numpy as np
 
 from . import integrator as itg
@@ -224,19 +225,54 @@ class Simulation:
         self.rebuilds += 1
         self.rebuild_seconds += time.perf_counter() - started
 
-    def _initial_loads(self):
-        """Loads at the current state without advancing: a zero-length kick."""
+    def _initial_load_calls(self):
+        """The kernels that give the loads at the current state without advancing (a zero-length kick),
+        each with its arguments."""
         ps = self.particles
         same = itg.sphere_constants(ps)
+        calls = []
         if self.pairs is not None:
-            itg.compute_pair_forces(ps.position, ps.velocity, ps.angular_velocity, ps.radius, ps.mass, same,
-                                    self.pairs, self.law, self.history, self.box_length, 0.0)
+            calls.append((itg.compute_pair_forces, (ps.position, ps.velocity, ps.angular_velocity, ps.radius,
+                                                    ps.mass, same, self.pairs, self.law, self.history,
+                                                    self.box_length, 0.0)))
         if self.bonds is not None:
-            itg.compute_bond_forces(ps.position, ps.velocity, ps.orientation, ps.angular_velocity,
-                                    self.bonds, self.bond_damping, self.box_length)
-        itg.gather_kick(ps, same, self.bonds, self.pairs, self.walls, self.wall_history, self.constraints,
-                        self.body, 0.0, 0.0)
+            calls.append((itg.compute_bond_forces, (ps.position, ps.velocity, ps.orientation, ps.angular_velocity,
+                                                    self.bonds, self.bond_damping, self.box_length)))
+        calls.append((itg.gather_kick, (ps, same, self.bonds, self.pairs, self.walls, self.wall_history,
+                                        self.constraints, self.body, 0.0, 0.0)))
+        return calls
+
+    def _initial_loads(self):
+        """Loads at the current state without advancing: a zero-length kick."""
+        for kernel, args in self._initial_load_calls():
+            kernel(*args)
         self._loads_known = True
+
+    def _chunk_args(self, same, nsteps, mid_step):
+        return (self.particles, same, self.bonds, self.bond_damping, self.pairs, self.law, self.history,
+                self.walls, self.wall_history, self.constraints, self.body, self.box_length, 0.5 * self.skin,
+                self.dt, nsteps, mid_step, self.guard_every, self.guard_limits)
+
+    def compile_step(self, constraints=None):
+        """Compile the step's kernels for this simulation's arrays (with ``constraints`` in place of its
+        own, where given: the deposit's fall adds carrier forces to a network that has none), or load
+        them from numba's cache, without calling them (``Dispatcher.compile`` with the arguments' numba
+        types, the signature a call would dispatch on). A run's set-up calls it, so that a machine's
+        first run compiles them before its first progress report instead of in its first chunks,
+        whose pace the first ETA read: the cantilever example's first ETA said 1,205 s for a run that
+        ended at 71 s."""
+        if self.particles.position.shape[0] == 0:
+            return
+        own = self.constraints
+        if constraints is not None:
+            self.constraints = constraints
+        try:
+            calls = self._initial_load_calls()
+            calls.append((itg.run_chunk, self._chunk_args(itg.sphere_constants(self.particles), 0, False)))
+        finally:
+            self.constraints = own
+        for kernel, args in calls:
+            kernel.compile(tuple(numba.typeof(a) for a in args))
 
     def run(self, steps, chunk=1000, callback=None):
         """Advance ``steps`` steps in chunks; ``callback(sim)`` after each chunk may return True to stop.
@@ -255,10 +291,7 @@ class Simulation:
             mid = False
             progressed = 0
             while True:
-                outcome, k, code, sphere, value = itg.run_chunk(
-                    self.particles, same, self.bonds, self.bond_damping, self.pairs, self.law, self.history,
-                    self.walls, self.wall_history, self.constraints, self.body, self.box_length,
-                    0.5 * self.skin, self.dt, todo - progressed, mid, self.guard_every, self.guard_limits)
+                outcome, k, code, sphere, value = itg.run_chunk(*self._chunk_args(same, todo - progressed, mid))
                 progressed += k
                 if outcome == itg.REBUILD:
                     self._rebuild()

@@ -167,3 +167,38 @@ def test_pair_list_holds_every_touching_pair():
     assert np.array_equal(pairs.j[pairs.rev_pair], np.repeat(np.arange(ps.position.shape[0]),
                                                              np.diff(pairs.rev_start)))
     assert np.array_equal(pairs.rev_load[pairs.rev_slot, :3], pairs.force_j)
+
+
+def test_compiling_the_step_changes_nothing_and_leaves_nothing_for_the_run_to_compile():
+    """``Simulation.compile_step`` (a run's set-up calls it so that a first run compiles before its
+    first progress report) must not touch the state, and must compile the very kernels the run then
+    calls: the run adds no signature to any of them. The run after it is bitwise the run without it."""
+    from engine import integrator
+
+    warmed, cold = _settling_mat(), _settling_mat()
+    before = {k: np.array(v, copy=True) for k, v in warmed.state().items()}
+    warmed.compile_step()
+    after = warmed.state()
+    assert before.keys() == after.keys()
+    for name in before:
+        assert np.array_equal(before[name], after[name]), name
+    kernels = (integrator.run_chunk, integrator.compute_pair_forces, integrator.compute_bond_forces,
+               integrator.gather_kick)
+    compiled = [set(k.signatures) for k in kernels]
+    assert all(compiled)
+    warmed.run(3000)
+    assert [set(k.signatures) for k in kernels] == compiled
+    cold.run(3000)
+    assert warmed.contacts() > 0
+    assert np.array_equal(warmed.particles.position, cold.particles.position)
+    assert np.array_equal(warmed.particles.velocity, cold.particles.velocity)
+    # The deposit's fall gives a network without constraints carrier forces: another signature,
+    # compiled beforehand where asked, the simulation's own constraints left as they were.
+    n = warmed.particles.position.shape[0]
+    warmed.compile_step(integrator.free_constraints(n))
+    assert warmed.constraints is None
+    compiled = [set(k.signatures) for k in kernels]
+    warmed.constraints = integrator.free_constraints(n)
+    warmed._loads_known = False
+    warmed.run(200)
+    assert [set(k.signatures) for k in kernels] == compiled
