@@ -53,12 +53,19 @@ def _user_add(args):
 
 
 def _progress_printer():
+    """A bar of the job's progress whose time left is the job's own ETA (``eta_s``, the worker's pace
+    of this attempt): tqdm's would be the progress over the time since submitting, the wait in the
+    queue, the set-up and a first run's compiling included."""
     from tqdm import tqdm
-    bar = tqdm(total=100.0, file=sys.stderr, bar_format="{l_bar}{bar}| {elapsed}<{remaining}")
+    layout = "{l_bar}{bar}| {elapsed}<"
+    bar = tqdm(total=100.0, file=sys.stderr, bar_format=layout + "?")
 
     def show(doc):
         bar.n = min(float(doc.get("progress") or 0.0), 100.0)
-        bar.set_description_str(f"{doc['status']} {doc.get('stage') or ''} {doc.get('message') or ''}"[:60])
+        bar.set_description_str(f"{doc['status']} {doc.get('stage') or ''} {doc.get('message') or ''}"[:60],
+                                refresh=False)
+        eta_s = doc.get("eta_s")
+        bar.bar_format = layout + ("?" if eta_s is None else tqdm.format_interval(eta_s))
         bar.refresh()
     return bar, show
 

@@ -831,3 +831,17 @@ def test_processes_that_open_an_old_catalog_at_once_all_upgrade_it(database_url)
     engine = sa.create_engine(database_url)
     assert set(new) <= {c["name"] for c in sa.inspect(engine).get_columns("jobs")}
     engine.dispose()
+
+
+def test_the_submit_and_demo_bar_shows_the_job_s_own_eta(capsys):
+    """`fibredem submit --wait` and `fibredem demo` follow a job by polling it: the time left they show
+    is the job's ``eta_s`` (the worker's pace of this attempt), "?" while it has none, not tqdm's
+    progress over the time since submitting, which counts the queue, the set-up and compiling."""
+    from service.cli import _progress_printer
+    bar, show = _progress_printer()
+    show({"status": "running", "stage": "1/3 deposit", "message": "falling", "progress": 12.5, "eta_s": 83.2})
+    line = capsys.readouterr().err.split("\r")[-1]
+    assert line.startswith("running 1/3 deposit falling:  12%|") and line.endswith("| 00:00<01:23")
+    show({"status": "running", "stage": "1/3 deposit", "message": "falling", "progress": 13.0, "eta_s": None})
+    assert capsys.readouterr().err.rstrip().endswith("| 00:00<?")
+    bar.close()
