@@ -225,7 +225,7 @@ class Simulation:
         self.rebuilds += 1
         self.rebuild_seconds += time.perf_counter() - started
 
-    def _initial_load_calls(self):
+    def _initial_load_calls(self, constraints):
         """The kernels that give the loads at the current state without advancing (a zero-length kick),
         each with its arguments."""
         ps = self.particles
@@ -239,18 +239,18 @@ class Simulation:
             calls.append((itg.compute_bond_forces, (ps.position, ps.velocity, ps.orientation, ps.angular_velocity,
                                                     self.bonds, self.bond_damping, self.box_length)))
         calls.append((itg.gather_kick, (ps, same, self.bonds, self.pairs, self.walls, self.wall_history,
-                                        self.constraints, self.body, 0.0, 0.0)))
+                                        constraints, self.body, 0.0, 0.0)))
         return calls
 
     def _initial_loads(self):
         """Loads at the current state without advancing: a zero-length kick."""
-        for kernel, args in self._initial_load_calls():
+        for kernel, args in self._initial_load_calls(self.constraints):
             kernel(*args)
         self._loads_known = True
 
-    def _chunk_args(self, same, nsteps, mid_step):
+    def _chunk_args(self, same, nsteps, mid_step, constraints):
         return (self.particles, same, self.bonds, self.bond_damping, self.pairs, self.law, self.history,
-                self.walls, self.wall_history, self.constraints, self.body, self.box_length, 0.5 * self.skin,
+                self.walls, self.wall_history, constraints, self.body, self.box_length, 0.5 * self.skin,
                 self.dt, nsteps, mid_step, self.guard_every, self.guard_limits)
 
     def compile_step(self, constraints=None):
@@ -263,14 +263,10 @@ class Simulation:
         ended at 71 s."""
         if self.particles.position.shape[0] == 0:
             return
-        own = self.constraints
-        if constraints is not None:
-            self.constraints = constraints
-        try:
-            calls = self._initial_load_calls()
-            calls.append((itg.run_chunk, self._chunk_args(itg.sphere_constants(self.particles), 0, False)))
-        finally:
-            self.constraints = own
+        constraints = self.constraints if constraints is None else constraints
+        calls = self._initial_load_calls(constraints)
+        same = itg.sphere_constants(self.particles)
+        calls.append((itg.run_chunk, self._chunk_args(same, 0, False, constraints)))
         for kernel, args in calls:
             kernel.compile(tuple(numba.typeof(a) for a in args))
 
@@ -291,7 +287,8 @@ class Simulation:
             mid = False
             progressed = 0
             while True:
-                outcome, k, code, sphere, value = itg.run_chunk(*self._chunk_args(same, todo - progressed, mid))
+                outcome, k, code, sphere, value = itg.run_chunk(
+                    *self._chunk_args(same, todo - progressed, mid, self.constraints))
                 progressed += k
                 if outcome == itg.REBUILD:
                     self._rebuild()
