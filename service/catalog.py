@@ -4,6 +4,8 @@ spec fields and summary metrics as columns so that designers can filter and sort
 import datetime as dt
 import hashlib
 import secrets
+import sqlite3
+import time
 import uuid
 
 from sqlalchemy import (JSON, Boolean, DateTime, Float, ForeignKey, Integer, String, Text,
@@ -95,6 +97,26 @@ class Job(Base):
     deposited_sphere_contacts_per_fibre: Mapped[float | None] = mapped_column(Float, nullable=True)
 
 
+def _set_wal(dbapi_connection, wait_s=30.0):
+    """Put an SQLite catalog in WAL mode. The switch needs the database to itself for a moment, and
+    SQLite answers "database is locked" at once, without its busy timeout, when another connection
+    holds it then: six processes opening a new catalog together failed so (2026-12-21, once in a CI
+    run; again at the second of 40 tries by hand, and in none of 40 with the retry). So the switch is
+    tried again until ``wait_s`` has passed."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        cur = dbapi_connection.cursor()
+        try:
+            cur.execute("PRAGMA journal_mode=WAL")
+            return
+        except sqlite3.OperationalError as err:
+            if "locked" not in str(err) or time.monotonic() > deadline:
+                raise
+        finally:
+            cur.close()
+        time.sleep(0.05)
+
+
 class Catalog:
     """Sessions on one database; creates the tables it needs."""
 
@@ -107,9 +129,7 @@ class Catalog:
         if url.startswith("sqlite"):
             @event.listens_for(self.engine, "connect")
             def _wal(dbapi_connection, record):
-                cur = dbapi_connection.cursor()
-                cur.execute("PRAGMA journal_mode=WAL")   # readers do not block the worker's writes
-                cur.close()
+                _set_wal(dbapi_connection)   # readers do not block the worker's writes
         Base.metadata.create_all(self.engine)
         upgrade_schema(self.engine)
         self.session = sessionmaker(self.engine, expire_on_commit=False)
