@@ -1,4 +1,4 @@
-"""``fibredem`` command line: run, validate, show, plot, schema, demo (service commands join in service/)."""
+"""``fibredem`` command line: run, validate, show, plot, schema, demo, compile (service commands join in service/)."""
 import argparse
 import json
 import math
@@ -233,6 +233,12 @@ def _demo(args):
     return run_demo(args.directory)
 
 
+def _compile(args):
+    from .warmup import main as warm_up
+
+    return warm_up()
+
+
 def build_parser():
     """The engine's commands; ``service.cli`` adds the service's to the same parser."""
     parser = argparse.ArgumentParser(prog="fibredem", description="DEM of fibre networks")
@@ -265,6 +271,9 @@ def build_parser():
     plot = sub.add_parser("plot", help="(re)write the PNG plots of a result file")
     plot.add_argument("result")
     plot.set_defaults(func=_plot)
+    compile_ = sub.add_parser("compile", help="compile every kernel into numba's on-disk cache (NUMBA_CACHE_DIR), "
+                              "so that a fresh machine's or image's first run starts at once")
+    compile_.set_defaults(func=_compile)
     return parser, sub
 
 

@@ -1,0 +1,66 @@
+"""``fibredem compile``: after it, a fresh process on the same numba cache compiles nothing.
+
+The probe's specs are not the warm-up's: the README demo and the cantilever example cut short, a
+frictionless isotropic mat of lognormal lengths with bond dashpots, smooth walls and the fast preset,
+and the demo's result read back with its rest shape kept. Each run_chunk signature a spec can make
+(``engine.warmup.FEATURES``) that the warm-up missed would show up here as a kernel compiled in the
+probe (numba's own cache-miss counters). The warm-up runs in a cache of its own, empty at the start,
+so the test also measures what the Docker image's build step does.
+"""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+PROBE = r"""
+import copy, json, os, sys
+from engine.demo import DEMO_SPEC
+from engine.runner import run_spec
+from engine.spec import Spec
+from engine.warmup import compiled_in_this_process
+
+folder = sys.argv[1]
+demo = copy.deepcopy(DEMO_SPEC)
+demo["protocol"] = [{"kind": "deposit", "max_steps": 2000},
+                    {"kind": "compress", "target_pressure": 5000.0, "strain_increment": 0.01,
+                     "target_pressure_tolerance": 0.1, "max_increments": 2},
+                    {"kind": "unload", "strain_increment": 0.03, "max_increments": 1}]
+demo["numerics"]["quasi_static"] = {"max_relax_steps": 2000}
+with open("examples/cantilever.json") as f:
+    cantilever = json.load(f)
+cantilever["protocol"][0]["steps"] = 2000
+soft = {
+    "material": {"friction": 0.0, "bond_damping_ratio": 0.1, "restitution": 0.7},
+    "box": {"length": [0.2e-3, 0.2e-3, 0.5e-3], "periodic": [True, True, False]},
+    "walls": [{"friction": 0.0}, {"origin": [0.0, 0.0, 0.5e-3], "normal": [0.0, 0.0, -1.0], "friction": 0.0}],
+    "body": {"gravity": [0.0, 0.0, -100.0]},
+    "network": {"kind": "generated", "fibres": {"count": 10, "orientation": {"kind": "isotropic"},
+                "length": {"kind": "lognormal", "mean": 90e-6, "std": 20e-6, "max": 150e-6}}},
+    "protocol": [{"kind": "deposit", "max_steps": 1000}, {"kind": "hold", "steps": 500},
+                 {"kind": "relax", "max_steps": 500}],
+    "numerics": {"preset": "fast", "chunk_steps": 500},
+}
+again = {"network": {"kind": "result", "path": os.path.join(folder, "demo.h5")},
+         "protocol": [{"kind": "relax", "max_steps": 1000}]}
+for name, spec in (("demo", demo), ("cantilever", cantilever), ("soft", soft), ("again", again)):
+    outcome = run_spec(Spec.model_validate(spec), output=os.path.join(folder, name + ".h5"))
+    assert outcome.summary["completed"], (name, outcome.summary["reason"])
+print(json.dumps(compiled_in_this_process()))
+"""
+
+
+def test_after_fibredem_compile_a_fresh_process_compiles_no_kernel(tmp_path):
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba-cache"))
+    warm = subprocess.run([sys.executable, "-m", "engine.cli", "compile"], cwd=ROOT, env=env,
+                          capture_output=True, text=True)
+    assert warm.returncode == 0, warm.stderr
+    assert "kernels compiled and cached" in warm.stdout
+    assert any((tmp_path / "numba-cache").rglob("*.nbc"))
+    probe = subprocess.run([sys.executable, "-c", PROBE, str(tmp_path)], cwd=ROOT, env=env,
+                           capture_output=True, text=True)
+    assert probe.returncode == 0, probe.stderr
+    compiled = json.loads(probe.stdout.strip().splitlines()[-1])
+    assert compiled == {}, f"compiled after the warm-up: {sorted(compiled)}"
