@@ -1,19 +1,21 @@
 """Compile every kernel a run can use into numba's on-disk cache, before the first job needs it.
 
-A fresh machine or container compiles the kernels on its first run (about a minute on 2 cores, and
-on a cold cache the demo takes 175-257 s against 94 s warm). ``fibredem compile`` does that work once
-ahead of time, e.g. while a Docker image is built (``Dockerfile``), by running tiny specs that go
-through every path a spec can take: each network source (generated, explicit, an earlier result),
-each stage kind, the fall's carrier forces, checkpoints, the analysis, the summary, the HDF5 writer
-and the plots, and every combination of the optional features that change the kernels' compiled
-signatures (``feature_spec``, 36 of them). They run a few thousand steps each and their files go to
-a temporary folder that is removed. From an empty cache on this project's 2-core machine it took
-467 s (2026-12-21; the mat 192 s, each combination 0.1-52 s: those that open a new path compile most).
-``tests/test_warmup.py`` checks that a fresh process running other specs then compiles nothing.
+A fresh machine or container compiles the kernels on its first run: on 2 cores the demo took 175-257
+s from an empty cache against 94 s warm (2026-12-21), and its later stages' compiling, as they
+start, reads as pace to the ETA. ``fibredem compile`` does that work once ahead of time, e.g. while
+a Docker image is built (``Dockerfile``), by running tiny specs that go through every path a spec
+can take: each network source (generated, explicit, an earlier result), each stage kind, the fall's
+carrier forces, checkpoints, the analysis, the summary, the HDF5 writer and the plots, and every
+combination of the optional features that change the kernels' compiled signatures (``feature_spec``,
+36 of them). They run a few thousand steps each and their files go to a temporary folder that is
+removed. From an empty cache on this project's 2-core machine it took 467 s (2026-12-21; the mat 192
+s, each combination 0.1-52 s: those that open a new path compile most). ``tests/test_warmup.py``
+checks that a fresh process running other specs then compiles nothing.
 
 numba keys its cache on the kernel's signature, its source file and the machine (CPU name and
 features): a cache built on one CPU model is not used on another, where the kernels compile again on
-the first run, as without it. ``NUMBA_CACHE_DIR`` chooses where the cache lives (beside the sources by default).
+the first run, as without it. ``NUMBA_CACHE_DIR`` chooses where the cache lives (beside the sources
+by default).
 """
 import itertools
 import os
