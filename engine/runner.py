@@ -4,7 +4,8 @@ One entry point for every door (CLI, the service's workers). ``progress(stage_in
 is called between chunks and may return True to stop; ``activity(message)`` hears what the run does
 outside its stages (building the network, setting up, resuming, writing the result), which moves no
 percent and no ETA: a thesis-size network takes some seconds to build and set up, and a first run on
-a machine compiles its kernels for a minute before the first report. A stop, a stability failure or
+a machine compiles its kernels for minutes before the first report (it says so, ``COMPILING``;
+``fibredem compile`` does that ahead of time). A stop, a stability failure or
 a cancellation keeps everything recorded so far: the result file is still written (``completed =
 false`` and the reason in its summary), atomically. A suspension (``protocol.SUSPEND``) writes no
 result file: the run is not over, and its checkpoint holds everything; status ``suspended``.
@@ -27,18 +28,25 @@ def make_simulation(spec: Spec, activity=None):
     say = activity or _silent
     say(_building_in_words(spec.network))
     scene = build_scene(spec)
-    # On a machine's first run the step's kernels compile here too (compile_step): this message
-    # stands until the first progress report.
     say(f"setting up {scene.n_spheres} spheres and {len(scene.bond_pairs)} bonds")
     n = spec.numerics
     sim = Simulation(scene, dt=None if n.dt == "auto" else n.dt, safety_factor=n.safety_factor, skin=n.skin,
                      max_overlap_ratio=n.max_overlap_ratio)
     if scene.initial_state is not None:
         sim.load_state(scene.initial_state, same_dt=False)
-    sim.compile_step()
+    variants = [None]
     if sim.constraints is None and any(stage.kind == "deposit" for stage in spec.protocol):
-        sim.compile_step(free_constraints(scene.n_spheres))     # the fall's carrier forces
+        variants.append(free_constraints(scene.n_spheres))      # the fall's carrier forces
+    if not all(sim.step_compiled(c) for c in variants):
+        say(COMPILING)
+    for constraints in variants:
+        sim.compile_step(constraints)
     return scene, sim
+
+
+#: What a run's set-up says when the step's kernels are not in numba's cache for this machine.
+COMPILING = ("compiling the kernels: a first run on this machine takes minutes more "
+             "(`fibredem compile` does it ahead of time)")
 
 
 def _silent(message):

@@ -261,14 +261,30 @@ class Simulation:
         first run compiles them before its first progress report instead of in its first chunks,
         whose pace the first ETA read: the cantilever example's first ETA said 1,205 s for a run that
         ended at 71 s."""
+        for kernel, signature in self._step_signatures(constraints):
+            kernel.compile(signature)
+
+    def step_compiled(self, constraints=None):
+        """Whether every kernel ``compile_step`` would compile is compiled in this process or in numba's
+        on-disk cache for this machine, so that ``compile_step`` only loads: a run's set-up says
+        when a first run on a machine is about to compile for minutes. (A cached kernel is loaded
+        here and again by ``compile_step``; on a warm cache the check costs that second load.)"""
+        for kernel, signature in self._step_signatures(constraints):
+            if signature in kernel.overloads:
+                continue
+            if kernel._cache.load_overload(signature, kernel.targetctx) is None:
+                return False
+        return True
+
+    def _step_signatures(self, constraints):
+        """(kernel, numba signature) of the step's kernels for these arrays (see ``compile_step``)."""
         if self.particles.position.shape[0] == 0:
-            return
+            return []
         constraints = self.constraints if constraints is None else constraints
         calls = self._initial_load_calls(constraints)
         same = itg.sphere_constants(self.particles)
         calls.append((itg.run_chunk, self._chunk_args(same, 0, False, constraints)))
-        for kernel, args in calls:
-            kernel.compile(tuple(numba.typeof(a) for a in args))
+        return [(kernel, tuple(numba.typeof(a) for a in args)) for kernel, args in calls]
 
     def run(self, steps, chunk=1000, callback=None):
         """Advance ``steps`` steps in chunks; ``callback(sim)`` after each chunk may return True to stop.

@@ -12,7 +12,7 @@ from pydantic import ValidationError
 
 from engine.bonds import MODES
 from engine.results import read_state, read_summary, write_state
-from engine.runner import make_simulation, run_spec
+from engine.runner import COMPILING, make_simulation, run_spec
 from conftest import TINY_MAT
 from engine.spec import Spec
 
@@ -141,6 +141,9 @@ def test_a_run_says_what_it_does_before_its_first_report_and_after_its_last(tiny
     first progress report and after the last, so that neither moves the percent or the ETA."""
     (_, outcome, out), reports, activities = tiny_run_and_progress
     scene = outcome.scene
+    # (where this is the process' first run of these kernels and the cache lacks them, set-up also
+    # says it compiles: tested on its own below)
+    activities = [a for a in activities if a[1] != COMPILING]
     assert activities == [
         (0, "building the network: placing 24 fibres"),
         (0, f"setting up {scene.n_spheres} spheres and {scene.n_spheres - 24} bonds"),
@@ -885,7 +888,7 @@ def test_a_run_resumed_from_its_stage_checkpoint_matches_an_uninterrupted_run(ti
     said = []
     resumed = run_spec(spec, output=str(tmp_path / "resumed.h5"), checkpoint=str(checkpoint), plots=False,
                        activity=said.append)
-    assert said[2:] == ["loading the checkpoint", "writing the result file resumed.h5"]
+    assert [m for m in said[2:] if m != COMPILING] == ["loading the checkpoint", "writing the result file resumed.h5"]
     assert resumed.summary["status"] == "completed"
     assert resumed.sim.step == whole.sim.step
     assert np.array_equal(resumed.sim.particles.position, whole.sim.particles.position)

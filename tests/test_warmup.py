@@ -64,3 +64,50 @@ def test_after_fibredem_compile_a_fresh_process_compiles_no_kernel(tmp_path):
     assert probe.returncode == 0, probe.stderr
     compiled = json.loads(probe.stdout.strip().splitlines()[-1])
     assert compiled == {}, f"compiled after the warm-up: {sorted(compiled)}"
+
+
+STEP_COMPILED = r"""
+from engine.spec import Spec, build_scene
+from engine.simulation import Simulation
+from engine.warmup import feature_spec
+sim = Simulation(build_scene(Spec.model_validate(feature_spec("plain", True, "rough", False))))
+print(sim.step_compiled())
+"""
+
+
+def test_step_compiled_tells_a_cached_step_from_one_that_must_compile(tmp_path):
+    """``Simulation.step_compiled`` reads numba's cache: true in a fresh process once this one has
+    compiled the step (same cache), false on an empty cache."""
+    from engine.simulation import Simulation
+    from engine.spec import Spec, build_scene
+    from engine.warmup import feature_spec
+
+    sim = Simulation(build_scene(Spec.model_validate(feature_spec("plain", True, "rough", False))))
+    sim.compile_step()
+    assert sim.step_compiled()
+    cached = subprocess.run([sys.executable, "-c", STEP_COMPILED], cwd=ROOT, capture_output=True, text=True)
+    assert cached.returncode == 0, cached.stderr
+    assert cached.stdout.split() == ["True"]
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "empty-cache"))
+    cold = subprocess.run([sys.executable, "-c", STEP_COMPILED], cwd=ROOT, env=env, capture_output=True,
+                          text=True)
+    assert cold.returncode == 0, cold.stderr
+    assert cold.stdout.split() == ["False"]
+
+
+def test_set_up_says_it_compiles_only_where_the_step_is_not_compiled(monkeypatch):
+    """The message that explains minutes of set-up on a machine's first run comes right after
+    'setting up', and only where ``step_compiled`` says the step must compile."""
+    from engine.runner import COMPILING, make_simulation
+    from engine.simulation import Simulation
+    from engine.spec import Spec
+    from engine.warmup import feature_spec
+
+    spec = Spec.model_validate(feature_spec("plain", True, "rough", False))
+    warm = []
+    make_simulation(spec, warm.append)
+    assert COMPILING not in warm and warm[-1].startswith("setting up")
+    monkeypatch.setattr(Simulation, "step_compiled", lambda self, constraints=None: False)
+    cold = []
+    make_simulation(spec, cold.append)
+    assert cold[-2].startswith("setting up") and cold[-1] == COMPILING
