@@ -1,14 +1,14 @@
 """Run a Spec: build the scene, run its protocol, and write one result file.
 
-One entry point for every door (CLI, the service's workers). ``progress(stage_index, fraction, message)``
-is called between chunks and may return True to stop; ``activity(message)`` hears what the run does
-outside its stages (building the network, setting up, resuming, writing the result), which moves no
-percent and no ETA: a thesis-size network takes some seconds to build and set up, and a first run on
-a machine compiles its kernels for minutes before the first report (it says so, ``COMPILING``;
-``fibredem compile`` does that ahead of time). A stop, a stability failure or
-a cancellation keeps everything recorded so far: the result file is still written (``completed =
-false`` and the reason in its summary), atomically. A suspension (``protocol.SUSPEND``) writes no
-result file: the run is not over, and its checkpoint holds everything; status ``suspended``.
+One entry point for every door (CLI, the service's workers). ``progress(stage_index, fraction,
+message)`` is called between chunks and may return True to stop; ``activity(message)`` hears what the
+run does outside its stages (building the network, setting up, resuming, writing the result), which
+moves no percent and no ETA: a thesis-size network takes some seconds to build and set up, and a first
+run on a machine compiles its kernels for minutes before the first report (it says so, ``COMPILING``;
+``fibredem compile`` does that ahead of time). A stop, a stability failure or a cancellation keeps
+everything recorded so far: the result file is still written (``completed = false`` and the reason in
+its summary), atomically. A suspension (``protocol.SUSPEND``) writes no result file: the run is not
+over, and its checkpoint holds everything; status ``suspended``.
 """
 import os
 

@@ -47,10 +47,11 @@ MAT_SPEC = {
     "seed": 1,
 }
 
+
 def feature_spec(bonds, friction, walls, constraints):
-    """Two explicit fibres that touch, with one combination of the features that each pass an array,
-    or None where the scene does without, to the step's kernels (``engine.simulation``): every
-    combination is its own compiled signature.
+    """Two explicit fibres, near enough to be contact candidates, with one combination of the
+    features that each pass an array, or None where the scene does without, to the step's kernels
+    (``engine.simulation``): every combination is its own compiled signature.
 
     ``bonds``: "none" (single spheres), "plain" or "damped" (bond dashpots); ``friction``: fibre-fibre
     friction on or off (the contacts' tangential history); ``walls``: "none", "smooth" or "rough"
