@@ -9,5 +9,5 @@ COPY worker worker
 # keys the cache on the CPU too: on a host with another CPU model the kernels compile again on the
 # first job, as without this step.
 ENV NUMBA_CACHE_DIR=/opt/fibredem/numba-cache
-RUN pip install --no-cache-dir . && python -c "import engine" && fibredem compile
+RUN pip install --no-cache-dir . && fibredem compile
 EXPOSE 8000
