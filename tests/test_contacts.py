@@ -80,6 +80,22 @@ def test_damped_collision_restitution(speed, target):
     assert e == pytest.approx(target, rel=0.02)
 
 
+@pytest.mark.parametrize("restitution", [0.1, 0.2, 0.3, 0.5, 0.7, 0.9, 0.99])
+def test_the_calibrated_dashpot_is_tsuji_s_published_damping_ratio(restitution):
+    """Tsuji, Tanaka & Ishida (1992, Powder Technol. 71:239) give the Hertzian dashpot as
+    eta = alpha(e) sqrt(m k) delta^(1/4), F = k delta^(3/2), for two spheres of mass m; Marshall (2009,
+    J. Comput. Phys. 228:1541, Eq. 53) fits their alpha(e) as a polynomial (the one LAMMPS's ``damping
+    tsuji`` uses). Ours, solved from the collision itself, is gamma = c sqrt(2 E* a m*) =
+    c sqrt(3/2) sqrt(m* k delta^(1/2)) with m* = m / 2: alpha = c sqrt(3/4). The two agree within 3 %
+    from e = 0.1 to 0.99 (measured 0.6 % below to 2.3 % above: the fit's own scatter)."""
+    from engine.contact_hertz_mindlin import restitution_damping_coefficient
+
+    e = restitution
+    alpha = (1.2728 - 4.2783 * e + 11.087 * e**2 - 22.348 * e**3 + 27.467 * e**4 - 18.022 * e**5
+             + 4.8218 * e**6)
+    assert restitution_damping_coefficient(e) * math.sqrt(0.75) == pytest.approx(alpha, rel=0.03)
+
+
 def _sphere_on_wall(gravity=-9.81, friction=0.3, restitution=0.3, fix_rotation=False):
     scene = engine.Scene.from_fibres([np.array([[0.0, 0.0, 0.999 * R]])], gravity=(0, 0, gravity),
                                      walls=[engine.Wall(friction=friction, restitution=restitution)],
