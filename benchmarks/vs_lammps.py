@@ -104,7 +104,8 @@ def tsuji_restitution(c, sqrt2=False):
     if target <= tsuji_alpha(1.0):
         return 1.0
     if target >= tsuji_alpha(0.0):
-        raise ValueError(f"damping coefficient {c} beyond what damping tsuji can express")
+        raise ValueError(f"damping coefficient {c:.4g} needs alpha = {target:.4g}, beyond damping tsuji's largest "
+                         f"alpha(0) = {tsuji_alpha(0.0):.4g}: this restitution has no e' in this convention")
     lo, hi = 0.0, 1.0
     for _ in range(200):
         mid = 0.5 * (lo + hi)
