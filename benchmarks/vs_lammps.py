@@ -319,12 +319,17 @@ def lammps_environment(lmp):
 
 def run_lammps(lmp, mpiexec, ranks, script, directory):
     """Run ``script`` on ``ranks`` MPI ranks; (loop seconds of each run, the log's text)."""
-    command = [lmp, "-in", script, "-log", os.path.join(directory, "log.lammps"), "-screen", "none"]
-    if ranks > 1 or mpiexec:
+    log_path = os.path.join(directory, "log.lammps")
+    command = [lmp, "-in", script, "-log", log_path, "-screen", "none"]
+    if ranks > 1 and not mpiexec:
+        raise SystemExit(f"{ranks} LAMMPS ranks need an mpiexec: none beside {lmp} or on PATH; pass --mpiexec")
+    if mpiexec:
         command = [mpiexec, "-n", str(ranks)] + command
     out = subprocess.run(command, env=lammps_environment(lmp), capture_output=True, text=True, cwd=directory)
-    log = open(os.path.join(directory, "log.lammps")).read() if os.path.exists(
-        os.path.join(directory, "log.lammps")) else ""
+    log = ""
+    if os.path.exists(log_path):
+        with open(log_path) as f:
+            log = f.read()
     if out.returncode != 0 or "ERROR" in log:
         tail = "\n".join((log or out.stderr or out.stdout).splitlines()[-15:])
         raise SystemExit(f"LAMMPS failed ({' '.join(command)}):\n{tail}")

@@ -31,7 +31,8 @@ def scene_files(tmp_path_factory):
     sim = vs_lammps.common_scene(engine.Simulation(scene))
     directory = tmp_path_factory.mktemp("lammps")
     script = vs_lammps.write_lammps(sim, str(directory), [100, 200])
-    return sim, open(os.path.join(directory, "scene.data")).read(), open(script).read()
+    with open(os.path.join(directory, "scene.data")) as data, open(script) as deck:
+        return sim, data.read(), deck.read()
 
 
 def _section(text, name):
