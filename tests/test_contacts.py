@@ -136,6 +136,31 @@ def test_spheres_of_two_sizes_rest_on_a_wall_at_their_own_hertz_overlap():
         assert radius - sim.particles.position[sphere, 2] == pytest.approx(delta, rel=1e-6)
 
 
+def test_a_stack_of_two_spheres_rests_at_the_hertz_overlaps_of_true_gravity():
+    """At g = 9.81 m/s^2 the static overlaps are picometres, a millionth of the radius, where rounding
+    and the dashpot could hold a sphere off its rest: a sphere on a sphere on the wall, released at
+    zero overlap. The wall carries 2 m g at m g = 4/3 E* sqrt(R) delta^(3/2) with 2 m g and the
+    wall's E* (6.08 pm); the sphere pair carries m g with the pair's E* and R* = R / 2 (7.19 pm)
+    (Hertz). Both within 1e-6 relative once settled (measured 1.5e-9 and 2.4e-9), the wall's force 2 m g
+    within 1e-9, and both spheres at rest (measured 8e-14 m/s, against 1.1e-5 m/s for a free fall
+    through the overlap)."""
+    g = 9.81
+    scene = engine.Scene.from_fibres([np.array([[0.0, 0.0, R]]), np.array([[0.0, 0.0, 3 * R]])],
+                                     gravity=(0, 0, -g), walls=[engine.Wall(friction=0.3, restitution=0.3)],
+                                     material=engine.FibreMaterial(restitution=0.3))
+    sim = engine.Simulation(scene)
+    relax(sim, tol=1e-15, probe=lambda s: s.particles.position[:, 2].copy())
+    wall_e, _ = effective_moduli(1e9, 0.3, 10e9, 0.3)
+    pair_e, _ = effective_moduli(1e9, 0.3, 1e9, 0.3)
+    wall_delta = (3 * 2 * MASS * g / (4 * wall_e * math.sqrt(R))) ** (2 / 3)
+    pair_delta = (3 * MASS * g / (4 * pair_e * math.sqrt(R / 2))) ** (2 / 3)
+    z = sim.particles.position[:, 2]
+    assert R - z[0] == pytest.approx(wall_delta, rel=1e-6)
+    assert 2 * R - (z[1] - z[0]) == pytest.approx(pair_delta, rel=1e-6)
+    assert sim.wall_forces()[0, 2] == pytest.approx(-2 * MASS * g, rel=1e-9)
+    assert np.abs(sim.particles.velocity).max() < 1e-10
+
+
 @pytest.mark.parametrize("ratio, slides", [(0.98, False), (1.02, True)])
 def test_sliding_starts_at_the_coulomb_limit(ratio, slides):
     """A sphere pressed on a wall (rotation held, so it cannot roll) and pushed tangentially sticks while
