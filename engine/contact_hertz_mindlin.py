@@ -12,9 +12,12 @@ radius and mass). Overlap ``delta = R_i + R_j - |d|``, unit normal ``n`` from i 
 The damping has the delta^(1/4) scaling of Tsuji, Tanaka & Ishida (1992, Powder Technol. 71:239) in the
 form used by LIGGGHTS (``gamma = -2 sqrt(5/6) beta sqrt(S m*)``). For this model the coefficient of
 restitution depends on ``c`` alone, not on the impact speed (shown by scaling, see
-``restitution_damping_coefficient``). LIGGGHTS maps ``e`` to ``beta`` with the linear-spring formula
-``beta = ln e / sqrt(ln^2 e + pi^2)``, which misses the Hertzian restitution by several percent; we solve the
-dimensionless collision once per ``e`` instead, so a head-on collision restitutes ``e`` exactly.
+``restitution_damping_coefficient``), which solves the dimensionless collision once per ``e``, so a
+head-on collision restitutes ``e`` (``tests/test_contacts.py``). LIGGGHTS's closed form,
+``c = 2 sqrt(5/6) |beta|`` with ``beta = ln e / sqrt(ln^2 e + pi^2)``, gives the same ``c`` within 2e-6 for
+e = 0.01-0.999 (measured 2026-12-21; the residual is the solve's own, a steady +1e-6): until then this
+docstring said, unmeasured, that the closed form missed the Hertzian restitution by several per cent.
+So a LIGGGHTS deck with our ``e`` has our dashpot (``benchmarks/vs_liggghts.py``).
 
 The tangential spring ``xi`` is the contact's history: it is rotated onto the current tangent plane
 (magnitude kept) each step, grows by ``v_t dt`` and, when sliding, is reset to the length that carries the

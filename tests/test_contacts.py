@@ -96,6 +96,19 @@ def test_the_calibrated_dashpot_is_tsuji_s_published_damping_ratio(restitution):
     assert restitution_damping_coefficient(e) * math.sqrt(0.75) == pytest.approx(alpha, rel=0.03)
 
 
+@pytest.mark.parametrize("restitution", [0.01, 0.1, 0.3, 0.5, 0.7, 0.9, 0.99])
+def test_the_solved_dashpot_is_liggghts_s_closed_form(restitution):
+    """LIGGGHTS-PUBLIC 3.8 (doc ``gran_model_hertz``) gives the Hertzian dashpot of this form as
+    gamma = -2 sqrt(5/6) beta sqrt(S_n m*), beta = ln e / sqrt(ln^2 e + pi^2): c = 2 sqrt(5/6) |beta|.
+    Ours is solved from the collision itself; the two agree within 1e-5 (measured 0.2e-6 to 1.3e-6,
+    ours always the larger: the solve's own error), so a LIGGGHTS deck given our e has our dashpot."""
+    from engine.contact_hertz_mindlin import restitution_damping_coefficient
+
+    log_e = math.log(restitution)
+    closed_form = 2.0 * math.sqrt(5.0 / 6.0) * abs(log_e) / math.sqrt(log_e**2 + math.pi**2)
+    assert restitution_damping_coefficient(restitution) == pytest.approx(closed_form, rel=1e-5)
+
+
 def _sphere_on_wall(gravity=-9.81, friction=0.3, restitution=0.3, fix_rotation=False):
     scene = engine.Scene.from_fibres([np.array([[0.0, 0.0, 0.999 * R]])], gravity=(0, 0, gravity),
                                      walls=[engine.Wall(friction=friction, restitution=restitution)],
