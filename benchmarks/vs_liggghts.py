@@ -270,36 +270,8 @@ def check_scene(sim, liggghts, mpirun, check_steps):
             "path_difference": apart / moved if moved > 0 else apart, "rms_displacement_m": moved}
 
 
-def lattice(nx, ny, nz, squeeze=1e-3):
-    """A contact-dense scene that stays dense without bonds: nx x ny x nz free spheres of the thesis'
-    D on a simple cubic lattice of spacing (1 - squeeze) D, periodic in x and y, between a bottom and a
-    top wall that each overlap their layer by as much, under the demo's gravity (200 m/s^2) and
-    material (restitution 0.5, friction 0.3). Every sphere touches its six neighbours (three
-    contacts per sphere, against about 0.2 in the demo's mat at 5 kPa): the contact law's cost."""
-    import engine
-
-    D = 18e-6
-    a = (1.0 - squeeze) * D
-    grid = np.stack(np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz), indexing="ij"), -1).reshape(-1, 3)
-    position = (grid + 0.5) * a
-    position[:, 2] = 0.5 * D * (1.0 - squeeze) + grid[:, 2] * a
-    top = float(position[:, 2].max() + 0.5 * D * (1.0 - squeeze))
-    n = position.shape[0]
-    scene = engine.Scene(position=position, radius=np.full(n, 0.5 * D), fibre_id=np.arange(n, dtype=np.int64),
-                         index_in_fibre=np.zeros(n, dtype=np.int64), bond_pairs=np.zeros((0, 2), dtype=np.int64),
-                         material=engine.FibreMaterial(restitution=0.5, friction=0.3),
-                         box=engine.Box(length=(nx * a, ny * a, 2.0 * top), periodic=(True, True, False)),
-                         walls=[engine.Wall(restitution=0.5),
-                                engine.Wall(origin=(0.0, 0.0, top), normal=(0.0, 0.0, -1.0), restitution=0.5)],
-                         gravity=(0.0, 0.0, -200.0))
-    return engine.Simulation(scene)
-
-
 def scene_of(case):
-    """A ``vs_lammps.build`` case unbonded, or ``lattice-NXxNYxNZ`` (``lattice``)."""
-    if case.startswith("lattice-"):
-        nx, ny, nz = (int(k) for k in case[len("lattice-"):].split("x"))
-        return unbonded(vs_lammps.common_scene(lattice(nx, ny, nz)))
+    """A ``vs_lammps.build`` case (``lattice-NXxNYxNZ`` among them), unbonded."""
     return unbonded(vs_lammps.common_scene(vs_lammps.build(case)))
 
 
