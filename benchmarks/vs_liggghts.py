@@ -11,7 +11,8 @@ a free sphere, between the same walls under the same gravity. That is the contac
 simulation (pair list, Hertz-Mindlin contacts with history, walls, integration); the bonds, 68 % of
 LAMMPS's time on the demo mat (``benchmarks/vs_lammps.py``), are not in it.
 
-The scenes are ``benchmarks/vs_lammps.py``'s cases (``dilute-11200``, ``demo-5kpa-NXxNY``, ...) made
+The scenes are ``benchmarks/vs_lammps.py``'s cases (``dilute-11200``, ``demo-5kpa-NXxNY``,
+``lattice-NXxNYxNZ``, ...) made
 into one both codes start from exactly (``vs_lammps.common_scene``: positions at rest, no contact
 history, walls where they are, the same body forces, dt and skin), then unbonded (``unbonded``), and
 its rotational background damping set to zero: LIGGGHTS has ``fix viscous`` but no rotational one.

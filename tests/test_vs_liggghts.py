@@ -109,6 +109,18 @@ def test_walls_body_forces_and_numerics_are_the_simulation_s(scene_files):
     assert script.rstrip().endswith("run 100 post no\nrun 200 post no")
 
 
+def test_the_lattice_touches_its_six_neighbours_and_both_walls():
+    """``lattice-NXxNYxNZ``: every sphere touches its x and y neighbours across the periodic faces, and
+    its z neighbours: 2 n + (nz - 1) nx ny contacts (the benchmark's 24 x 24 x 20: 33,984), each
+    squeezed by 1e-3 D; the bottom and top layers touch their walls."""
+    nx, ny, nz = 4, 5, 3
+    sim = vs_liggghts.scene_of(f"lattice-{nx}x{ny}x{nz}")
+    n = nx * ny * nz
+    assert sim.particles.position.shape[0] == n and sim.contacts() == 2 * n + (nz - 1) * nx * ny
+    sim.run(1)
+    assert int(sim.walls.touching.sum()) == 2 * nx * ny
+
+
 def test_a_restitution_beyond_the_dashpot_s_reach_is_refused():
     with pytest.raises(ValueError, match="no restitution"):
         vs_liggghts.liggghts_restitution(2.0 * math.sqrt(5.0 / 6.0))
