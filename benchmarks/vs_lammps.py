@@ -355,14 +355,20 @@ def run_lammps(lmp, mpiexec, ranks, script, directory):
         raise SystemExit(f"{ranks} LAMMPS ranks need an mpiexec: none beside {lmp} or on PATH; pass --mpiexec")
     if mpiexec:
         command = [mpiexec, "-n", str(ranks)] + command
-    out = subprocess.run(command, env=lammps_environment(lmp), capture_output=True, text=True, cwd=directory)
+    return run_logged("LAMMPS", command, lammps_environment(lmp), directory, log_path)
+
+
+def run_logged(name, command, env, directory, log_path):
+    """Run a LAMMPS-family ``command`` in ``directory``; (the loop seconds its log reports for each
+    run, the log's text). A failure, or an ERROR in the log, stops with the log's tail."""
+    out = subprocess.run(command, env=env, capture_output=True, text=True, cwd=directory)
     log = ""
     if os.path.exists(log_path):
         with open(log_path) as f:
             log = f.read()
     if out.returncode != 0 or "ERROR" in log:
         tail = "\n".join((log or out.stderr or out.stdout).splitlines()[-15:])
-        raise SystemExit(f"LAMMPS failed ({' '.join(command)}):\n{tail}")
+        raise SystemExit(f"{name} failed ({' '.join(command)}):\n{tail}")
     loops = [float(m.group(1)) for m in re.finditer(r"Loop time of ([0-9.eE+-]+) on (\d+) procs", log)]
     return loops, log
 
@@ -388,14 +394,30 @@ def check_scene(sim, lmp, mpiexec, check_steps, tsuji_sqrt2=False):
         run_lammps(lmp, mpiexec, 1, script, directory)
         bonded = _read_dump(os.path.join(directory, "loads.dump"), 6)
         end_theirs = _read_dump(os.path.join(directory, "positions.dump"), 3)
+    loads = load_difference(sim, unbonded)
+    rest_bond_force = float(np.abs(bonded[:, :3] - unbonded[:, :3]).max())
+    return {**loads, "lammps_rest_bond_force_n": rest_bond_force,
+            **path_difference(sim, start, end_theirs, check_steps)}
+
+
+def load_difference(sim, theirs):
+    """``load_difference``: the largest difference between ``sim``'s loads at its first step and
+    ``theirs`` ([n, 6] forces and torques), forces over the largest force, torques over it times the
+    largest radius; ``largest_force_n``."""
     sim._initial_loads()
     ours = np.concatenate([sim.particles.force, sim.particles.torque], axis=1)
     # A component zero in one code and rounding (1e-16 of the load) in the other is no difference.
     force_scale = max(float(np.abs(ours[:, :3]).max()), 1e-300)
     scale = np.array([force_scale] * 3 + [force_scale * float(sim.particles.radius.max())] * 3)
-    load_difference = float((np.abs(ours - unbonded).max(axis=0) / scale).max())
-    rest_bond_force = float(np.abs(bonded[:, :3] - unbonded[:, :3]).max())
-    sim.run(check_steps)
+    return {"load_difference": float((np.abs(ours - theirs).max(axis=0) / scale).max()),
+            "largest_force_n": force_scale}
+
+
+def path_difference(sim, start, end_theirs, steps):
+    """Advance ``sim`` ``steps`` steps from positions ``start``; ``path_difference``, the RMS difference
+    of its positions and ``end_theirs`` over ``rms_displacement_m``, its RMS displacement (both across
+    the periodic faces by the minimum image)."""
+    sim.run(steps)
     L = sim.box_length
     periodic = sim.periodic.astype(bool)
 
@@ -408,14 +430,17 @@ def check_scene(sim, lmp, mpiexec, check_steps, tsuji_sqrt2=False):
 
     moved = float(np.sqrt(np.mean(np.sum(unwrap(sim.particles.position - start)**2, axis=1))))
     apart = float(np.sqrt(np.mean(np.sum(unwrap(sim.particles.position - end_theirs)**2, axis=1))))
-    return {"load_difference": load_difference, "lammps_rest_bond_force_n": rest_bond_force,
-            "largest_force_n": force_scale, "path_difference": apart / moved if moved > 0 else apart,
-            "rms_displacement_m": moved}
+    return {"path_difference": apart / moved if moved > 0 else apart, "rms_displacement_m": moved}
 
 
 def fibredem_child(case, threads, steps, repeats, warmup_steps):
     """Timed in a child process with NUMBA_NUM_THREADS = threads (as throughput.measure)."""
-    sim = common_scene(build(case))
+    return time_windows(common_scene(build(case)), steps, repeats, warmup_steps)
+
+
+def time_windows(sim, steps, repeats, warmup_steps):
+    """The median of ``repeats`` windows of ``steps`` steps after ``warmup_steps``, with the windows,
+    the contacts and the rebuilds."""
     sim.run(warmup_steps)
     windows = []
     for _ in range(repeats):
@@ -428,21 +453,13 @@ def fibredem_child(case, threads, steps, repeats, warmup_steps):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--cases", default="dilute-11200,demo-5kpa-4x4")
-    parser.add_argument("--threads", default="1,2", help="fibredem threads and LAMMPS MPI ranks")
-    parser.add_argument("--steps", type=int, default=2000)
-    parser.add_argument("--repeats", type=int, default=5, help="timed windows (runs) per code per round")
-    parser.add_argument("--rounds", type=int, default=3, help="paired rounds: fibredem then LAMMPS, each time")
-    parser.add_argument("--warmup-steps", type=int, default=200)
-    parser.add_argument("--check-steps", type=int, default=1000)
-    parser.add_argument("--load-tolerance", type=float, default=1e-6)
+    add_common_arguments(parser, "dilute-11200,demo-5kpa-4x4", "LAMMPS")
     parser.add_argument("--path-tolerance", type=float, default=1e-2)
     parser.add_argument("--tsuji-sqrt2", action="store_true",
                         help="map the contact damping onto a LAMMPS whose damping tsuji multiplies alpha by "
                              "sqrt(2) (later than 22 Jul 2025; see tsuji_restitution)")
     parser.add_argument("--lmp", default=shutil.which("lmp") or "lmp")
     parser.add_argument("--mpiexec", default=None, help="default: mpiexec beside --lmp, else on PATH")
-    parser.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
         print(json.dumps(fibredem_child(args.child[0], int(args.child[1]), args.steps, args.repeats,
@@ -468,45 +485,81 @@ def main():
                              f"{check['load_difference']:.3g} against {args.load_tolerance}, paths "
                              f"{check['path_difference']:.3g} against {args.path_tolerance}); no timing")
         for threads in (int(t) for t in args.threads.split(",")):
-            rounds = []
-            for _ in range(args.rounds):
-                # One round: fibredem's windows, then LAMMPS's, back to back; the ratio of a round's two
-                # medians is the figure (the machine's load drifts over minutes, so rounds are paired).
-                env = dict(os.environ, NUMBA_NUM_THREADS=str(threads))
-                out = subprocess.run([sys.executable, __file__, "--child", case, str(threads), "--steps",
-                                      str(args.steps), "--repeats", str(args.repeats), "--warmup-steps",
-                                      str(args.warmup_steps)], env=env, capture_output=True, text=True)
-                if out.returncode != 0:
-                    sys.stderr.write(out.stderr)
-                    raise SystemExit(f"fibredem on {case}, {threads} threads, failed")
-                ours = json.loads(out.stdout.strip().splitlines()[-1])
+            def run_theirs():
                 with tempfile.TemporaryDirectory() as directory:
                     script = write_lammps(sim, directory, [args.warmup_steps] + [args.steps] * args.repeats,
                                           tsuji_sqrt2=args.tsuji_sqrt2)
                     loops, log = run_lammps(args.lmp, mpiexec, threads, script, directory)
-                rounds.append({"fibredem_s": ours["seconds"], "lammps_s": float(np.median(loops[1:])),
-                               "fibredem_windows_s": ours["windows_s"], "lammps_windows_s": loops[1:],
-                               "contacts_fibredem": ours["contacts"]})
-            ratios = [r["lammps_s"] / r["fibredem_s"] for r in rounds]
-            fibredem_s = float(np.median([r["fibredem_s"] for r in rounds]))
-            lammps_s = float(np.median([r["lammps_s"] for r in rounds]))
-            results.append({
-                "scene": case, "spheres": n, "threads": threads, "steps": args.steps,
-                "fibredem_s": fibredem_s, "lammps_s": lammps_s, "speedup": float(np.median(ratios)),
-                "speedup_range": [min(ratios), max(ratios)],
-                "fibredem_sphere_steps_per_s": n * args.steps / fibredem_s,
-                "lammps_sphere_steps_per_s": n * args.steps / lammps_s,
-                "rounds": rounds, **check, "check_steps": args.check_steps,
-                "lammps_version": (re.search(r"LAMMPS \(([^)]*)\)", log) or [None, "?"])[1],
-            })
-    header = (f"{'scene':<26}{'spheres':>9}{'thr':>5}{'steps':>7}{'fibredem s':>12}{'LAMMPS s':>10}"
-              f"{'LAMMPS/fibredem':>17}{'rounds':>14}")
+                return loops[1:], (re.search(r"LAMMPS \(([^)]*)\)", log) or [None, "?"])[1]
+
+            rounds, version = paired_rounds(__file__, case, threads, args, run_theirs)
+            results.append({"scene": case, "spheres": n, "threads": threads, "steps": args.steps,
+                            **summarize(rounds, n, args.steps, "lammps"), "rounds": rounds, **check,
+                            "check_steps": args.check_steps, "lammps_version": version})
+    print_results(results, "lammps", "LAMMPS")
+
+
+def add_common_arguments(parser, cases, name):
+    """The cases, timing and load-check options both comparisons take (``name``: the other code)."""
+    parser.add_argument("--cases", default=cases)
+    parser.add_argument("--threads", default="1,2", help=f"fibredem threads and {name} MPI ranks")
+    parser.add_argument("--steps", type=int, default=2000)
+    parser.add_argument("--repeats", type=int, default=5, help="timed windows (runs) per code per round")
+    parser.add_argument("--rounds", type=int, default=3, help=f"paired rounds: fibredem then {name}, each time")
+    parser.add_argument("--warmup-steps", type=int, default=200)
+    parser.add_argument("--check-steps", type=int, default=1000)
+    parser.add_argument("--load-tolerance", type=float, default=1e-6)
+    parser.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
+
+
+def paired_rounds(script, case, threads, args, run_theirs):
+    """``args.rounds`` rounds, each fibredem's windows (``script --child`` in a process of its own with
+    NUMBA_NUM_THREADS = threads), then the other code's (``run_theirs()``: its window seconds and
+    version), back to back: the ratio of a round's two medians is the figure, as the machine's load
+    drifts over minutes. Returns (rounds, version)."""
+    rounds, version = [], "?"
+    for _ in range(args.rounds):
+        env = dict(os.environ, NUMBA_NUM_THREADS=str(threads))
+        out = subprocess.run([sys.executable, script, "--child", case, str(threads), "--steps", str(args.steps),
+                              "--repeats", str(args.repeats), "--warmup-steps", str(args.warmup_steps)],
+                             env=env, capture_output=True, text=True)
+        if out.returncode != 0:
+            sys.stderr.write(out.stderr)
+            raise SystemExit(f"fibredem on {case}, {threads} threads, failed")
+        ours = json.loads(out.stdout.strip().splitlines()[-1])
+        windows, version = run_theirs()
+        rounds.append({"fibredem_s": ours["seconds"], "other_s": float(np.median(windows)),
+                       "fibredem_windows_s": ours["windows_s"], "other_windows_s": windows,
+                       "contacts_fibredem": ours["contacts"]})
+    return rounds, version
+
+
+def summarize(rounds, n, steps, other):
+    """Medians over ``rounds`` and the median and range of their ratios, ``other`` naming the keys
+    (``lammps_s``, ...); the rounds' own keys are renamed to match."""
+    for r in rounds:
+        r[f"{other}_s"] = r.pop("other_s")
+        r[f"{other}_windows_s"] = r.pop("other_windows_s")
+    ratios = [r[f"{other}_s"] / r["fibredem_s"] for r in rounds]
+    fibredem_s = float(np.median([r["fibredem_s"] for r in rounds]))
+    other_s = float(np.median([r[f"{other}_s"] for r in rounds]))
+    return {"fibredem_s": fibredem_s, f"{other}_s": other_s, "speedup": float(np.median(ratios)),
+            "speedup_range": [min(ratios), max(ratios)], "fibredem_sphere_steps_per_s": n * steps / fibredem_s,
+            f"{other}_sphere_steps_per_s": n * steps / other_s}
+
+
+def print_results(results, other, name):
+    """The table (``name``: the other code as printed), then one JSON line per result."""
+    width = max([26] + [len(r["scene"]) + 2 for r in results])
+    ratio = f"{name}/fibredem"
+    header = (f"{'scene':<{width}}{'spheres':>9}{'thr':>5}{'steps':>7}{'fibredem s':>12}{name + ' s':>12}"
+              f"{ratio:>{len(ratio) + 2}}{'rounds':>14}")
     print(header)
     print("-" * len(header))
     for r in results:
         low, high = r["speedup_range"]
-        print(f"{r['scene']:<26}{r['spheres']:>9}{r['threads']:>5}{r['steps']:>7}{r['fibredem_s']:>12.3f}"
-              f"{r['lammps_s']:>10.3f}{r['speedup']:>17.2f}{f'{low:.2f}-{high:.2f}':>14}")
+        print(f"{r['scene']:<{width}}{r['spheres']:>9}{r['threads']:>5}{r['steps']:>7}{r['fibredem_s']:>12.3f}"
+              f"{r[other + '_s']:>12.3f}{r['speedup']:>{len(ratio) + 2}.2f}{f'{low:.2f}-{high:.2f}':>14}")
     for r in results:
         print(json.dumps(r))
 

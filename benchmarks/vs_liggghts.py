@@ -62,10 +62,8 @@ import math
 import os
 import re
 import shutil
-import subprocess
 import sys
 import tempfile
-import time
 
 import numpy as np
 
@@ -226,16 +224,7 @@ def run_liggghts(liggghts, mpirun, ranks, script, directory):
             raise SystemExit(f"{ranks} LIGGGHTS ranks need an mpirun: none on PATH; pass --mpirun")
         command = [mpirun, "--allow-run-as-root", "--oversubscribe", "-np", str(ranks)] + command
     env = dict(os.environ, OMP_NUM_THREADS="1", OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
-    out = subprocess.run(command, env=env, capture_output=True, text=True, cwd=directory)
-    log = ""
-    if os.path.exists(log_path):
-        with open(log_path) as f:
-            log = f.read()
-    if out.returncode != 0 or "ERROR" in log:
-        tail = "\n".join((log or out.stderr or out.stdout).splitlines()[-15:])
-        raise SystemExit(f"LIGGGHTS failed ({' '.join(command)}):\n{tail}")
-    loops = [float(m.group(1)) for m in re.finditer(r"Loop time of ([0-9.eE+-]+) on (\d+) procs", log)]
-    return loops, log
+    return vs_lammps.run_logged("LIGGGHTS", command, env, directory, log_path)
 
 
 def check_scene(sim, liggghts, mpirun, check_steps):
@@ -249,26 +238,7 @@ def check_scene(sim, liggghts, mpirun, check_steps):
         run_liggghts(liggghts, mpirun, 1, script, directory)
         theirs = _read_dump(os.path.join(directory, "loads.dump"), 6)
         end_theirs = _read_dump(os.path.join(directory, "positions.dump"), 3)
-    sim._initial_loads()
-    ours = np.concatenate([sim.particles.force, sim.particles.torque], axis=1)
-    force_scale = max(float(np.abs(ours[:, :3]).max()), 1e-300)
-    scale = np.array([force_scale] * 3 + [force_scale * float(sim.particles.radius.max())] * 3)
-    load_difference = float((np.abs(ours - theirs).max(axis=0) / scale).max())
-    sim.run(check_steps)
-    L = sim.box_length
-    periodic = sim.periodic.astype(bool)
-
-    def unwrap(d):
-        d = d.copy()
-        for k in range(3):
-            if periodic[k]:
-                d[:, k] -= L[k] * np.round(d[:, k] / L[k])
-        return d
-
-    moved = float(np.sqrt(np.mean(np.sum(unwrap(sim.particles.position - start)**2, axis=1))))
-    apart = float(np.sqrt(np.mean(np.sum(unwrap(sim.particles.position - end_theirs)**2, axis=1))))
-    return {"load_difference": load_difference, "largest_force_n": force_scale,
-            "path_difference": apart / moved if moved > 0 else apart, "rms_displacement_m": moved}
+    return {**vs_lammps.load_difference(sim, theirs), **vs_lammps.path_difference(sim, start, end_theirs, check_steps)}
 
 
 def scene_of(case):
@@ -278,32 +248,16 @@ def scene_of(case):
 
 def fibredem_child(case, threads, steps, repeats, warmup_steps):
     """Timed in a child process with NUMBA_NUM_THREADS = threads (as vs_lammps.fibredem_child)."""
-    sim = scene_of(case)
-    sim.run(warmup_steps)
-    windows = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        sim.run(steps, chunk=steps)
-        windows.append(time.perf_counter() - t0)
-    return {"seconds": float(np.median(windows)), "windows_s": windows, "contacts": sim.contacts(),
-            "rebuilds": sim.rebuilds}
+    return vs_lammps.time_windows(scene_of(case), steps, repeats, warmup_steps)
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--cases", default="dilute-11200,demo-5kpa-4x4,lattice-24x24x20")
-    parser.add_argument("--threads", default="1,2", help="fibredem threads and LIGGGHTS MPI ranks")
-    parser.add_argument("--steps", type=int, default=2000)
-    parser.add_argument("--repeats", type=int, default=5, help="timed windows (runs) per code per round")
-    parser.add_argument("--rounds", type=int, default=3, help="paired rounds: fibredem then LIGGGHTS, each time")
-    parser.add_argument("--warmup-steps", type=int, default=200)
-    parser.add_argument("--check-steps", type=int, default=1000)
-    parser.add_argument("--load-tolerance", type=float, default=1e-6)
+    vs_lammps.add_common_arguments(parser, "dilute-11200,demo-5kpa-4x4,lattice-24x24x20", "LIGGGHTS")
     parser.add_argument("--path-tolerance", type=float, default=1e-6, help="frictionless paths")
     parser.add_argument("--friction-path-tolerance", type=float, default=5e-2, help="paths with friction")
     parser.add_argument("--liggghts", default=shutil.which("liggghts") or "liggghts")
     parser.add_argument("--mpirun", default=shutil.which("mpirun"))
-    parser.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
         print(json.dumps(fibredem_child(args.child[0], int(args.child[1]), args.steps, args.repeats,
@@ -330,44 +284,18 @@ def main():
                              f"{smooth['path_difference']:.3g} against {args.path_tolerance}, paths "
                              f"{check['path_difference']:.3g} against {args.friction_path_tolerance}); no timing")
         for threads in (int(t) for t in args.threads.split(",")):
-            rounds = []
-            for _ in range(args.rounds):
-                env = dict(os.environ, NUMBA_NUM_THREADS=str(threads))
-                out = subprocess.run([sys.executable, __file__, "--child", case, str(threads), "--steps",
-                                      str(args.steps), "--repeats", str(args.repeats), "--warmup-steps",
-                                      str(args.warmup_steps)], env=env, capture_output=True, text=True)
-                if out.returncode != 0:
-                    sys.stderr.write(out.stderr)
-                    raise SystemExit(f"fibredem on {case}, {threads} threads, failed")
-                ours = json.loads(out.stdout.strip().splitlines()[-1])
+            def run_theirs():
                 with tempfile.TemporaryDirectory() as directory:
                     script = write_liggghts(sim, directory, [args.warmup_steps] + [args.steps] * args.repeats)
                     loops, log = run_liggghts(args.liggghts, args.mpirun, threads, script, directory)
-                rounds.append({"fibredem_s": ours["seconds"], "liggghts_s": float(np.median(loops[1:])),
-                               "fibredem_windows_s": ours["windows_s"], "liggghts_windows_s": loops[1:],
-                               "contacts_fibredem": ours["contacts"]})
-            ratios = [r["liggghts_s"] / r["fibredem_s"] for r in rounds]
-            fibredem_s = float(np.median([r["fibredem_s"] for r in rounds]))
-            liggghts_s = float(np.median([r["liggghts_s"] for r in rounds]))
-            results.append({
-                "scene": case if case.startswith("lattice-") else f"{case}-unbonded", "spheres": n, "threads": threads, "steps": args.steps,
-                "fibredem_s": fibredem_s, "liggghts_s": liggghts_s, "speedup": float(np.median(ratios)),
-                "speedup_range": [min(ratios), max(ratios)],
-                "fibredem_sphere_steps_per_s": n * args.steps / fibredem_s,
-                "liggghts_sphere_steps_per_s": n * args.steps / liggghts_s,
-                "rounds": rounds, **check, "check_steps": args.check_steps,
-                "liggghts_version": (re.search(r"LIGGGHTS \(Version ([^,)]*)", log) or [None, "?"])[1],
-            })
-    header = (f"{'scene':<30}{'spheres':>9}{'thr':>5}{'steps':>7}{'fibredem s':>12}{'LIGGGHTS s':>12}"
-              f"{'LIGGGHTS/fibredem':>19}{'rounds':>14}")
-    print(header)
-    print("-" * len(header))
-    for r in results:
-        low, high = r["speedup_range"]
-        print(f"{r['scene']:<30}{r['spheres']:>9}{r['threads']:>5}{r['steps']:>7}{r['fibredem_s']:>12.3f}"
-              f"{r['liggghts_s']:>12.3f}{r['speedup']:>19.2f}{f'{low:.2f}-{high:.2f}':>14}")
-    for r in results:
-        print(json.dumps(r))
+                return loops[1:], (re.search(r"LIGGGHTS \(Version ([^,)]*)", log) or [None, "?"])[1]
+
+            rounds, version = vs_lammps.paired_rounds(__file__, case, threads, args, run_theirs)
+            results.append({"scene": case if case.startswith("lattice-") else f"{case}-unbonded", "spheres": n,
+                            "threads": threads, "steps": args.steps,
+                            **vs_lammps.summarize(rounds, n, args.steps, "liggghts"), "rounds": rounds, **check,
+                            "check_steps": args.check_steps, "liggghts_version": version})
+    vs_lammps.print_results(results, "liggghts", "LIGGGHTS")
 
 
 if __name__ == "__main__":
