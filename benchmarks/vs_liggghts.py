@@ -50,7 +50,7 @@ length, then adds), and in sliding caps the spring alone and drops the dashpot (
 plus dashpot). Which of the two moves the paths most was not isolated.
 
 Timing in ``--rounds`` paired rounds (default 3): fibredem in a child process with
-``NUMBA_NUM_THREADS=k`` (``vs_lammps.fibredem_child`` on the unbonded scene), then LIGGGHTS under
+``NUMBA_NUM_THREADS=k`` (``vs_lammps.time_windows`` on the unbonded scene), then LIGGGHTS under
 ``mpirun -np k`` (its parallel mode), median of the loop times of ``--repeats`` runs of ``--steps``
 steps after the same warm-up. The figure is the median over rounds of each round's ratio
 LIGGGHTS / fibredem, with its range. Prints a table, then one JSON line per case and thread count.
