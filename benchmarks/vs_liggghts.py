@@ -44,10 +44,14 @@ positions over the RMS displacement: with friction off (``frictionless``) within
 Measured (2026-12-21, LIGGGHTS-PUBLIC 3.8.0): loads 2e-16 (dilute-11200) and 3e-14 (demo-5kpa-4x4);
 frictionless paths 0 and 1.4e-12; with friction dilute-11200 0 (its spheres barely touch) and
 demo-5kpa-4x4 0.9e-2 after 10 steps, 1.5e-2 after 100, 2.0e-2 after 1000. So every part but the
-tangential law is the same arithmetic; LIGGGHTS's tangential history (``tangential_model_history.h``)
-adds v_t dt before it projects onto the tangent plane (fibredem rotates the old spring, keeping its
-length, then adds), and in sliding caps the spring alone and drops the dashpot (fibredem caps spring
-plus dashpot). Which of the two moves the paths most was not isolated.
+tangential law is the same arithmetic. LIGGGHTS's tangential history (``tangential_model_history.h``)
+differs from fibredem's twice: it adds v_t dt before it projects onto the tangent plane (fibredem
+rotates the old spring, keeping its length, then adds), and in sliding it caps the spring alone and
+drops the dashpot (fibredem caps spring plus dashpot). Measured with each emulated in a scratch copy
+of fibredem's kernel (not landed): the order changes nothing (1e-9 of the gap); with LIGGGHTS's cap
+the paths agree to 6.9e-10 after 10 steps, 2.1e-4 after 100 and 7.5e-4 after 1000 (the same with both
+emulated), so the cap is the gap, but for a 1e-4 residual that grows after the first 10 steps and was
+not traced.
 
 Timing in ``--rounds`` paired rounds (default 3): fibredem in a child process with
 ``NUMBA_NUM_THREADS=k`` (``vs_lammps.time_windows`` on the unbonded scene), then LIGGGHTS under
