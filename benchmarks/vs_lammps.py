@@ -49,10 +49,11 @@ Two checks before any timing, so that the times are of the same physics:
 * after ``--check-steps`` steps (default 1000) the spheres' paths agree: the RMS difference of the two
   codes' positions over the RMS displacement, within ``--path-tolerance`` (default 1e-2). Measured
   (2026-12-21, LAMMPS 22 Jul 2025): dilute-11200 1.3e-6; demo-5kpa-4x4 3.0e-3, and 3.3e-5 with
-  friction off. The likely cause of the rest with friction (not isolated by experiment) is the one
-  place the tangential laws part in LAMMPS's source: its contact point's velocity takes the spheres'
-  full radii (``wr = radi omegai + radj omegaj``) where its torque, and fibredem throughout, take the
-  lever R - delta / 2.
+  friction off. Most of the rest with friction is the one place the tangential laws part in LAMMPS's
+  source: its contact point's velocity takes the spheres' full radii (``wr = radi omegai + radj
+  omegaj``) where its torque, and fibredem throughout, take the lever R - delta / 2. With that lever
+  emulated in a scratch copy of fibredem (pairs and walls), the mat's paths part by 1.7e-4
+  (``benchmarks/results/vs_lammps_lever_emulation.txt``).
 
 Timing, in ``--rounds`` paired rounds (default 3): fibredem in a child process with
 ``NUMBA_NUM_THREADS=k``, median of ``--repeats`` windows of ``--steps`` steps after a warm-up (as
