@@ -153,10 +153,11 @@ def build(case):
 
 def lattice(nx, ny, nz, squeeze=1e-3):
     """A contact-dense scene that stays dense without bonds: nx x ny x nz free spheres of the thesis'
-    D on a simple cubic lattice of spacing (1 - squeeze) D, periodic in x and y, between a bottom and a
-    top wall that each overlap their layer by as much, under the demo's gravity (200 m/s^2) and
-    material (restitution 0.5, friction 0.3). Every sphere touches its six neighbours (three
-    contacts per sphere, against about 0.2 in the demo's mat at 5 kPa): the contact law's cost."""
+    D on a simple cubic lattice of spacing (1 - squeeze) D (each pair overlapping by squeeze D),
+    periodic in x and y, between a bottom and a top wall that each overlap their layer by half as much,
+    under the demo's gravity (200 m/s^2) and material (restitution 0.5, friction 0.3). Every sphere
+    touches its six neighbours (three contacts per sphere, against about 0.2 in the demo's mat at
+    5 kPa): the contact law's cost."""
     import engine
 
     D = 18e-6
