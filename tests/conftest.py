@@ -27,6 +27,24 @@ def straight_fibre(n_spheres, start=(0.0, 0.0, 0.0), direction=(1.0, 0.0, 0.0), 
     return np.asarray(start, dtype=float) + np.arange(n_spheres)[:, None] * spacing * d
 
 
+def crossing_scene(walls):
+    """Two straight fibres crossing 0.98 D apart (6 spheres along x over 5 along y), touching at one
+    pair, between ``walls`` in a box periodic in x and y: the scene the benchmark writers' tests
+    write out (tests/test_vs_lammps.py, tests/test_vs_liggghts.py)."""
+    crossing = [np.array([1e-4, 1e-4, 1e-4]) + np.arange(6)[:, None] * D * np.array([1.0, 0.0, 0.0]),
+                np.array([1e-4 + 2 * D, 1e-4 - 2 * D, 1e-4 + 0.98 * D])
+                + np.arange(5)[:, None] * D * np.array([0.0, 1.0, 0.0])]
+    return engine.Scene.from_fibres(
+        crossing, material=engine.FibreMaterial(restitution=0.5, friction=0.3),
+        box=engine.Box(length=(4e-4, 4e-4, 1e-3), periodic=(True, True, False)), walls=walls,
+        gravity=(0.0, 0.0, -200.0), damping=1e-7, angular_damping=1e-18)
+
+
+def data_file_section(text, name):
+    """The rows of section ``name`` of a LAMMPS/LIGGGHTS data file, as floats."""
+    lines = text.split(name + "\n", 1)[1].lstrip("\n").split("\n\n")[0].splitlines()
+    return np.array([[float(x) for x in line.split()] for line in lines])
+
 def section(material=None):
     """E, G, A, I, J of the thesis' fibre section."""
     m = material or engine.FibreMaterial()

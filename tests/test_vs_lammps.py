@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import engine
-from conftest import D
+from conftest import D, crossing_scene, data_file_section
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks"))
 import vs_lammps  # noqa: E402
@@ -19,15 +19,9 @@ import vs_lammps  # noqa: E402
 
 @pytest.fixture(scope="module")
 def scene_files(tmp_path_factory):
-    crossing = [np.array([1e-4, 1e-4, 1e-4]) + np.arange(6)[:, None] * D * np.array([1.0, 0.0, 0.0]),
-                np.array([1e-4 + 2 * D, 1e-4 - 2 * D, 1e-4 + 0.98 * D])
-                + np.arange(5)[:, None] * D * np.array([0.0, 1.0, 0.0])]
-    scene = engine.Scene.from_fibres(
-        crossing, material=engine.FibreMaterial(restitution=0.5, friction=0.3),
-        box=engine.Box(length=(4e-4, 4e-4, 1e-3), periodic=(True, True, False)),
-        walls=[engine.Wall(origin=(0.0, 0.0, 1e-4 - 0.495 * D)),
-               engine.Wall(origin=(0.0, 0.0, 1e-4 + 1.49 * D), normal=(0.0, 0.0, -1.0), restitution=0.8)],
-        gravity=(0.0, 0.0, -200.0), damping=1e-7, angular_damping=1e-18)
+    scene = crossing_scene(walls=[
+        engine.Wall(origin=(0.0, 0.0, 1e-4 - 0.495 * D)),
+        engine.Wall(origin=(0.0, 0.0, 1e-4 + 1.49 * D), normal=(0.0, 0.0, -1.0), restitution=0.8)])
     sim = vs_lammps.common_scene(engine.Simulation(scene))
     directory = tmp_path_factory.mktemp("lammps")
     script = vs_lammps.write_lammps(sim, str(directory), [100, 200])
@@ -35,15 +29,10 @@ def scene_files(tmp_path_factory):
         return sim, data.read(), deck.read()
 
 
-def _section(text, name):
-    lines = text.split(name + "\n", 1)[1].lstrip("\n").split("\n\n")[0].splitlines()
-    return np.array([[float(x) for x in line.split()] for line in lines])
-
-
 def test_every_sphere_and_bond_is_written_to_the_last_bit(scene_files):
     sim, data, _ = scene_files
     ps = sim.particles
-    atoms = _section(data, "Atoms # bpm/sphere")
+    atoms = data_file_section(data, "Atoms # bpm/sphere")
     assert atoms.shape == (ps.position.shape[0], 8)
     np.testing.assert_array_equal(atoms[:, 0], np.arange(1, ps.position.shape[0] + 1))
     np.testing.assert_array_equal(atoms[:, 1], sim.scene.fibre_id + 1)           # molecule = fibre
@@ -52,7 +41,7 @@ def test_every_sphere_and_bond_is_written_to_the_last_bit(scene_files):
     # Density back to mass as LAMMPS computes it (4/3 pi r^3 rho): the mass to rounding.
     np.testing.assert_allclose(4.0 / 3.0 * math.pi * (atoms[:, 3] / 2) ** 3 * atoms[:, 4], ps.mass,
                                rtol=1e-14)
-    bonds = _section(data, "Bonds")
+    bonds = data_file_section(data, "Bonds")
     np.testing.assert_array_equal(bonds[:, 2:4] - 1, np.column_stack([sim.bonds.i, sim.bonds.j]))
     assert "0.0 0.0004 xlo xhi" in data and "0.0 0.0004 ylo yhi" in data
 
@@ -68,7 +57,7 @@ def test_the_laws_are_the_simulation_s(scene_files):
                                                                   rel=1e-12)
     coefficients = {int(line.split()[1]): [float(x) for x in line.split()[2:6]]
                     for line in script.splitlines() if line.startswith("bond_coeff")}
-    types = _section(data, "Bonds")[:, 1].astype(int)
+    types = data_file_section(data, "Bonds")[:, 1].astype(int)
     assert [coefficients[t] for t in types] == sim.bonds.stiffness.tolist()   # k_n, k_s, k_t, k_b of each bond
     walls = [line.split() for line in script.splitlines() if " wall/gran " in line]
     assert [w[-2:] for w in walls] == [[repr(float(sim.walls.origin[0, 2])), "NULL"],

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import engine
-from conftest import D
+from conftest import D, crossing_scene, data_file_section
 from engine.contact_hertz_mindlin import effective_moduli
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks"))
@@ -23,26 +23,15 @@ import vs_liggghts  # noqa: E402
 
 @pytest.fixture(scope="module")
 def scene_files(tmp_path_factory):
-    crossing = [np.array([1e-4, 1e-4, 1e-4]) + np.arange(6)[:, None] * D * np.array([1.0, 0.0, 0.0]),
-                np.array([1e-4 + 2 * D, 1e-4 - 2 * D, 1e-4 + 0.98 * D])
-                + np.arange(5)[:, None] * D * np.array([0.0, 1.0, 0.0])]
-    scene = engine.Scene.from_fibres(
-        crossing, material=engine.FibreMaterial(restitution=0.5, friction=0.3),
-        box=engine.Box(length=(4e-4, 4e-4, 1e-3), periodic=(True, True, False)),
-        walls=[engine.Wall(origin=(0.0, 0.0, 1e-4 - 0.495 * D), friction=0.4),
-               engine.Wall(origin=(0.0, 0.0, 1e-4 + 1.49 * D), normal=(0.0, 0.0, -1.0), restitution=0.8,
-                           modulus=20e9, poisson_ratio=0.25)],
-        gravity=(0.0, 0.0, -200.0), damping=1e-7, angular_damping=1e-18)
+    scene = crossing_scene(walls=[
+        engine.Wall(origin=(0.0, 0.0, 1e-4 - 0.495 * D), friction=0.4),
+        engine.Wall(origin=(0.0, 0.0, 1e-4 + 1.49 * D), normal=(0.0, 0.0, -1.0), restitution=0.8,
+                    modulus=20e9, poisson_ratio=0.25)])
     sim = vs_liggghts.unbonded(vs_lammps.common_scene(engine.Simulation(scene)))
     directory = tmp_path_factory.mktemp("liggghts")
     script = vs_liggghts.write_liggghts(sim, str(directory), [100, 200])
     with open(os.path.join(directory, "scene.data")) as data, open(script) as deck:
         return sim, data.read(), deck.read()
-
-
-def _section(text, name):
-    lines = text.split(name + "\n", 1)[1].lstrip("\n").split("\n\n")[0].splitlines()
-    return np.array([[float(x) for x in line.split()] for line in lines])
 
 
 def _values(script, prefix):
@@ -61,7 +50,7 @@ def test_the_unbonded_scene_keeps_every_sphere_and_drops_what_liggghts_cannot_ex
 def test_every_sphere_is_written_to_the_last_bit(scene_files):
     sim, data, _ = scene_files
     ps = sim.particles
-    atoms = _section(data, "Atoms")
+    atoms = data_file_section(data, "Atoms")
     assert atoms.shape == (ps.position.shape[0], 7)         # id type diameter density x y z
     np.testing.assert_array_equal(atoms[:, 0], np.arange(1, ps.position.shape[0] + 1))
     np.testing.assert_array_equal(atoms[:, 1], 1)
