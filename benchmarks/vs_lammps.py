@@ -203,7 +203,22 @@ def common_scene(sim):
     return out
 
 
+def _gravity_and_damping(g, damping):
+    """``fix gravity`` and ``fix viscous`` for gravity ``g`` (m/s^2) and damping (kg/s): written alike
+    for LAMMPS and LIGGGHTS."""
+    lines = []
+    if np.linalg.norm(g) > 0.0:
+        u = g / np.linalg.norm(g)
+        lines.append(f"fix gravity all gravity {_num(np.linalg.norm(g))} "
+                     f"vector {_num(u[0])} {_num(u[1])} {_num(u[2])}")
+    if damping > 0.0:
+        lines.append(f"fix damping all viscous {_num(damping)}")
+    return lines
+
+
 def _check_supported(sim):
+    if sim.periodic[2]:
+        raise SystemExit("a box periodic in z is not mapped here (walls bound z)")
     if sim.constraints is not None:
         raise SystemExit("constrained spheres (clamps, applied loads) are not mapped to LAMMPS here")
     if sim.bond_damping is not None:
@@ -224,8 +239,6 @@ def write_lammps(sim, directory, runs, dump_loads=False, dump_positions=False, b
     n = ps.position.shape[0]
     L = sim.box_length
     periodic = sim.periodic.astype(bool)
-    if periodic[2]:
-        raise SystemExit("a box periodic in z is not mapped here (walls bound z)")
     # Non-periodic bounds shrink-wrap (LAMMPS "m"), so a sphere that bounces up is never lost; these
     # are their starting extents: the spheres' and the walls', with a margin.
     z = ps.position[:, 2]
@@ -301,12 +314,7 @@ def write_lammps(sim, directory, runs, dump_loads=False, dump_positions=False, b
             script.append(f"fix wall{k} all wall/gran granular "
                           f"{granular(w.e_eff[k], w.g_eff[k], w.friction[k], w.damping_coefficient[k])} "
                           f"zplane {lo} {hi}")
-    if np.linalg.norm(g) > 0.0:
-        u = g / np.linalg.norm(g)
-        script.append(f"fix gravity all gravity {_num(np.linalg.norm(g))} "
-                      f"vector {_num(u[0])} {_num(u[1])} {_num(u[2])}")
-    if body.damping > 0.0:
-        script.append(f"fix damping all viscous {_num(body.damping)}")
+    script += _gravity_and_damping(g, body.damping)
     if body.angular_damping > 0.0:
         script.append(f"fix angular_damping all viscous/sphere {_num(body.angular_damping)}")
     script += ["thermo 0", "thermo_style custom step ke"]

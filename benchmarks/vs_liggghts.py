@@ -76,7 +76,7 @@ sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.dirname(HERE))
 
 import vs_lammps  # noqa: E402
-from vs_lammps import _num, _read_dump  # noqa: E402
+from vs_lammps import _gravity_and_damping, _num, _read_dump  # noqa: E402
 
 
 def liggghts_restitution(c):
@@ -133,8 +133,6 @@ def write_liggghts(sim, directory, runs, dump_loads=False, dump_positions=False)
     n = ps.position.shape[0]
     L = sim.box_length
     periodic = sim.periodic.astype(bool)
-    if periodic[2]:
-        raise SystemExit("a box periodic in z is not mapped here (walls bound z)")
     r = ps.radius
     z = ps.position[:, 2]
     walls = sim.walls
@@ -196,12 +194,7 @@ def write_liggghts(sim, directory, runs, dump_loads=False, dump_positions=False)
     for k in range(n_walls):
         script.append(f"fix wall{k} all wall/gran model hertz tangential history primitive type {2 + k} "
                       f"zplane {_num(walls.origin[k, 2])}")
-    if np.linalg.norm(g) > 0.0:
-        u = g / np.linalg.norm(g)
-        script.append(f"fix gravity all gravity {_num(np.linalg.norm(g))} "
-                      f"vector {_num(u[0])} {_num(u[1])} {_num(u[2])}")
-    if body.damping > 0.0:
-        script.append(f"fix damping all viscous {_num(body.damping)}")
+    script += _gravity_and_damping(g, body.damping)
     script += ["fix integrate all nve/sphere", "thermo 0", "thermo_style custom step ke"]
     float_format = " ".join(["%d"] + ["%.17g"] * 6)
     if dump_loads:
