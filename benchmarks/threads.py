@@ -61,13 +61,12 @@ def one_run(spec_path, threads):
     outcome = run_spec(spec, plots=False)
     wall = time.perf_counter() - started
     summary = outcome.summary
-    return {"threads": threads, "wall_s": wall, "stepping_s": stepping["s"], "run_wall_clock_s": summary["wall_clock_s"],
-            "steps": summary["steps"], "spheres": summary["spheres"], "rebuilds": outcome.sim.rebuilds,
-            "max_pressure_pa": summary.get("max_pressure_pa"), "status": summary["status"]}
+    return {"threads": threads, "wall_s": wall, "stepping_s": stepping["s"], "steps": summary["steps"],
+            "spheres": summary["spheres"], "rebuilds": outcome.sim.rebuilds, "max_pressure_pa": summary.get("max_pressure_pa"), "status": summary["status"]}
 
 
 def child(spec_path, threads):
-    env = dict(os.environ, NUMBA_NUM_THREADS=str(max(threads, 1)))
+    env = dict(os.environ, NUMBA_NUM_THREADS=str(threads))
     command = [sys.executable, os.path.abspath(__file__), "--child", str(threads)]
     if spec_path is not None:
         command += ["--spec", spec_path]
