@@ -11,17 +11,22 @@ def _load_spec(path):
     """The validated spec, or None after printing every bad field to stderr."""
     from pydantic import ValidationError
 
-    from .spec import Spec
+    from .spec import Spec, field_errors
 
     with open(path) as f:
         text = f.read()
     try:
         return Spec.model_validate_json(text)
     except ValidationError as err:
+        try:
+            document = json.loads(text)
+        except ValueError:
+            document = None
         lines = [f"{path}: invalid"]
-        for e in err.errors():
-            where = ".".join(str(p) for p in e["loc"])
-            lines.append(f"{where}: {e['msg']} (got {e.get('input')!r})")
+        for e in field_errors(err.errors(include_url=False), document):
+            where = ".".join(str(p) for p in e["loc"]) or "(the document)"
+            got = "" if e["input"] is None else f" (got {e['input']!r})"
+            lines.append(f"{where}: {e['msg']}{got}")
         print("\n".join(lines), file=sys.stderr)
         return None
 

@@ -2,12 +2,16 @@
 
 Units are SI throughout (m, s, kg, N, Pa). Every field has a description with its unit and default;
 ``fibredem schema`` prints the JSON Schema. Bad values are refused with the field, the value and the
-allowed range (pydantic's ValidationError names the field path).
+allowed range (pydantic's ValidationError names the field path); every number must be finite; a check
+across fields (a fibre too long for the box, a wall across a periodic axis, a stage without the walls
+it needs) names the field to change, and ``field_errors`` places it there for the CLI and the API.
 
 This first version covers explicit scenes (fibres given as sphere centres, with per-sphere constraints
 and loads) and ``run`` stages; the network generators and the compression protocols extend it.
 """
+import json
 import math
+import re
 from typing import Annotated, Literal, Union
 
 import numpy as np
@@ -20,7 +24,10 @@ Vector = Annotated[list[float], Field(min_length=3, max_length=3)]
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # Every number of a spec is finite: JSON as Python and pydantic read it takes NaN and Infinity,
+    # which a bound such as gt=0 lets through (inf) or cannot order (nan), and a NaN gravity or an
+    # infinite target pressure is a run that fails hours on, or never ends, rather than a clear 422.
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class MaterialSpec(_Strict):
@@ -48,7 +55,7 @@ class WallSpec(_Strict):
     @model_validator(mode="after")
     def _normal_not_zero(self):
         if not any(self.normal):
-            raise ValueError("normal must not be the zero vector")
+            raise ValueError("normal: must not be the zero vector")
         return self
 
 
@@ -61,7 +68,7 @@ class BoxSpec(_Strict):
     def _positive(self):
         for k, v in enumerate(self.length):
             if not v > 0:
-                raise ValueError(f"length[{k}] must be > 0 m, got {v}")
+                raise ValueError(f"length.{k}: must be > 0 m")
         return self
 
 
@@ -99,6 +106,12 @@ class ExplicitNetwork(_Strict):
 class _Length(_Strict):
     min: float = Field(36e-6, gt=0, description="shortest fibre kept, m (draws below are clipped)")
     max: float = Field(10e-3, gt=0, description="longest fibre kept, m (draws above are clipped)")
+
+    @model_validator(mode="after")
+    def _min_not_above_max(self):
+        if self.min > self.max:
+            raise ValueError(f"min: {self.min:g} m is above max = {self.max:g} m")
+        return self
 
 
 class FixedLength(_Strict):
@@ -408,22 +421,66 @@ class Spec(_Strict):
 
     @model_validator(mode="after")
     def _size(self):
+        # A check across fields starts its message with the path of the field to change:
+        # ``field_errors`` places the error there.
         n = self.sphere_count()
         if n is not None and n > self.numerics.max_spheres:
-            raise ValueError(f"network has {n} spheres, above numerics.max_spheres = {self.numerics.max_spheres}")
+            raise ValueError(f"network: {n} spheres, above numerics.max_spheres = {self.numerics.max_spheres}")
         net = self.network
         if net.kind == "generated":
             d = self.material.diameter
-            longest = net.fibres.length.value if net.fibres.length.kind == "fixed" else net.fibres.length.max
+            length = net.fibres.length
+            if length.kind == "fixed":
+                where, longest = "network.fibres.length.value", length.value
+            elif length.kind == "table":
+                where, longest = "network.fibres.length.lengths", min(max(length.lengths), length.max)
+            else:
+                where, longest = "network.fibres.length.max", length.max
             if longest / d < 1.5:
-                raise ValueError(f"network.fibres.length: {longest:.4g} m is shorter than 2 spheres of "
-                                 f"D = {d:.4g} m")
+                raise ValueError(f"{where}: {longest:.4g} m is shorter than 2 spheres of D = {d:.4g} m")
             span = min(self.box.length[0], self.box.length[1])
             if longest > 0.9 * span:
-                raise ValueError(f"network.fibres.length: the longest fibre ({longest:.4g} m) must be "
-                                 f"shorter than 0.9 x the box's smaller side ({span:.4g} m)")
+                drawn = ", the longest a draw can give," if length.kind in ("normal", "lognormal") else ""
+                raise ValueError(f"{where}: the longest fibre ({longest:.4g} m{drawn}) must be shorter than "
+                                 f"0.9 x the box's smaller side ({span:.4g} m)")
             if not (self.box.periodic[0] and self.box.periodic[1]):
                 raise ValueError("box.periodic: a generated network needs a box periodic in x and y")
+        return self
+
+    @model_validator(mode="after")
+    def _walls_box_and_stages(self):
+        """Walls that a periodic axis would cut, stages without the walls they move or load, and a
+        deposit without gravity towards its bottom wall are refused here rather than at the stage's
+        start (after set-up and compiling) or never (a compression in a box periodic in z moved its
+        wall for 11.8 M steps without reaching 100 Pa). A result network brings its own box and walls
+        from its file, so only its stages' needs are left to the run."""
+        net = self.network
+        if net.kind == "result":
+            return self
+        axes = "xyz"
+        for k, wall in enumerate(self.walls):
+            norm = math.sqrt(sum(c * c for c in wall.normal))
+            for axis in range(3):
+                if self.box.periodic[axis] and abs(wall.normal[axis]) > 1e-9 * norm:
+                    raise ValueError(f"walls.{k}.normal: {wall.normal} has a component along {axes[axis]}, "
+                                     f"which box.periodic makes periodic: a plane wall cannot cut a periodic axis")
+        if net.kind == "generated" and self.box.periodic[2]:
+            raise ValueError("box.periodic: a generated network lies between a bottom and a top wall, "
+                             "so z must not be periodic")
+        walled = [k for k, stage in enumerate(self.protocol) if stage.kind in ("deposit", "compress", "unload")]
+        if walled and (self.walls or net.kind == "explicit"):    # (a generated network's default walls fit)
+            # As engine.protocol.Geometry finds them: a unit normal within 0.999 of +z or of -z.
+            along_z = [w.normal[2] / math.sqrt(sum(c * c for c in w.normal)) for w in self.walls]
+            bottom, top = any(z > 0.999 for z in along_z), any(z < -0.999 for z in along_z)
+            if not (bottom and top):
+                k = walled[0]
+                raise ValueError(f"walls: protocol.{k} ({self.protocol[k].kind}) needs a bottom wall (normal "
+                                 f"+z) and a top wall (normal -z); the walls given have "
+                                 f"{'a' if bottom else 'no'} bottom and {'a' if top else 'no'} top wall")
+        deposits = [k for k, stage in enumerate(self.protocol) if stage.kind == "deposit"]
+        if deposits and not self.body.gravity[2] < 0.0:
+            raise ValueError(f"body.gravity: protocol.{deposits[0]} (deposit) settles the fibres under gravity "
+                             f"onto the bottom wall, so its z component must be negative")
         return self
 
     def advisories(self):
@@ -591,3 +648,84 @@ def _explicit_scene(spec):
                 scene.apply_torque(idx, c.torque)
         offset += len(f.centres)
     return scene
+
+
+#: A message that starts with the path of the field it is about ("network.fibres.length.max: ...").
+_FIELD_PATH = re.compile(r"^([A-Za-z_]\w*(?:\.\w+)*): (.+)$", re.DOTALL)
+#: Inputs longer than this as JSON are not echoed back (the user has them; a network of explicit fibres
+#: would fill an error message).
+ECHO_LIMIT_CHARS = 2000
+
+
+def field_errors(errors, document):
+    """pydantic's errors of a spec (``ValidationError.errors()``) as a user should read them: a list of
+    {"loc", "msg", "type", "input"} with
+
+    * ``loc`` a path into ``document``, the JSON the user wrote: without the tag pydantic adds for a
+      union member ("generated", "compress"), which no document holds; and for a check across fields (a
+      model validator, whose loc is the model's) the field its message starts with;
+    * ``msg`` without pydantic's "Value error, " and without that path;
+    * ``input`` the value at loc in the document (None where the spec leaves it to its default, or where
+      it is over ``ECHO_LIMIT_CHARS`` as JSON), not the whole model a model validator sees, and with
+      non-finite numbers as strings ('nan', 'inf', '-inf'), which JSON cannot carry.
+    """
+    out = []
+    for error in errors:
+        msg = error["msg"]
+        if error["type"] == "value_error" and msg.startswith("Value error, "):
+            msg = msg[len("Value error, "):]
+        loc, node, found = _document_path(document, error["loc"])
+        match = _FIELD_PATH.match(msg)
+        if match and found and isinstance(node, dict):
+            rest = [int(p) if p.isdigit() else p for p in match.group(1).split(".")]
+            if rest[0] in node or (not loc and rest[0] in Spec.model_fields):
+                loc, node, found = _document_path(document, loc + rest)
+                msg = match.group(2)
+        echo = json_safe(node) if found else None
+        if echo is not None and len(json.dumps(echo)) > ECHO_LIMIT_CHARS:
+            echo = None
+        limits = {k: json_safe(v) for k, v in error.get("ctx", {}).items() if k != "error"}
+        same = next((e for e in out if e["loc"] == loc), None)
+        if same is not None:                # each member of a union refused it: one error, both ways out
+            same["msg"] += f"; or {msg[0].lower()}{msg[1:]}"
+            continue
+        out.append({"loc": loc, "msg": msg, "type": error["type"], "input": echo, **({"ctx": limits} if limits else {})})
+    return out
+
+
+def _document_path(document, loc):
+    """(loc without union tags, the value there, whether the document holds it) for pydantic's ``loc``."""
+    clean, node, found = [], document, True
+    for key in loc:
+        if found and isinstance(node, dict):
+            if key in node:
+                node = node[key]
+            elif node.get("kind") == key or _is_member_tag(key):
+                continue                    # a union member's tag: pydantic's, not the document's
+            else:
+                node, found = None, False
+        elif found and isinstance(node, list) and isinstance(key, int) and 0 <= key < len(node):
+            node = node[key]
+        elif found and not isinstance(node, (dict, list)):
+            continue                        # past a value: the tags of a union's members ("float")
+        else:
+            node, found = None, False
+        clean.append(key)
+    return clean, node, found
+
+
+def _is_member_tag(key):
+    """pydantic's name for a member of a union without a discriminator: a type ("float",
+    "literal['auto']") or a model ("FixedLength"); every field of a spec is snake_case."""
+    return isinstance(key, str) and ("[" in key or key[:1].isupper() or key in ("float", "int", "str", "bool"))
+
+
+def json_safe(value):
+    """``value`` with every non-finite float as its string ('nan', 'inf', '-inf'): JSON has no such numbers."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    return value

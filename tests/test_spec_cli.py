@@ -194,3 +194,124 @@ def test_the_cli_prints_what_a_run_does_before_its_bar_and_shows_it_on_the_bar_a
     quiet = _ProgressBar(spec, enabled=False)
     quiet.activity("building the network: placing 60 fibres")
     assert "building" not in capsys.readouterr().err
+
+
+def _leaves(node, path=()):
+    """(path, number) of every number in a JSON document."""
+    if isinstance(node, dict):
+        for k, v in node.items():
+            yield from _leaves(v, path + (k,))
+    elif isinstance(node, list):
+        for k, v in enumerate(node):
+            yield from _leaves(v, path + (k,))
+    elif isinstance(node, (int, float)) and not isinstance(node, bool):
+        yield path, node
+
+
+def _with(document, path, value):
+    changed = json.loads(json.dumps(document))
+    node = changed
+    for key in path[:-1]:
+        node = node[key]
+    node[path[-1]] = value
+    return changed
+
+
+def test_no_number_of_a_spec_may_be_nan_or_infinite():
+    """Every number of every example, of the warm-up's specs (every stage kind, walls, constraints) and of
+    the three length distributions, set in turn to NaN, +inf and -inf, is refused at its own path. JSON
+    as Python and pydantic read it takes NaN and Infinity; before this check a NaN gravity was accepted
+    (a run that blows up later) and an infinite target pressure ran its compression to the increment cap."""
+    from engine.spec import field_errors
+    from engine.warmup import MAT_SPEC, feature_spec
+
+    documents = [json.loads(p.read_text()) for p in sorted((ROOT / "examples").glob("*.json"))]
+    documents += [MAT_SPEC, feature_spec("damped", True, "rough", True)]
+    for length in ({"kind": "normal", "mean": 60e-6, "std": 10e-6, "max": 0.12e-3},
+                   {"kind": "lognormal", "mean": 60e-6, "std": 10e-6, "max": 0.12e-3},
+                   {"kind": "table", "lengths": [54e-6, 72e-6], "weights": [1.0, 2.0], "max": 0.12e-3}):
+        documents.append(_with(MAT_SPEC, ("network", "fibres", "length"), length))
+    tried = 0
+    for document in documents:
+        full = Spec.model_validate(document).model_dump(mode="json")     # every field, defaults included
+        for path, _ in _leaves(full):
+            for bad in (math.nan, math.inf, -math.inf):
+                changed = _with(full, path, bad)
+                with pytest.raises(ValidationError) as err:
+                    Spec.model_validate_json(json.dumps(changed))   # NaN / Infinity tokens in the text
+                placed = field_errors(err.value.errors(include_url=False), changed)
+                assert [(e["loc"], e["type"], e["input"]) for e in placed] == [(list(path), "finite_number",
+                                                                                str(bad))], (path, bad, placed)
+                tried += 1
+    assert tried > 2000
+
+
+#: (change to the demo spec, where the error is placed, what its message says)
+_CROSS_FIELD = [
+    ({"network.fibres.length.value": 5e-6}, "network.fibres.length.value", "shorter than 2 spheres"),
+    ({"box.length": [1e-4, 1e-4, 1e-3]}, "network.fibres.length.value", "0.9 x the box's smaller side"),
+    ({"network.fibres.length": {"kind": "normal", "mean": 2e-4, "std": 2e-5}}, "network.fibres.length.max",
+     "the longest a draw can give"),
+    ({"network.fibres.length": {"kind": "lognormal", "mean": 2e-4, "std": 2e-5, "min": 1e-4, "max": 5e-5}},
+     "network.fibres.length.min", "above max = 5e-05 m"),
+    ({"box.periodic": [True, True, True]}, "box.periodic", "z must not be periodic"),
+    ({"box.periodic": [True, False, False]}, "box.periodic", "periodic in x and y"),
+    ({"walls": [{}]}, "walls", "the walls given have a bottom and no top wall"),
+    ({"walls": [{}, {"origin": [0.0, 0.0, 1e-3], "normal": [0.1, 0.0, -1.0]}]}, "walls.1.normal",
+     "a component along x"),
+    ({"walls": [{"normal": [0.0, 0.0, 0.0]}]}, "walls.0.normal", "must not be the zero vector"),
+    ({"body.gravity": [0.0, 0.0, 200.0]}, "body.gravity", "protocol.0 (deposit)"),
+    ({"body.gravity": [0.0, 0.0, 0.0]}, "body.gravity", "z component must be negative"),
+    ({"box.length": [3e-4, 3e-4, -1e-3]}, "box.length.2", "must be > 0 m"),
+    ({"numerics": {"max_spheres": 100}}, "network", "720 spheres, above numerics.max_spheres = 100"),
+]
+
+
+@pytest.mark.parametrize("change, where, words", _CROSS_FIELD)
+def test_a_check_across_fields_is_placed_at_the_field_to_change(change, where, words):
+    """A check that reads several fields (a model validator, whose error pydantic places at the model)
+    names the field to change, is placed there, and echoes that field's value, not the whole spec."""
+    from engine.spec import field_errors
+
+    document = json.loads((ROOT / "examples" / "demo.json").read_text())
+    for path, value in change.items():
+        document = _with(document, tuple(path.split(".")), value)
+    with pytest.raises(ValidationError) as err:
+        Spec.model_validate(document)
+    (placed,) = field_errors(err.value.errors(include_url=False), document)
+    assert ".".join(map(str, placed["loc"])) == where and words in placed["msg"], placed
+    assert not placed["msg"].startswith(("Value error", where))
+    node = document
+    for key in placed["loc"]:
+        node = node[key] if isinstance(node, list) or key in node else None
+        if node is None:
+            break
+    assert placed["input"] == node
+
+
+def test_the_walls_and_gravity_checks_leave_sound_scenes_alone():
+    """What the checks above refuse, and no more: a table of lengths below the box (a table used to be
+    checked against max, 10 mm by default, and refused in any box under 11 mm), an explicit fibre with
+    no walls and no stage that needs them, walls across the one axis that is not periodic, a horizontal
+    gravity component beside the downward one, a deposit under gravity alone."""
+    document = json.loads((ROOT / "examples" / "demo.json").read_text())
+    Spec.model_validate(_with(document, ("network", "fibres", "length"),
+                              {"kind": "table", "lengths": [1e-4, 2e-4], "weights": [1.0, 1.0]}))
+    Spec.model_validate(_with(document, ("body", "gravity"), [5.0, 0.0, -200.0]))
+    cantilever = json.loads((ROOT / "examples" / "cantilever.json").read_text())
+    assert cantilever.get("walls") in (None, []) and {s["kind"] for s in cantilever["protocol"]} <= {"run", "relax"}
+    Spec.model_validate(cantilever)
+    Spec.model_validate(_with(cantilever, ("walls",), [{"origin": [0.0, 0.0, 0.0], "normal": [0.0, 0.0, 1.0]}]))
+
+
+def test_the_cli_names_the_field_of_a_check_across_fields_and_echoes_only_it(tmp_path):
+    spec = json.loads((ROOT / "examples" / "demo.json").read_text())
+    spec["network"]["fibres"]["length"]["value"] = 5e-6
+    spec["body"]["gravity"] = [0.0, 0.0, float("nan")]
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(spec))          # NaN as the token Python writes
+    result = _cli("validate", str(bad))
+    assert result.returncode == 2
+    lines = result.stderr.splitlines()
+    assert "body.gravity.2: Input should be a finite number (got 'nan')" in lines, lines
+    assert "'box'" not in result.stderr and "Value error" not in result.stderr
