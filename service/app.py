@@ -15,11 +15,13 @@ import re
 
 import h5py
 from fastapi import Depends, FastAPI, Header, HTTPException, Query, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response, StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from sqlalchemy import func, select
 
-from engine.spec import Spec
+from engine.spec import ECHO_LIMIT_CHARS, Spec, field_errors, json_safe
 
 from .catalog import ACTIVE, METRICS, STATUSES, Catalog, Job, Sweep, indexed_fields, now
 from .settings import Settings
@@ -108,6 +110,34 @@ class _TooLarge(Exception):
     pass
 
 
+def _advisories_of_stored(document):
+    """The advisories of a job's stored spec; a spec accepted by an earlier build that this one refuses
+    (a check added since) says so instead of failing the request: its worker will refuse it by name."""
+    try:
+        return Spec.model_validate(document).advisories()
+    except ValidationError as err:
+        first = field_errors(err.errors(include_url=False), document)[0]
+        return [f"this server's engine now refuses the job's spec: {'.'.join(map(str, first['loc']))}: "
+                f"{first['msg']}"]
+
+
+def request_errors(errors, body):
+    """A request's validation errors for a 422 body: those inside ``body["spec"]`` placed and worded by
+    ``engine.spec.field_errors``, the others with their input made JSON-safe the same way."""
+    spec = body.get("spec") if isinstance(body, dict) else None
+    out = []
+    for error in errors:
+        loc = list(error["loc"])
+        if loc[:2] == ["body", "spec"]:
+            (placed,) = field_errors([{**error, "loc": loc[2:]}], spec)
+            out.append({**placed, "loc": ["body", "spec", *placed["loc"]]})
+        else:
+            echo = json_safe(jsonable_encoder(error.get("input")))
+            out.append({"loc": loc, "msg": error["msg"], "type": error["type"],
+                        "input": echo if len(json.dumps(echo)) <= ECHO_LIMIT_CHARS else None})
+    return out
+
+
 def create_app(settings: Settings | None = None, dispatcher=None):
     """The API on ``settings``' catalog. ``dispatcher(job_id)`` queues a job (Celery or embedded)."""
     settings = settings or Settings()
@@ -118,6 +148,14 @@ def create_app(settings: Settings | None = None, dispatcher=None):
     app.state.catalog = catalog
     app.state.dispatch = dispatcher or (lambda job_id: None)
     app.add_middleware(_BodyLimit, limit=settings.max_body_bytes)
+
+    @app.exception_handler(RequestValidationError)
+    async def unprocessable(request, exc):
+        """422 with each error at its place in the body: a spec's errors as ``engine.spec.field_errors``
+        words them (the same as ``fibredem validate``), and every input JSON can carry. FastAPI's own
+        handler answered 500 for a NaN in a spec (Python's JSON reader takes NaN, the response's
+        writer refuses it) and echoed a whole spec back for a check across its fields."""
+        return JSONResponse(status_code=422, content={"detail": request_errors(exc.errors(), exc.body)})
 
     def user(authorization: str | None = Header(None)):
         if not settings.auth:
@@ -172,8 +210,7 @@ def create_app(settings: Settings | None = None, dispatcher=None):
                 existing = s.scalar(select(Job).where(Job.owner_id == owner.id,
                                                       Job.idempotency_key == idempotency_key))
                 if existing is not None:
-                    doc = {**status_document(existing),
-                           "advisories": Spec.model_validate(existing.spec).advisories()}
+                    doc = {**status_document(existing), "advisories": _advisories_of_stored(existing.spec)}
                     return JSONResponse(doc, status_code=200,
                                         headers={"Location": f"/jobs/{existing.id}"})
             check_quota(s, owner)
@@ -385,9 +422,9 @@ def create_app(settings: Settings | None = None, dispatcher=None):
             try:
                 spec = Spec.model_validate(document)
             except ValidationError as err:
-                raise HTTPException(422, [{"loc": ["body", "base", *e["loc"]], "input": e.get("input"),
+                raise HTTPException(422, [{**e, "loc": ["body", "base", *e["loc"]],
                                            "msg": e["msg"] + f" (with {dict(zip(names, values))})"}
-                                          for e in err.errors(include_url=False)])
+                                          for e in field_errors(err.errors(include_url=False), document)])
             check_limits(spec, where="base")
             specs.append((spec, dict(zip(names, values))))
         with catalog.session() as s, s.begin():

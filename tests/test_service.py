@@ -683,6 +683,49 @@ def test_errors_name_the_field_and_the_limit(api):
     assert client.get("/jobs", params={"sort": "password"}, headers=h).status_code == 422
 
 
+def test_a_nan_and_a_check_across_fields_are_422s_at_their_field(api):
+    """A NaN in a spec (Python's JSON reader takes it) is a 422 at its path with the input as the string
+    'nan'; FastAPI's own handler answered 500, since the response's JSON writer refuses NaN. A check
+    across fields (a model validator) is placed at the field it names, with that field's value only,
+    on POST /jobs and on POST /sweeps; and replaying the key of a job whose stored spec a check added
+    since refuses says so rather than failing."""
+    from service.catalog import Job
+
+    client, tokens = api
+    h = {**_auth(tokens["alice"]), "content-type": "application/json"}
+    nan = json.loads(json.dumps(FAST))
+    nan["body"] = {"gravity": [0.0, 0.0, float("nan")]}
+    r = client.post("/jobs", content=json.dumps({"spec": nan}).encode(), headers=h)
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"] == [{"loc": ["body", "spec", "body", "gravity", 2], "type": "finite_number",
+                                   "msg": "Input should be a finite number", "input": "nan"}]
+    inf = json.loads(json.dumps(FAST))
+    inf["material"] = {"diameter": float("inf")}
+    r = client.post("/jobs", content=json.dumps({"spec": inf}).encode(), headers=h)
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"][-2:] == ["material", "diameter"]
+    assert r.json()["detail"][0]["input"] == "inf"
+    short = json.loads(json.dumps(FAST))
+    short["network"]["fibres"]["length"]["value"] = 1e-6
+    r = client.post("/jobs", json={"spec": short}, headers=h)
+    assert r.status_code == 422
+    assert r.json()["detail"] == [{"loc": ["body", "spec", "network", "fibres", "length", "value"], "type": "value_error",
+                                   "msg": "1e-06 m is shorter than 2 spheres of D = 1.8e-05 m", "input": 1e-06}]
+    r = client.post("/sweeps", json={"base": FAST, "parameters": {"body.gravity": [[0.0, 0.0, 200.0]]}}, headers=h)
+    assert r.status_code == 422
+    (detail,) = r.json()["detail"]
+    assert detail["loc"] == ["body", "base", "body", "gravity"] and detail["input"] == [0.0, 0.0, 200.0]
+    assert "z component must be negative" in detail["msg"] and "(with {'body.gravity'" in detail["msg"]
+    first = client.post("/jobs", json={"spec": FAST}, headers={**h, "Idempotency-Key": "before"})
+    assert first.status_code == 201
+    with client.app.state.catalog.session() as s, s.begin():
+        job = s.get(Job, first.json()["jobID"])
+        job.spec = {**job.spec, "box": {**job.spec["box"], "periodic": [True, True, True]}}
+    replay = client.post("/jobs", json={"spec": FAST}, headers={**h, "Idempotency-Key": "before"})
+    assert replay.status_code == 200 and replay.json()["jobID"] == first.json()["jobID"]
+    (advice,) = replay.json()["advisories"]
+    assert advice.startswith("this server's engine now refuses the job's spec: box.periodic: ")
+
+
 def test_a_doubtful_spec_is_accepted_with_its_advice(api):
     """POST /jobs accepts a valid spec whose rest test cannot tell a falling mat from a resting one
     (engine.spec.Spec.advisories) and says so in the 201 document; a sound spec gets an empty list."""
