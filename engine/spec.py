@@ -94,7 +94,7 @@ class ExplicitFibre(_Strict):
         for c in self.constraints:
             for s in c.spheres:
                 if s >= n:
-                    raise ValueError(f"constraint sphere index {s} is out of range: the fibre has {n} spheres")
+                    raise ValueError(f"constraints: sphere index {s} is out of range: the fibre has {n} spheres")
         return self
 
 
@@ -464,6 +464,22 @@ class Spec(_Strict):
                 if self.box.periodic[axis] and abs(wall.normal[axis]) > 1e-9 * norm:
                     raise ValueError(f"walls.{k}.normal: {wall.normal} has a component along {axes[axis]}, "
                                      f"which box.periodic makes periodic: a plane wall cannot cut a periodic axis")
+        if net.kind == "explicit" and self.walls:
+            # A sphere that starts behind a wall is pushed by the wall's whole modulus at once: the run
+            # stopped at step 0 on the stability guard, whose words (a time step above the stable limit)
+            # point elsewhere.
+            centres = np.concatenate([np.asarray(f.centres, dtype=float) for f in net.fibres])
+            for k, wall in enumerate(self.walls):
+                unit = np.asarray(wall.normal, dtype=float) / math.sqrt(sum(c * c for c in wall.normal))
+                side = (centres - np.asarray(wall.origin, dtype=float)) @ unit
+                if side.min() < 0.0:
+                    first = int(np.argmin(side >= 0.0))
+                    sizes = np.cumsum([len(f.centres) for f in net.fibres])
+                    fibre = int(np.searchsorted(sizes, first, side="right"))
+                    sphere = first - (int(sizes[fibre - 1]) if fibre else 0)
+                    raise ValueError(f"network.fibres.{fibre}.centres.{sphere}: the centre is behind walls.{k}, "
+                                     f"{-side[first]:.3g} m on the far side of its plane (its normal points "
+                                     f"into the domain)")
         if net.kind == "generated" and self.box.periodic[2]:
             raise ValueError("box.periodic: a generated network lies between a bottom and a top wall, "
                              "so z must not be periodic")

@@ -315,3 +315,26 @@ def test_the_cli_names_the_field_of_a_check_across_fields_and_echoes_only_it(tmp
     lines = result.stderr.splitlines()
     assert "body.gravity.2: Input should be a finite number (got 'nan')" in lines, lines
     assert "'box'" not in result.stderr and "Value error" not in result.stderr
+
+
+def test_an_explicit_sphere_behind_a_wall_is_refused_at_its_centre():
+    """A sphere that starts on the far side of a wall's plane met the wall's whole modulus at once: the
+    run stopped at step 0 on the stability guard, whose words blame the time step. It is refused at the
+    sphere's own centre now, the first one found; a sphere touching the wall from its side is not."""
+    from engine.spec import field_errors
+
+    document = json.loads((ROOT / "examples" / "cantilever.json").read_text())
+    document["walls"] = [{"origin": [0.0, 0.0, -9e-6], "normal": [0.0, 0.0, 1.0]},       # touches every sphere
+                         {"origin": [0.0, 0.0, 9e-4], "normal": [0.0, 0.0, -2.0]}]       # a normal of any length
+    Spec.model_validate(document)
+    document["network"]["fibres"].append({"centres": [[0.0, 1e-4, 0.0], [18e-6, 1e-4, -3e-5], [36e-6, 1e-4, -4e-5]]})
+    with pytest.raises(ValidationError) as err:
+        Spec.model_validate(document)
+    (placed,) = field_errors(err.value.errors(include_url=False), document)
+    assert placed["loc"] == ["network", "fibres", 1, "centres", 1] and placed["input"] == [18e-6, 1e-4, -3e-5]
+    assert placed["msg"].startswith("the centre is behind walls.0, 2.1e-05 m on the far side of its plane")
+    document["network"]["fibres"][1]["centres"] = [[0.0, 1e-4, 9.1e-4], [18e-6, 1e-4, 9.1e-4]]
+    with pytest.raises(ValidationError) as err:
+        Spec.model_validate(document)
+    (placed,) = field_errors(err.value.errors(include_url=False), document)
+    assert placed["loc"] == ["network", "fibres", 1, "centres", 0] and "behind walls.1, 1e-05 m" in placed["msg"]
