@@ -158,6 +158,7 @@ class Simulation:
         self.guard_every = int(guard_every)
         self.guard_limits = np.array([max_overlap_ratio, max_step_fraction, max_bond_stretch])
         self.step = 0
+        self.start_step = 0         # the step this state started from (a loaded state's own)
         self.time = 0.0
         self.rebuilds = 0
         self.rebuild_seconds = 0.0
@@ -321,6 +322,12 @@ class Simulation:
                          itg.GUARD_SPEED: self.guard_limits[1],
                          itg.GUARD_BOND: self.guard_limits[2]}.get(code, 0.0)
                 cause = _GUARD_CAUSES[code].format(value=value, limit=limit)
+                if self.step - self.start_step <= self.guard_every:
+                    # At the first check the start is as likely a cause as the step: explicit spheres
+                    # placed overlapping (the spec cannot check every pair) meet their contacts' whole
+                    # stiffness at once.
+                    cause += (f"; it tripped within the first {self.guard_every} steps from this state: check "
+                              f"the starting positions too (spheres overlapping each other or a wall)")
                 raise StabilityError(self.step, int(sphere), cause, float(value))
             if callback is not None and callback(self):
                 break
@@ -468,6 +475,7 @@ class Simulation:
             if getattr(self, name) is not None:
                 setattr(self, name, np.array(state[name]))
         self.step, self.rebuilds, loads = (int(x) for x in state["counters"])
+        self.start_step = self.step
         self._loads_known = bool(loads) and same_dt
         if same_dt:
             self.body = itg.Body(*[float(x) for x in state["body"]])

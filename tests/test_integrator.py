@@ -54,6 +54,23 @@ def test_guard_trips_above_the_critical_time_step():
         sim.run(20000)
     assert err.value.step > 0 and 0 <= err.value.sphere < 24
     assert "time step" in str(err.value)
+    # The hint that the start may be the cause comes with a guard at the first check only.
+    assert ("check the starting positions" in str(err.value)) == (err.value.step <= sim.guard_every)
+
+
+def test_a_guard_at_the_first_check_points_at_the_starting_positions_too():
+    """Two fibres placed crossing with axes 2 um apart (their nearest spheres 12.9 um apart, overlapping
+    by 0.57 radius, as an explicit scene's spheres may be placed)
+    meet the contacts' whole stiffness at once: the guard trips at the first check, and since the
+    time step is not the likelier cause there, its message says to check the starting positions."""
+    a = straight_fibre(6, start=(1e-4, 1.5e-4, 1.4e-4))
+    b = straight_fibre(6, start=(1.45e-4, 1.05e-4, 1.4e-4 + 2e-6), direction=(0, 1, 0))
+    sim = engine.Simulation(engine.Scene.from_fibres([a, b], gravity=(0.0, 0.0, 0.0),
+                                                     box=engine.Box(length=(4e-4, 4e-4, 4e-4))))
+    with pytest.raises(engine.StabilityError) as err:
+        sim.run(5000)
+    assert err.value.step <= sim.guard_every and "overlap" in err.value.cause
+    assert "check the starting positions too (spheres overlapping each other or a wall)" in str(err.value)
 
 
 @pytest.mark.parametrize("zeta", [0.0, 0.2, 0.7])
