@@ -314,6 +314,9 @@ class CompressStage(_Strict):
         given = [t for t in (self.target_svf, self.target_strain, self.target_pressure) if t is not None]
         if len(given) != 1:
             raise ValueError("give exactly one of target_svf, target_strain, target_pressure")
+        if self.target_svf is not None and self.target_svf > self.max_svf:
+            raise ValueError(f"target_svf: {self.target_svf:g} is above max_svf = {self.max_svf:g}, which the "
+                             f"compression never passes")
         return _check_speed_cap(self)
 
 
@@ -372,15 +375,24 @@ class QuasiStaticSpec(_Strict):
                                        "stages, s (F = -(m/tau) v); null: none")
 
 
+#: The largest Verlet skin a spec may ask for, in sphere diameters. A mat at SVF 0.1 (the SVF of
+#: engine.analysis: a cylinder of length D per sphere) holds 0.127 sphere centres per D^3, so a sphere
+#: finds about 1 other within D + skin at the default skin (D / 4) and 14 at 2 D, bonded neighbours
+#: included; a skin of a metre, which the spec took before, would list every pair of the scene.
+MAX_SKIN_PER_DIAMETER = 2.0
+
+
 class NumericsSpec(_Strict):
     preset: Literal[tuple(PRESETS)] | None = Field(
         None, description="accurate, balanced or fast (engine.presets, docs/performance.md): fills the "
                           "numerics fields and stage wall speeds this spec does not set; null: none")
-    dt: float | Literal["auto"] = Field("auto", description="time step, s, or 'auto' (safety x critical)")
+    dt: Annotated[float, Field(gt=0)] | Literal["auto"] = Field(
+        "auto", description="time step, s, or 'auto' (safety x critical)")
     safety_factor: float = Field(0.5, gt=0, le=1, description="auto dt as a fraction of the critical step")
     mass_scaling: float = Field(1.0, ge=1, le=1e6, description="density x this (dt grows as its square "
                                 "root); gravity / this and damping x this keep weights and damping rates")
-    skin: float | None = Field(None, ge=0, description="Verlet skin, m; default half a radius")
+    skin: float | None = Field(None, ge=0, description="Verlet skin, m; default half a radius; at most "
+                               "2 x material.diameter (MAX_SKIN_PER_DIAMETER)")
     max_spheres: int = Field(2_000_000, ge=1, description="refuse scenes with more spheres than this")
     max_overlap_ratio: float = Field(0.1, gt=0, le=1, description="guard: stop when a contact overlap "
                                      "exceeds this x radius")
@@ -426,6 +438,11 @@ class Spec(_Strict):
         n = self.sphere_count()
         if n is not None and n > self.numerics.max_spheres:
             raise ValueError(f"network: {n} spheres, above numerics.max_spheres = {self.numerics.max_spheres}")
+        skin_limit = MAX_SKIN_PER_DIAMETER * self.material.diameter
+        if self.numerics.skin is not None and self.numerics.skin > skin_limit:
+            raise ValueError(f"numerics.skin: {self.numerics.skin:g} m is above {MAX_SKIN_PER_DIAMETER:g} x "
+                             f"material.diameter = {skin_limit:.4g} m: each sphere lists every sphere within "
+                             f"D + skin, a count that grows as the cube of the skin")
         net = self.network
         if net.kind == "generated":
             d = self.material.diameter

@@ -264,7 +264,24 @@ _CROSS_FIELD = [
     ({"body.gravity": [0.0, 0.0, 0.0]}, "body.gravity", "z component must be negative"),
     ({"box.length": [3e-4, 3e-4, -1e-3]}, "box.length.2", "must be > 0 m"),
     ({"numerics": {"max_spheres": 100}}, "network", "720 spheres, above numerics.max_spheres = 100"),
+    ({"numerics": {"skin": 1.0}}, "numerics.skin", "above 2 x material.diameter = 3.6e-05 m"),
+    ({"protocol": [{"kind": "deposit"}, {"kind": "compress", "target_svf": 0.7}]}, "protocol.1.target_svf",
+     "above max_svf = 0.6"),
 ]
+
+
+@pytest.mark.parametrize("dt", [0.0, -1e-9])
+def test_a_time_step_must_be_positive(dt):
+    """dt = 0 and a negative dt were taken (neither is above the stable limit, the one check a given dt
+    had): a run that never advances, or runs backwards. Either member of the field's union refuses it."""
+    from engine.spec import field_errors
+
+    document = {**json.loads((ROOT / "examples" / "demo.json").read_text()), "numerics": {"dt": dt}}
+    with pytest.raises(ValidationError) as err:
+        Spec.model_validate(document)
+    (placed,) = field_errors(err.value.errors(include_url=False), document)
+    assert placed["loc"] == ["numerics", "dt"] and placed["input"] == dt
+    assert placed["msg"] == "Input should be greater than 0; or input should be 'auto'"
 
 
 @pytest.mark.parametrize("change, where, words", _CROSS_FIELD)
