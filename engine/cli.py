@@ -13,8 +13,15 @@ def _load_spec(path):
 
     from .spec import Spec, field_errors
 
-    with open(path) as f:
-        text = f.read()
+    try:
+        with open(path, encoding="utf-8") as f:
+            text = f.read()
+    except FileNotFoundError:
+        print(f"{path}: no such file", file=sys.stderr)
+        return None
+    except (IsADirectoryError, PermissionError, UnicodeDecodeError) as err:
+        print(f"{path}: cannot read it as a JSON spec ({err})", file=sys.stderr)
+        return None
     try:
         return Spec.model_validate_json(text)
     except ValidationError as err:
@@ -211,9 +218,14 @@ def _print_summary(summary, paths=None, as_json=False):
 
 
 def _show(args):
+    from .errors import ResultFileError
     from .results import read_summary
 
-    summary, parameters, _ = read_summary(args.result)
+    try:
+        summary, parameters, _ = read_summary(args.result)
+    except ResultFileError as err:
+        print(err, file=sys.stderr)
+        return 2
     if args.json:
         print(json.dumps({"summary": summary, "parameters": parameters}, indent=2))
     else:
@@ -226,7 +238,13 @@ def _plot(args):
     from .plots import write_plots
     from .results import read_stages, read_summary
 
-    summary, _, curves = read_summary(args.result)
+    from .errors import ResultFileError
+
+    try:
+        summary, _, curves = read_summary(args.result)
+    except ResultFileError as err:
+        print(err, file=sys.stderr)
+        return 2
     for p in write_plots(args.result, curves, summary, read_stages(args.result)):
         print(p)
     return 0

@@ -18,3 +18,7 @@ class TimeStepError(ValueError):
 
 class CheckpointError(ValueError):
     """A checkpoint file that cannot be resumed from: unreadable, or written by another spec."""
+
+
+class ResultFileError(ValueError):
+    """A path given as a result file that is not one: missing, not HDF5, or not a fibredem result."""

@@ -28,7 +28,7 @@ import h5py
 import numpy as np
 
 from . import __version__
-from .errors import CheckpointError
+from .errors import CheckpointError, ResultFileError
 
 STATE_GROUP = "state"
 
@@ -267,9 +267,31 @@ def _write_xdmf(tmp, h5_name, n, snapshots):
         f.write(text)
 
 
+def open_result(path):
+    """``path`` opened for reading as a fibredem result file, or ``ResultFileError`` saying what it is
+    instead: missing, not HDF5, a checkpoint, or another program's HDF5 (h5py's own errors name the
+    HDF5 library's call, not the user's mistake)."""
+    try:
+        f = h5py.File(path, "r")
+    except FileNotFoundError:
+        raise ResultFileError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise ResultFileError(f"{path}: a folder, not a result file") from None
+    except OSError as err:
+        raise ResultFileError(f"{path}: not an HDF5 file ({err})") from None
+    if "summary" not in f or "parameters" not in f:
+        checkpoint = "stage_index" in f.attrs
+        f.close()
+        if checkpoint:
+            raise ResultFileError(f"{path}: a checkpoint, not a result file (run its spec again with "
+                                  f"--checkpoint {path} to resume it)")
+        raise ResultFileError(f"{path}: an HDF5 file but not a fibredem result (no /summary and /parameters)")
+    return f
+
+
 def read_summary(path):
     """(summary dict, parameters dict, curves dict of arrays) of a result file."""
-    with h5py.File(path, "r") as f:
+    with open_result(path) as f:
         summary = json.loads(f["summary"].attrs["json"])
         par = f["parameters"]
         parameters = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in par.attrs.items()}
@@ -280,7 +302,7 @@ def read_summary(path):
 
 def read_final_state(path):
     """(state arrays, scene arrays) of a result: what a ``network: {kind: result}`` run starts from."""
-    with h5py.File(path, "r") as f:
+    with open_result(path) as f:
         if STATE_GROUP not in f:
             raise ValueError(f"{path}: no /{STATE_GROUP} group (not a complete fibredem result)")
         if "omitted" in f[STATE_GROUP].attrs:
@@ -297,7 +319,7 @@ def read_final_state(path):
 
 def read_stages(path):
     """The stage records of a result file, in order."""
-    with h5py.File(path, "r") as f:
+    with open_result(path) as f:
         st = f["stages"].attrs
         return [json.loads(st[f"{i:03d}"]) for i in range(int(st["count"]))]
 

@@ -355,3 +355,32 @@ def test_an_explicit_sphere_behind_a_wall_is_refused_at_its_centre():
         Spec.model_validate(document)
     (placed,) = field_errors(err.value.errors(include_url=False), document)
     assert placed["loc"] == ["network", "fibres", 1, "centres", 0] and "behind walls.1, 1e-05 m" in placed["msg"]
+
+
+def test_a_path_that_is_not_a_result_or_a_spec_is_named_not_a_traceback(tmp_path, capsys):
+    """show, plot, validate and run given a missing file, a folder, a file that is not HDF5, another
+    program's HDF5, or a checkpoint answer in one line what the path is instead (h5py's own errors
+    name its library call), with exit status 2; a result network whose file is missing too."""
+    from engine.cli import main
+
+    (tmp_path / "notes.h5").write_text("not HDF5")
+    with h5py.File(tmp_path / "other.h5", "w") as f:
+        f["data"] = [1.0, 2.0]
+    with h5py.File(tmp_path / "run.ckpt.h5", "w") as f:
+        f.attrs["spec"] = "{}"
+        f.attrs["stage_index"] = 1
+    cases = [(["show", str(tmp_path / "missing.h5")], "missing.h5: no such file"),
+             (["plot", str(tmp_path)], "a folder, not a result file"),
+             (["show", str(tmp_path / "notes.h5")], "notes.h5: not an HDF5 file"),
+             (["show", "--json", str(tmp_path / "other.h5")], "an HDF5 file but not a fibredem result"),
+             (["plot", str(tmp_path / "run.ckpt.h5")], "a checkpoint, not a result file (run its spec again "
+                                                       f"with --checkpoint {tmp_path / 'run.ckpt.h5'} to resume it)"),
+             (["validate", str(tmp_path / "missing.json")], "missing.json: no such file"),
+             (["run", str(tmp_path / "missing.json")], "missing.json: no such file")]
+    spec = {"network": {"kind": "result", "path": str(tmp_path / "gone.h5")}, "protocol": [{"kind": "relax"}]}
+    (tmp_path / "from_gone.json").write_text(json.dumps(spec))
+    cases.append((["run", "-q", str(tmp_path / "from_gone.json")], f"{tmp_path / 'gone.h5'}: no such file"))
+    for argv, words in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert words in err and "Traceback" not in err, (argv, err)
