@@ -73,8 +73,15 @@ def _progress_printer():
 def _submit(args):
     from .client import Client
 
-    with open(args.spec) as f:
-        spec = json.load(f)
+    try:
+        with open(args.spec, encoding="utf-8") as f:
+            spec = json.load(f)
+    except FileNotFoundError:
+        print(f"{args.spec}: no such file", file=sys.stderr)
+        return 2
+    except (OSError, ValueError) as err:        # a folder, no permission, not UTF-8, not JSON
+        print(f"{args.spec}: cannot read it as a JSON spec ({err})", file=sys.stderr)
+        return 2
     client = Client(args.server, token=args.token)
     doc = client.submit(spec, tags=args.tag or [], idempotency_key=args.idempotency_key)
     print(f"job {doc['jobID']}: {doc['status']}", file=sys.stderr)
@@ -171,11 +178,21 @@ def main(argv=None):
     submit.add_argument("-o", "--output", help="with --wait: download the HDF5 result here")
     submit.set_defaults(func=_submit)
     args = parser.parse_args(argv)
+    import httpx
+
+    from .client import FibredemError
     from .settings import SettingsError
     try:
         return args.func(args)
     except SettingsError as err:
         print(f"fibredem: bad setting: {err}", file=sys.stderr)
+        return 2
+    except FibredemError as err:        # the server's answer, one line per bad field of a 422
+        print(f"fibredem: {err}", file=sys.stderr)
+        return 2
+    except httpx.TransportError as err:
+        print(f"fibredem: cannot reach the server at {getattr(args, 'server', '?')}: {err} (is `fibredem "
+              f"serve` running there? --server or FIBREDEM_SERVER say where)", file=sys.stderr)
         return 2
 
 

@@ -1,5 +1,6 @@
 """A small Python client for the fibredem API (httpx)."""
 import hashlib
+import math
 import os
 import time
 
@@ -7,7 +8,25 @@ import httpx
 
 
 class FibredemError(RuntimeError):
-    pass
+    """The server refused a request: ``status`` (HTTP) and ``detail`` (the body's, for a 422 a list of
+    {"loc", "msg", "input"} placed in the request) as it answered; the message has one line per error."""
+
+    def __init__(self, message, status=None, detail=None):
+        super().__init__(message)
+        self.status = status
+        self.detail = detail
+
+
+def _non_finite(node, path=()):
+    """(path, value) of the first NaN or infinite number in a JSON-like document, or None."""
+    if isinstance(node, float) and not math.isfinite(node):
+        return path, node
+    items = node.items() if isinstance(node, dict) else enumerate(node) if isinstance(node, list) else ()
+    for key, value in items:
+        found = _non_finite(value, path + (key,))
+        if found is not None:
+            return found
+    return None
 
 
 class Client:
@@ -18,11 +37,26 @@ class Client:
 
     def _check(self, response):
         if response.status_code >= 400:
-            raise FibredemError(f"{response.request.method} {response.request.url.path}: "
-                                f"{response.status_code} {response.text}")
+            try:
+                detail = response.json().get("detail")
+            except ValueError:
+                detail = None
+            where = f"{response.request.method} {response.request.url.path}: {response.status_code}"
+            if isinstance(detail, list):
+                lines = [f"{'.'.join(str(p) for p in e.get('loc', []))}: {e.get('msg')}"
+                         + ("" if e.get("input") is None else f" (got {e['input']!r})") for e in detail]
+                message = "\n".join([where, *lines])
+            else:
+                message = f"{where} {detail if detail is not None else response.text}"
+            raise FibredemError(message, status=response.status_code, detail=detail)
         return response
 
     def submit(self, spec, tags=(), idempotency_key=None):
+        where = _non_finite(spec)
+        if where is not None:           # httpx's JSON writer refuses these (as does the standard)
+            path, value = where
+            raise FibredemError(f"spec.{'.'.join(map(str, path))}: {value} is not a number JSON can carry "
+                                f"(a spec's numbers must be finite)")
         headers = {"Idempotency-Key": idempotency_key} if idempotency_key else {}
         return self._check(self.http.post("/jobs", json={"spec": spec, "tags": list(tags)}, headers=headers)).json()
 

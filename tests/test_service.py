@@ -726,6 +726,43 @@ def test_a_nan_and_a_check_across_fields_are_422s_at_their_field(api):
     assert advice.startswith("this server's engine now refuses the job's spec: box.periodic: ")
 
 
+def test_fibredem_submit_says_what_the_server_refused_and_that_it_is_not_there(tmp_path):
+    """``fibredem submit`` printed a traceback for a 422 (with the raw JSON body), for a server that is
+    not running and for a missing spec file. Now: one line per refused field, placed as the API places
+    it; one line naming the server it could not reach; exit status 2 each time."""
+    def submit(*args, env=None):
+        return subprocess.run([sys.executable, "-m", "service.cli", "submit", *args], env=env, cwd=ROOT,
+                              capture_output=True, text=True)
+
+    bad = json.loads(json.dumps(FAST))
+    bad["network"]["fibres"]["length"]["value"] = 1e-6
+    bad["protocol"] = [{"kind": "deposit", "max_steps": 0}]
+    bad["network"]["fibres"]["count"] = 0
+    (tmp_path / "bad.json").write_text(json.dumps(bad))
+    nan = {**FAST, "body": {"gravity": [0.0, 0.0, float("nan")]}}
+    (tmp_path / "nan.json").write_text(json.dumps(nan))          # Python writes the token NaN
+    (tmp_path / "good.json").write_text(json.dumps(FAST))
+    server = Server(tmp_path, "sqlite:///" + str(tmp_path / "catalog.db"))
+    try:
+        r = submit(str(tmp_path / "bad.json"), "--server", server.url, "--token", server.token, env=server.env)
+        not_json = submit(str(tmp_path / "nan.json"), "--server", server.url, "--token", server.token, env=server.env)
+    finally:
+        server.stop()
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert r.stderr.splitlines() == ["fibredem: POST /jobs: 422",
+                                     "body.spec.network.fibres.count: Input should be greater than or equal to 1 (got 0)",
+                                     "body.spec.protocol.0.max_steps: Input should be greater than or equal to 1 (got 0)"]
+    # (The fibre length's check runs across fields, after the fields' own checks pass.)
+    assert not_json.returncode == 2
+    assert not_json.stderr.strip() == ("fibredem: spec.body.gravity.2: nan is not a number JSON can carry (a "
+                                       "spec's numbers must be finite)")
+    closed = f"http://127.0.0.1:{_free_port()}"
+    r = submit(str(tmp_path / "good.json"), "--server", closed)
+    assert r.returncode == 2 and r.stderr.startswith(f"fibredem: cannot reach the server at {closed}: "), r.stderr
+    r = submit(str(tmp_path / "missing.json"))
+    assert r.returncode == 2 and r.stderr.strip() == f"{tmp_path / 'missing.json'}: no such file"
+
+
 def test_a_doubtful_spec_is_accepted_with_its_advice(api):
     """POST /jobs accepts a valid spec whose rest test cannot tell a falling mat from a resting one
     (engine.spec.Spec.advisories) and says so in the 201 document; a sound spec gets an empty list."""
