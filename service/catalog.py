@@ -136,6 +136,9 @@ class Catalog:
 
     def add_user(self, name):
         """Create a user; returns the token (shown once, stored hashed)."""
+        if not (0 < len(name) <= 200 and name.isprintable() and name == name.strip()):
+            raise ValueError(f"a user name is 1-200 printable characters without spaces at either end "
+                             f"(got {name!r})")
         token = "fd_" + secrets.token_urlsafe(32)
         with self.session() as s, s.begin():
             if s.scalar(select(User).where(User.name == name)) is not None:

@@ -1,5 +1,6 @@
 """``fibredem``: the engine's commands (run, validate, show, plot, schema) plus the service's:
 serve, worker, user add, submit, and the demo (a whole job through the embedded service)."""
+import argparse
 import ipaddress
 import json
 import os
@@ -47,9 +48,35 @@ def _user_add(args):
     from .catalog import Catalog
     from .settings import Settings
 
-    token = Catalog(Settings().database_url).add_user(args.name)
+    try:
+        token = Catalog(Settings().database_url).add_user(args.name)
+    except ValueError as err:            # the name taken, or not a name
+        print(f"fibredem user add: {err}", file=sys.stderr)
+        return 2
     print(token)
     return 0
+
+
+def _port(text):
+    """argparse type: a TCP port (uvicorn answered 99999 with an OverflowError's traceback)."""
+    try:
+        port = int(text)
+    except ValueError:
+        port = None
+    if port is None or not 1 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"a TCP port is a whole number from 1 to 65535 (got {text!r})")
+    return port
+
+
+def _count(text):
+    """argparse type: a whole number of at least 1."""
+    try:
+        n = int(text)
+    except ValueError:
+        n = None
+    if n is None or n < 1:
+        raise argparse.ArgumentTypeError(f"a whole number of at least 1 (got {text!r})")
+    return n
 
 
 def _progress_printer():
@@ -158,10 +185,10 @@ def main(argv=None):
     demo.set_defaults(func=_demo)
     serve = sub.add_parser("serve", help="run the API (embedded worker unless FIBREDEM_BROKER_URL is set)")
     serve.add_argument("--host", default="127.0.0.1")
-    serve.add_argument("--port", type=int, default=8000)
+    serve.add_argument("--port", type=_port, default=8000)
     serve.set_defaults(func=_serve)
     worker = sub.add_parser("worker", help="run a Celery worker on FIBREDEM_BROKER_URL")
-    worker.add_argument("--concurrency", type=int, default=1)
+    worker.add_argument("--concurrency", type=_count, default=1)
     worker.set_defaults(func=_worker)
     user = sub.add_parser("user", help="manage API users")
     user_sub = user.add_subparsers(dest="user_command", required=True)

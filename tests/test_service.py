@@ -814,6 +814,26 @@ def test_serve_refuses_an_open_port_without_authentication(tmp_path):
     assert r.returncode == 2 and "without authentication" in r.stderr
 
 
+def test_service_commands_refuse_a_bad_argument_in_one_line(tmp_path):
+    """A user name taken or empty, a port outside 1-65535 (uvicorn's OverflowError traceback before) and
+    a worker concurrency below 1 are each refused with one line and exit status 2; the first alice stays."""
+    env = _env(tmp_path, "sqlite:///" + str(tmp_path / "c.db"))
+
+    def fibredem(*args):
+        return subprocess.run([sys.executable, "-m", "service.cli", *args], env=env, cwd=ROOT,
+                              capture_output=True, text=True, timeout=60)
+
+    first = fibredem("user", "add", "alice")
+    assert first.returncode == 0 and first.stdout.startswith("fd_")
+    for args, words in ((("user", "add", "alice"), "fibredem user add: user 'alice' exists"),
+                        (("user", "add", " "), "a user name is 1-200 printable characters"),
+                        (("serve", "--port", "99999"), "a TCP port is a whole number from 1 to 65535 (got '99999')"),
+                        (("worker", "--concurrency", "0"), "a whole number of at least 1 (got '0')")):
+        r = fibredem(*args)
+        assert r.returncode == 2 and words in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+    assert Catalog(env["FIBREDEM_DATABASE_URL"]).user_for_token(first.stdout.strip()).name == "alice"
+
+
 def test_a_catalog_made_before_a_metric_column_gains_it_with_the_values_its_summaries_hold(database_url):
     """A database made by an earlier version (here: today's schema with the two sphere-contact metric
     columns dropped again) opens: the columns are added, filled from each finished job's stored
