@@ -232,7 +232,8 @@ def create_app(settings: Settings | None = None, dispatcher=None):
     @app.get("/jobs")
     def list_jobs(owner=Depends(user), status: list[str] = Query([]), tag: str | None = None,
                   created_after: str | None = None, created_before: str | None = None,
-                  fibre_length_min: float | None = None, fibre_length_max: float | None = None,
+                  fibre_length_min: float | None = Query(None, allow_inf_nan=False),
+                  fibre_length_max: float | None = Query(None, allow_inf_nan=False),
                   fibre_count: int | None = None, adhesion: bool | None = None,
                   metric: list[str] = Query([], description="NAME:MIN:MAX (either bound may be empty)"),
                   sort: str = "-created", limit: int = Query(50, ge=1, le=500), offset: int = Query(0, ge=0)):
@@ -269,7 +270,11 @@ def create_app(settings: Settings | None = None, dispatcher=None):
                 lo = float(match.group(2)) if match.group(2) else None
                 hi = float(match.group(3)) if match.group(3) else None
             except ValueError:
-                raise HTTPException(422, [{"loc": ["query", "metric"], "input": m, "msg": "bounds must be numbers"}])
+                lo = hi = math.nan
+            if not all(b is None or math.isfinite(b) for b in (lo, hi)):
+                # (NaN orders above every number in PostgreSQL and as NULL in SQLite.)
+                raise HTTPException(422, [{"loc": ["query", "metric"], "input": m,
+                                           "msg": "bounds must be finite numbers"}])
             if lo is not None:
                 q = q.where(column >= lo)
             if hi is not None:

@@ -681,6 +681,12 @@ def test_errors_name_the_field_and_the_limit(api):
     assert client.post("/jobs", json={"spec": FAST}, headers=_auth("nope")).status_code == 401
     assert client.get("/jobs", params={"metric": "bogus:1:2"}, headers=h).status_code == 422
     assert client.get("/jobs", params={"sort": "password"}, headers=h).status_code == 422
+    # Non-finite bounds: NaN orders above every number in PostgreSQL and as NULL in SQLite.
+    for params in ({"metric": "unloaded_svf:nan:"}, {"metric": "unloaded_svf::inf"}, {"fibre_length_min": "nan"},
+                   {"fibre_length_max": "-inf"}):
+        r = client.get("/jobs", params=params, headers=h)
+        assert r.status_code == 422 and "finite" in r.json()["detail"][0]["msg"], (params, r.text)
+    assert client.get("/jobs", params={"metric": "unloaded_svf:0.1:"}, headers=h).status_code == 200
 
 
 def test_a_nan_and_a_check_across_fields_are_422s_at_their_field(api):
