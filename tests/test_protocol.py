@@ -159,8 +159,10 @@ def test_setting_up_names_the_network_it_builds(tiny_run):
     doc = {k: v for k, v in TINY.items() if k != "network"}
     make_simulation(Spec.model_validate({**doc, "network": {"kind": "result", "path": str(out)}}), said.append)
     fibre = {"centres": [[k * 18e-6, 0.0, 5e-4] for k in range(5)]}
-    make_simulation(Spec.model_validate({**doc, "network": {"kind": "explicit", "fibres": [fibre, fibre]}}),
-                    said.append)
+    other = {"centres": [[k * 18e-6, 0.0, 3e-4] for k in range(5)]}
+    # (Given without walls: a protocol of TINY's deposit and compress would be refused, which needs them.)
+    explicit = {**doc, "network": {"kind": "explicit", "fibres": [fibre, other]}, "protocol": [{"kind": "run", "steps": 10}]}
+    make_simulation(Spec.model_validate(explicit), said.append)
     assert said[0] == f"reading the network: the final state of {out}"
     assert said[2] == "building the network: 2 fibres given"
 
