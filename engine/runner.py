@@ -18,7 +18,7 @@ from .errors import StabilityError
 from .integrator import free_constraints
 from .presets import PRESETS
 from .protocol import Cancelled, ProtocolRunner, Suspended
-from .simulation import Simulation
+from .simulation import Simulation, step_compiled_before_here
 from .spec import Spec, build_scene
 
 
@@ -26,6 +26,8 @@ def make_simulation(spec: Spec, activity=None):
     """(scene, simulation) of a spec, with an earlier result's state loaded for ``result`` networks;
     ``activity(message)`` is told each part as it starts."""
     say = activity or _silent
+    if not step_compiled_before_here():
+        say(FIRST_RUN)
     say(_building_in_words(spec.network))
     scene = build_scene(spec)
     say(f"setting up {scene.n_spheres} spheres and {len(scene.bond_pairs)} bonds")
@@ -44,6 +46,10 @@ def make_simulation(spec: Spec, activity=None):
     return scene, sim
 
 
+#: What a run says first on a machine whose numba cache holds no step kernel at all (its set-up
+#: compiles too, for most of a minute on 2 cores, before ``COMPILING``).
+FIRST_RUN = ("a first run on this machine: its kernels compile as they are first used, minutes in all "
+             "(`fibredem compile` does it ahead of time)")
 #: What a run's set-up says when the step's kernels are not in numba's cache for this machine.
 COMPILING = ("compiling the kernels: a first run on this machine takes minutes more "
              "(`fibredem compile` does it ahead of time)")

@@ -45,6 +45,19 @@ _GUARD_CAUSES = {
 }
 
 
+def step_compiled_before_here():
+    """Whether numba's on-disk cache holds the step kernel (``integrator.run_chunk``) compiled on this
+    machine for any scene: where it does not, this is the machine's first run, whose kernels compile
+    as they are first used, the set-up's included (the demo's network placement and set-up took 45 s
+    of an empty cache's 125 s before its first step, on 2 cores, 2026-12-21), so a run can say so
+    before it builds anything. A cheap look: the kernel's cache index, without loading any code."""
+    cache = getattr(itg.run_chunk, "_cache", None)
+    if cache is None or not hasattr(cache, "_cache_file"):
+        return True                         # no on-disk cache (NUMBA_DISABLE_JIT, or not cache=True)
+    magic = itg.run_chunk.targetctx.codegen().magic_tuple()
+    return any(key[1] == magic for key in cache._cache_file._load_index())
+
+
 class Simulation:
     """Advance a ``Scene``. ``dt=None`` takes ``safety_factor`` x the critical step; a given dt above the
     critical step is refused. ``skin`` (m) defaults to half the largest radius."""

@@ -12,7 +12,7 @@ from pydantic import ValidationError
 
 from engine.bonds import MODES
 from engine.results import read_state, read_summary, write_state
-from engine.runner import COMPILING, make_simulation, run_spec
+from engine.runner import COMPILING, FIRST_RUN, make_simulation, run_spec
 from conftest import TINY_MAT
 from engine.spec import Spec
 
@@ -143,7 +143,7 @@ def test_a_run_says_what_it_does_before_its_first_report_and_after_its_last(tiny
     scene = outcome.scene
     # (where this is the process' first run of these kernels and the cache lacks them, set-up also
     # says it compiles: tested on its own below)
-    activities = [a for a in activities if a[1] != COMPILING]
+    activities = [a for a in activities if a[1] not in (COMPILING, FIRST_RUN)]
     assert activities == [
         (0, "building the network: placing 24 fibres"),
         (0, f"setting up {scene.n_spheres} spheres and {scene.n_spheres - 24} bonds"),

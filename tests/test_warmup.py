@@ -73,6 +73,8 @@ from engine.warmup import feature_spec
 sim = Simulation(build_scene(Spec.model_validate(feature_spec("plain", True, "rough", False))))
 print(sim.step_compiled())
 """
+#: Run in a fresh process: whether the cache holds any step kernel for this machine (no compiling).
+BEFORE_HERE = "from engine.simulation import step_compiled_before_here; print(step_compiled_before_here())"
 
 
 def test_step_compiled_tells_a_cached_step_from_one_that_must_compile(tmp_path):
@@ -93,6 +95,11 @@ def test_step_compiled_tells_a_cached_step_from_one_that_must_compile(tmp_path):
                           text=True)
     assert cold.returncode == 0, cold.stderr
     assert cold.stdout.split() == ["False"]
+    # The machine-wide look a run takes before it builds anything: any step kernel cached here.
+    for environment, answer in ((None, "True"), (env, "False")):
+        looked = subprocess.run([sys.executable, "-c", BEFORE_HERE], cwd=ROOT, env=environment,
+                                capture_output=True, text=True)
+        assert looked.returncode == 0 and looked.stdout.split() == [answer], looked.stderr
 
 
 def test_set_up_says_it_compiles_only_where_the_step_is_not_compiled(monkeypatch):
@@ -111,3 +118,22 @@ def test_set_up_says_it_compiles_only_where_the_step_is_not_compiled(monkeypatch
     cold = []
     make_simulation(spec, cold.append)
     assert cold[-2].startswith("setting up") and cold[-1] == COMPILING
+
+
+def test_a_first_run_on_a_machine_says_so_before_it_builds_anything(monkeypatch):
+    """On an empty cache the demo spent 45 s placing its fibres and setting up (compiling those
+    kernels) before set-up's COMPILING: a run whose machine has no step kernel cached at all says so
+    first; one whose machine has says nothing of it."""
+    import engine.runner as runner
+    from engine.spec import Spec
+    from engine.warmup import feature_spec
+
+    spec = Spec.model_validate(feature_spec("plain", True, "rough", False))
+    monkeypatch.setattr(runner, "step_compiled_before_here", lambda: True)
+    warm = []
+    runner.make_simulation(spec, warm.append)
+    assert runner.FIRST_RUN not in warm and warm[0] == "building the network: 2 fibres given"
+    monkeypatch.setattr(runner, "step_compiled_before_here", lambda: False)
+    cold = []
+    runner.make_simulation(spec, cold.append)
+    assert cold[:2] == [runner.FIRST_RUN, "building the network: 2 fibres given"]
