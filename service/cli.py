@@ -57,26 +57,22 @@ def _user_add(args):
     return 0
 
 
-def _port(text):
-    """argparse type: a TCP port (uvicorn answered 99999 with an OverflowError's traceback)."""
-    try:
-        port = int(text)
-    except ValueError:
-        port = None
-    if port is None or not 1 <= port <= 65535:
-        raise argparse.ArgumentTypeError(f"a TCP port is a whole number from 1 to 65535 (got {text!r})")
-    return port
+def _whole_number(low, high, words):
+    """An argparse type: a whole number from ``low`` to ``high`` (None: no upper bound), refused in
+    ``words`` (uvicorn answered a port of 99999 with an OverflowError's traceback)."""
+    def parse(text):
+        try:
+            n = int(text)
+        except ValueError:
+            n = None
+        if n is None or n < low or (high is not None and n > high):
+            raise argparse.ArgumentTypeError(f"{words} (got {text!r})")
+        return n
+    return parse
 
 
-def _count(text):
-    """argparse type: a whole number of at least 1."""
-    try:
-        n = int(text)
-    except ValueError:
-        n = None
-    if n is None or n < 1:
-        raise argparse.ArgumentTypeError(f"a whole number of at least 1 (got {text!r})")
-    return n
+_port = _whole_number(1, 65535, "a TCP port is a whole number from 1 to 65535")
+_count = _whole_number(1, None, "a whole number of at least 1")
 
 
 def _progress_printer():
