@@ -48,8 +48,9 @@ def _user_add(args):
     from .catalog import Catalog
     from .settings import Settings
 
+    catalog = Catalog(Settings().database_url)      # (a bad setting is main's to report)
     try:
-        token = Catalog(Settings().database_url).add_user(args.name)
+        token = catalog.add_user(args.name)
     except ValueError as err:            # the name taken, or not a name
         print(f"fibredem user add: {err}", file=sys.stderr)
         return 2
