@@ -52,6 +52,12 @@ class WallSpec(_Strict):
     friction: float = Field(0.3, ge=0, le=10, description="sphere-wall friction coefficient")
     restitution: float = Field(1.0, gt=0, le=1, description="sphere-wall coefficient of restitution")
 
+    @property
+    def unit_normal(self):
+        """``normal`` scaled to length 1 (a spec may give it at any length)."""
+        norm = math.sqrt(sum(c * c for c in self.normal))
+        return tuple(c / norm for c in self.normal)
+
     @model_validator(mode="after")
     def _normal_not_zero(self):
         if not any(self.normal):
@@ -476,9 +482,8 @@ class Spec(_Strict):
             return self
         axes = "xyz"
         for k, wall in enumerate(self.walls):
-            norm = math.sqrt(sum(c * c for c in wall.normal))
             for axis in range(3):
-                if self.box.periodic[axis] and abs(wall.normal[axis]) > 1e-9 * norm:
+                if self.box.periodic[axis] and abs(wall.unit_normal[axis]) > 1e-9:
                     raise ValueError(f"walls.{k}.normal: {wall.normal} has a component along {axes[axis]}, "
                                      f"which box.periodic makes periodic: a plane wall cannot cut a periodic axis")
         if net.kind == "explicit" and self.walls:
@@ -487,8 +492,7 @@ class Spec(_Strict):
             # point elsewhere.
             centres = np.concatenate([np.asarray(f.centres, dtype=float) for f in net.fibres])
             for k, wall in enumerate(self.walls):
-                unit = np.asarray(wall.normal, dtype=float) / math.sqrt(sum(c * c for c in wall.normal))
-                side = (centres - np.asarray(wall.origin, dtype=float)) @ unit
+                side = (centres - np.asarray(wall.origin, dtype=float)) @ np.asarray(wall.unit_normal)
                 if side.min() < 0.0:
                     first = int(np.argmin(side >= 0.0))
                     sizes = np.cumsum([len(f.centres) for f in net.fibres])
@@ -503,7 +507,7 @@ class Spec(_Strict):
         walled = [k for k, stage in enumerate(self.protocol) if stage.kind in ("deposit", "compress", "unload")]
         if walled and (self.walls or net.kind == "explicit"):    # (a generated network's default walls fit)
             # As engine.protocol.Geometry finds them: a unit normal within 0.999 of +z or of -z.
-            along_z = [w.normal[2] / math.sqrt(sum(c * c for c in w.normal)) for w in self.walls]
+            along_z = [w.unit_normal[2] for w in self.walls]
             bottom, top = any(z > 0.999 for z in along_z), any(z < -0.999 for z in along_z)
             if not (bottom and top):
                 k = walled[0]
