@@ -145,9 +145,10 @@ class TableLength(_Length):
     @model_validator(mode="after")
     def _match(self):
         if len(self.lengths) != len(self.weights):
-            raise ValueError(f"lengths has {len(self.lengths)} entries, weights {len(self.weights)}")
+            raise ValueError(f"weights: {len(self.weights)} entries for the {len(self.lengths)} lengths; give "
+                             f"one weight per length")
         if sum(self.weights) <= 0:
-            raise ValueError("weights must not all be zero")
+            raise ValueError("weights: must not all be zero (they are the lengths' relative frequencies)")
         return self
 
 
@@ -283,8 +284,8 @@ _STAGE_KE_RATIO = Field(
 
 def _check_speed_cap(stage):
     if stage.speed_up_to_inertial_number is not None and stage.max_wall_speed < stage.wall_speed:
-        raise ValueError(f"max_wall_speed ({stage.max_wall_speed} m/s) must be at least wall_speed "
-                         f"({stage.wall_speed} m/s): it caps the sped-up wall")
+        raise ValueError(f"max_wall_speed: {stage.max_wall_speed:g} m/s is below wall_speed = "
+                         f"{stage.wall_speed:g} m/s; it caps the sped-up wall, so it must be at least that")
     return stage
 
 

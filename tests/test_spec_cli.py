@@ -166,7 +166,7 @@ def test_a_speed_cap_below_the_wall_speed_is_refused_naming_both_fields():
     with pytest.raises(ValidationError) as err:
         Spec.model_validate(doc)
     text = str(err.value)
-    assert "protocol.1.compress" in text and "max_wall_speed (0.1 m/s)" in text and "wall_speed (0.25" in text
+    assert "protocol.1.compress" in text and "max_wall_speed: 0.1 m/s is below wall_speed = 0.25 m/s" in text
 
 
 def test_an_unknown_preset_is_refused_with_the_names_allowed():
@@ -267,6 +267,14 @@ _CROSS_FIELD = [
     ({"numerics": {"skin": 1.0}}, "numerics.skin", "above 2 x material.diameter = 3.6e-05 m"),
     ({"protocol": [{"kind": "deposit"}, {"kind": "compress", "target_svf": 0.7}]}, "protocol.1.target_svf",
      "above max_svf = 0.6"),
+    ({"protocol": [{"kind": "deposit"}, {"kind": "compress", "target_pressure": 5e3,
+                                         "wall_speed": 0.05, "speed_up_to_inertial_number": 1e-3,
+                                         "max_wall_speed": 0.01}]},
+     "protocol.1.max_wall_speed", "below wall_speed = 0.05 m/s"),
+    ({"network.fibres.length": {"kind": "table", "lengths": [54e-6, 72e-6], "weights": [1.0]}},
+     "network.fibres.length.weights", "1 entries for the 2 lengths"),
+    ({"network.fibres.length": {"kind": "table", "lengths": [54e-6, 72e-6], "weights": [0.0, 0.0]}},
+     "network.fibres.length.weights", "must not all be zero"),
 ]
 
 
