@@ -19,7 +19,7 @@ from .integrator import free_constraints
 from .presets import PRESETS
 from .protocol import Cancelled, ProtocolRunner, Suspended
 from .simulation import Simulation, step_compiled_before_here
-from .spec import Spec, build_scene
+from .spec import Spec, build_scene, check_stage_times
 
 
 def make_simulation(spec: Spec, activity=None):
@@ -34,6 +34,7 @@ def make_simulation(spec: Spec, activity=None):
     n = spec.numerics
     sim = Simulation(scene, dt=None if n.dt == "auto" else n.dt, safety_factor=n.safety_factor, skin=n.skin,
                      max_overlap_ratio=n.max_overlap_ratio)
+    check_stage_times(spec.protocol, sim.dt)
     if scene.initial_state is not None:
         sim.load_state(scene.initial_state, same_dt=False)
     variants = [None]

@@ -212,9 +212,25 @@ class ResultNetwork(_Strict):
                     "material, as a wet-formed web sets when it dries (docs/validation.md)")
 
 
+#: The most steps one stage may take, given as steps or as a simulated time (time / dt).
+MAX_STAGE_STEPS = 10**10
+
+
+def check_stage_times(protocol, dt):
+    """Raise ValueError, placed at the field, for the first stage whose simulated time is more than
+    MAX_STAGE_STEPS steps of ``dt`` (s): the cap its steps have. The spec applies it where dt is given;
+    the runner where dt is automatic, once the simulation has computed it (before any compiling)."""
+    for k, stage in enumerate(protocol):
+        t = getattr(stage, "time", None)
+        if t is not None and t / dt > MAX_STAGE_STEPS:
+            raise ValueError(f"protocol.{k}.time: {t:g} s is {t / dt:.3g} steps of dt = {dt:.3g} s, above the "
+                             f"{MAX_STAGE_STEPS:.0e} steps a stage may take; at most {MAX_STAGE_STEPS * dt:.3g} s")
+
+
 class _Steps(_Strict):
-    steps: int | None = Field(None, ge=1, le=10**10, description="number of steps")
-    time: float | None = Field(None, gt=0, description="simulated time, s (instead of steps)")
+    steps: int | None = Field(None, ge=1, le=MAX_STAGE_STEPS, description="number of steps")
+    time: float | None = Field(None, gt=0, description=f"simulated time, s (instead of steps); at most "
+                               f"{MAX_STAGE_STEPS:.0e} x dt")
 
     @model_validator(mode="after")
     def _one_of(self):
@@ -239,7 +255,7 @@ class RelaxStage(_Strict):
     """Run until quasi-static (numerics.quasi_static) or max_steps."""
 
     kind: Literal["relax"] = "relax"
-    max_steps: int = Field(1_000_000, ge=1, le=10**10)
+    max_steps: int = Field(1_000_000, ge=1, le=MAX_STAGE_STEPS)
 
 
 class DepositStage(_Strict):
@@ -250,7 +266,7 @@ class DepositStage(_Strict):
     kind: Literal["deposit"] = "deposit"
     fall_speed: float = Field(1.0, gt=0, le=20, description="terminal speed of falling fibres, m/s")
     fall_damping_time: float = Field(2e-5, gt=0, le=1, description="drag time constant while falling, s")
-    max_steps: int = Field(5_000_000, ge=1, le=10**10, description="cap on each of fall and settle")
+    max_steps: int = Field(5_000_000, ge=1, le=MAX_STAGE_STEPS, description="cap on each of fall and settle")
 
 
 #: The speed-up fields of compress and unload stages (engine.protocol.move_speed), declared once.
@@ -478,6 +494,8 @@ class Spec(_Strict):
         start (after set-up and compiling) or never (a compression in a box periodic in z moved its
         wall for 11.8 M steps without reaching 100 Pa). A result network brings its own box and walls
         from its file, so only its stages' needs are left to the run."""
+        if self.numerics.dt != "auto":
+            check_stage_times(self.protocol, self.numerics.dt)
         net = self.network
         if net.kind == "result":
             return self

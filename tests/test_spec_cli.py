@@ -101,6 +101,33 @@ def test_a_dt_above_the_stable_limit_is_refused_by_the_cli(tmp_path):
     assert "numerics.dt" in result.stderr and "stable limit" in result.stderr
 
 
+def test_a_stage_time_longer_than_a_stage_may_step_is_refused(tmp_path):
+    """A run or hold stage given as steps may take MAX_STAGE_STEPS (1e10); given as a time it had no
+    cap, so a slip of units (1e6 s for 1e-6 s) ran ~1e14 steps. Now it is refused at its field: by
+    the spec where dt is given, by the run before it compiles anything where dt is automatic."""
+    from engine.spec import MAX_STAGE_STEPS, field_errors
+
+    document = json.loads((ROOT / "examples" / "cantilever.json").read_text())
+    document["protocol"] = [{"kind": "run", "steps": 10}, {"kind": "run", "time": 1e6}]
+    document["numerics"] = {"dt": 1e-9}
+    with pytest.raises(ValidationError) as err:
+        Spec.model_validate(document)
+    (placed,) = field_errors(err.value.errors(include_url=False), document)
+    assert placed["loc"] == ["protocol", 1, "time"] and placed["input"] == 1e6
+    assert "1e+15 steps of dt = 1e-09 s" in placed["msg"] and "at most 10 s" in placed["msg"]
+    document["protocol"][1]["time"] = MAX_STAGE_STEPS * 1e-9       # at the cap exactly: taken
+    Spec.model_validate(document)
+
+    document["numerics"] = {"dt": "auto"}
+    document["protocol"][1]["time"] = 1e6
+    path = tmp_path / "long.json"
+    path.write_text(json.dumps(document))
+    result = _cli("run", str(path), "-o", str(tmp_path / "long.h5"))
+    assert result.returncode == 2, result.stderr
+    assert "protocol.1.time: 1e+06 s is" in result.stderr and "above the 1e+10 steps" in result.stderr
+    assert not (tmp_path / "long.h5").exists()
+
+
 def test_too_many_spheres_is_refused():
     spec = json.loads((ROOT / "examples" / "cantilever.json").read_text())
     spec["numerics"] = {"max_spheres": 5}
