@@ -29,22 +29,69 @@ def spheres_per_fibre(lengths, diameter):
 
 
 def draw_lengths(distribution, count, rng):
-    """Fibre lengths (m) from a length-distribution spec (``engine.spec.LengthSpec`` variants)."""
+    """Fibre lengths (m) from a length-distribution spec (``engine.spec.LengthSpec`` variants), truncated
+    to [min, max]: a draw outside the range is drawn again, so the lengths follow the distribution
+    conditioned on the range. (Clipping them instead piled the tails at the two ends: 6.4 % of the fibres
+    of ``examples/thesis_compression.json``'s lognormal were exactly its max.) A table keeps the entries
+    within the range, at their weights. The spec refuses a range that holds under
+    ``MIN_LENGTH_FRACTION_IN_RANGE`` of the distribution (``length_fraction_in_range``)."""
     kind = distribution.kind
     if kind == "fixed":
         return np.full(count, distribution.value)
-    if kind == "normal":
-        out = rng.normal(distribution.mean, distribution.std, count)
-    elif kind == "lognormal":
-        # Parameters are the mean and std of the length itself, not of its logarithm.
-        s2 = math.log(1.0 + (distribution.std / distribution.mean) ** 2)
-        out = rng.lognormal(math.log(distribution.mean) - 0.5 * s2, math.sqrt(s2), count)
-    elif kind == "table":
-        w = np.asarray(distribution.weights, dtype=float)
-        out = rng.choice(np.asarray(distribution.lengths, dtype=float), size=count, p=w / w.sum())
-    else:
+    low, high = distribution.min, distribution.max
+    if kind == "table":
+        lengths = np.asarray(distribution.lengths, dtype=float)
+        w = np.where((lengths >= low) & (lengths <= high), np.asarray(distribution.weights, dtype=float), 0.0)
+        return rng.choice(lengths, size=count, p=w / w.sum())
+    if kind not in ("normal", "lognormal"):
         raise ValueError(f"unknown length distribution {kind!r}")
-    return np.clip(out, distribution.min, distribution.max)
+    fraction = length_fraction_in_range(distribution)
+    if not fraction >= MIN_LENGTH_FRACTION_IN_RANGE:
+        raise ValueError(f"only {fraction:.3g} of the {kind} distribution lies within [min, max]")
+    kept = np.empty(0)
+    while kept.size < count:
+        # Each batch is sized to fill what is missing at the expected acceptance, with some to spare.
+        batch = int(math.ceil((count - kept.size) / fraction * 1.1)) + 16
+        if kind == "normal":
+            out = rng.normal(distribution.mean, distribution.std, batch)
+        else:
+            # Parameters are the mean and std of the length itself, not of its logarithm.
+            mu, sigma = _lognormal_parameters(distribution)
+            out = rng.lognormal(mu, sigma, batch)
+        kept = np.concatenate([kept, out[(out >= low) & (out <= high)]])
+    return kept[:count]
+
+
+#: A length range that keeps less of its distribution than this is refused (engine.spec): drawing
+#: would take over 1,000 draws a fibre, and the range, not the distribution, would set the lengths.
+MIN_LENGTH_FRACTION_IN_RANGE = 1e-3
+
+
+def _lognormal_parameters(distribution):
+    """(mu, sigma) of log L for a lognormal of the given mean and std of L itself."""
+    s2 = math.log(1.0 + (distribution.std / distribution.mean) ** 2)
+    return math.log(distribution.mean) - 0.5 * s2, math.sqrt(s2)
+
+
+def length_fraction_in_range(distribution):
+    """The fraction of a length distribution (``engine.spec.LengthSpec`` variants, not fixed) that lies
+    within its [min, max]: the normal's or lognormal's probability there, or the table's weight."""
+    low, high = distribution.min, distribution.max
+    if distribution.kind == "table":
+        lengths = np.asarray(distribution.lengths, dtype=float)
+        weights = np.asarray(distribution.weights, dtype=float)
+        return float(weights[(lengths >= low) & (lengths <= high)].sum() / weights.sum())
+    if distribution.kind == "normal":
+        centre, spread, low_x, high_x = distribution.mean, distribution.std, low, high
+    else:
+        centre, spread = _lognormal_parameters(distribution)
+        low_x, high_x = math.log(low), math.log(high)
+    if spread == 0.0:
+        return 1.0 if low_x <= centre <= high_x else 0.0
+
+    def below(x):       # the normal's cumulative distribution
+        return 0.5 * math.erfc((centre - x) / (spread * math.sqrt(2.0)))
+    return below(high_x) - below(low_x)
 
 
 def first_direction(orientation, rng):

@@ -110,14 +110,27 @@ class ExplicitNetwork(_Strict):
 
 
 class _Length(_Strict):
-    min: float = Field(36e-6, gt=0, description="shortest fibre kept, m (draws below are clipped)")
-    max: float = Field(10e-3, gt=0, description="longest fibre kept, m (draws above are clipped)")
+    min: float = Field(36e-6, gt=0, description="shortest fibre kept, m: a draw below is drawn again")
+    max: float = Field(10e-3, gt=0, description="longest fibre kept, m: a draw above is drawn again")
 
     @model_validator(mode="after")
     def _min_not_above_max(self):
         if self.min > self.max:
             raise ValueError(f"min: {self.min:g} m is above max = {self.max:g} m")
         return self
+
+
+def _range_holds_the_distribution(length):
+    """A normal or lognormal whose [min, max] keeps under MIN_LENGTH_FRACTION_IN_RANGE of it is refused:
+    its draws would be set by the range, not the distribution (engine.network.draw_lengths)."""
+    from .network import MIN_LENGTH_FRACTION_IN_RANGE, length_fraction_in_range
+
+    fraction = length_fraction_in_range(length)
+    if not fraction >= MIN_LENGTH_FRACTION_IN_RANGE:
+        raise ValueError(f"only {fraction:.3g} of this {length.kind} distribution (mean {length.mean:g} m, std "
+                         f"{length.std:g} m) lies within [min, max] = [{length.min:g}, {length.max:g}] m, "
+                         f"where its draws are kept; at least {MIN_LENGTH_FRACTION_IN_RANGE:g} must")
+    return length
 
 
 class FixedLength(_Strict):
@@ -130,11 +143,19 @@ class NormalLength(_Length):
     mean: float = Field(gt=0, le=0.1, description="mean fibre length, m")
     std: float = Field(ge=0, description="standard deviation, m")
 
+    @model_validator(mode="after")
+    def _range(self):
+        return _range_holds_the_distribution(self)
+
 
 class LognormalLength(_Length):
     kind: Literal["lognormal"] = "lognormal"
     mean: float = Field(gt=0, le=0.1, description="mean of the length (not of its log), m")
     std: float = Field(ge=0, description="standard deviation of the length, m")
+
+    @model_validator(mode="after")
+    def _range(self):
+        return _range_holds_the_distribution(self)
 
 
 class TableLength(_Length):
@@ -149,7 +170,18 @@ class TableLength(_Length):
                              f"one weight per length")
         if sum(self.weights) <= 0:
             raise ValueError("weights: must not all be zero (they are the lengths' relative frequencies)")
+        if not self.kept_lengths:
+            raise ValueError(f"lengths: no entry lies within [min, max] = [{self.min:g}, {self.max:g}] m, the "
+                             f"lengths a draw keeps")
+        if sum(w for l, w in zip(self.lengths, self.weights) if self.min <= l <= self.max) <= 0:
+            raise ValueError(f"weights: the entries within [min, max] = [{self.min:g}, {self.max:g}] m all "
+                             f"weigh zero")
         return self
+
+    @property
+    def kept_lengths(self):
+        """The entries within [min, max]: the lengths a draw can give (engine.network.draw_lengths)."""
+        return [length for length in self.lengths if self.min <= length <= self.max]
 
 
 class ShapeSpec(_Strict):
@@ -473,7 +505,7 @@ class Spec(_Strict):
             if length.kind == "fixed":
                 where, longest = "network.fibres.length.value", length.value
             elif length.kind == "table":
-                where, longest = "network.fibres.length.lengths", min(max(length.lengths), length.max)
+                where, longest = "network.fibres.length.lengths", max(length.kept_lengths)
             else:
                 where, longest = "network.fibres.length.max", length.max
             if longest / d < 1.5:
@@ -570,12 +602,12 @@ class Spec(_Strict):
             return sum(len(f.centres) for f in net.fibres)
         if net.kind == "generated":
             length = net.fibres.length
-            longest = length.value if length.kind == "fixed" else min(
-                length.max, max(length.lengths) if length.kind == "table" else length.max)
+            d = self.material.diameter
             if length.kind == "fixed":
-                return net.fibres.count * max(int(round(longest / self.material.diameter)), 2)
-            mean = length.mean if length.kind != "table" else max(length.lengths)
-            return net.fibres.count * max(int(round(min(mean, longest) / self.material.diameter)), 2)
+                return net.fibres.count * max(int(round(length.value / d)), 2)
+            if length.kind == "table":      # (an upper bound: every fibre as long as the longest entry)
+                return net.fibres.count * max(int(round(max(length.kept_lengths) / d)), 2)
+            return net.fibres.count * max(int(round(min(max(length.mean, length.min), length.max) / d)), 2)
         return None
 
 

@@ -26,6 +26,67 @@ def test_length_distributions_have_the_requested_moments():
     assert list(spheres_per_fibre([0.5e-3, 2e-3, 1e-6], D)) == [28, 111, 2]
 
 
+def test_a_length_range_truncates_the_distribution_instead_of_piling_its_tails_at_the_ends():
+    """Draws outside [min, max] are drawn again: the lengths follow the distribution conditioned on the
+    range. Their mean is the truncated distribution's, in closed form (Johnson, Kotz & Balakrishnan,
+    Continuous Univariate Distributions vol. 1, 2nd ed., Eq. 13.134 for the normal, and for the
+    lognormal E[L; a < L < b] = exp(mu + s^2/2) [Phi((ln b - mu - s^2)/s) - Phi((ln a - mu - s^2)/s)],
+    ch. 14), within 1 % (the standard error of 20,000 draws is under 0.3 % here); no draw sits at
+    either end, where clipping put 6.4 % of examples/thesis_compression.json's fibres at its max; and
+    the fraction of each distribution in its range is scipy's."""
+    from scipy.stats import lognorm, norm
+
+    from engine.network import length_fraction_in_range
+
+    rng = np.random.default_rng(1)
+    Phi = norm.cdf
+    normal = NormalLength(mean=1e-3, std=0.4e-3, min=0.5e-3, max=1.2e-3)
+    a, b = (normal.min - normal.mean) / normal.std, (normal.max - normal.mean) / normal.std
+    kept = Phi(b) - Phi(a)
+    truncated_mean = normal.mean + normal.std * (norm.pdf(a) - norm.pdf(b)) / kept
+    x = draw_lengths(normal, 20000, rng)
+    assert x.min() > normal.min and x.max() < normal.max
+    assert x.mean() == pytest.approx(truncated_mean, rel=0.01)
+    assert length_fraction_in_range(normal) == pytest.approx(kept, rel=1e-12)
+
+    lognormal = LognormalLength(mean=0.8e-3, std=0.3e-3, min=0.2e-3, max=1.3e-3)     # thesis_compression.json
+    s = math.sqrt(math.log(1 + (lognormal.std / lognormal.mean) ** 2))
+    mu = math.log(lognormal.mean) - s * s / 2
+    la, lb = math.log(lognormal.min), math.log(lognormal.max)
+    kept = Phi((lb - mu) / s) - Phi((la - mu) / s)
+    truncated_mean = math.exp(mu + s * s / 2) * (Phi((lb - mu - s * s) / s) - Phi((la - mu - s * s) / s)) / kept
+    x = draw_lengths(lognormal, 20000, rng)
+    assert x.min() > lognormal.min and x.max() < lognormal.max
+    assert x.mean() == pytest.approx(truncated_mean, rel=0.01)
+    scipy_kept = lognorm.cdf(lognormal.max, s, scale=math.exp(mu)) - lognorm.cdf(lognormal.min, s, scale=math.exp(mu))
+    assert length_fraction_in_range(lognormal) == pytest.approx(scipy_kept, rel=1e-9)
+    assert 1 - kept == pytest.approx(0.065, abs=0.005)       # what clipping had piled at the ends
+
+    table = TableLength(lengths=[0.5e-3, 2e-3, 5e-3], weights=[3, 1, 1], max=3e-3)
+    x = draw_lengths(table, 20000, rng)
+    assert set(np.unique(x)) == {0.5e-3, 2e-3}
+    assert np.mean(x == 0.5e-3) == pytest.approx(0.75, abs=0.01)
+    assert length_fraction_in_range(table) == pytest.approx(0.8)
+
+
+def test_a_length_range_that_keeps_almost_none_of_its_distribution_is_refused():
+    """Under MIN_LENGTH_FRACTION_IN_RANGE (1e-3) of the distribution in [min, max] (here a normal of
+    mean 1 mm, std 0.1 mm kept between 1.4 and 2 mm: 3.2e-5) the range, not the distribution, would set
+    the lengths, after over 1,000 draws a fibre: refused at the distribution, naming the fraction.
+    A table with no entry in range, or none of weight, is refused at its lengths or weights."""
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match=r"only 3.17e-05 of this normal distribution .* at least 0.001"):
+        NormalLength(mean=1e-3, std=0.1e-3, min=1.4e-3, max=2e-3)
+    with pytest.raises(ValidationError, match=r"lognormal distribution"):
+        LognormalLength(mean=1e-3, std=0.1e-3, min=1.5e-3, max=2e-3)
+    with pytest.raises(ValidationError, match=r"lengths: no entry lies within \[min, max\]"):
+        TableLength(lengths=[5e-3, 6e-3], weights=[1, 1], max=3e-3)
+    with pytest.raises(ValidationError, match=r"weights: the entries within \[min, max\] .* all weigh zero"):
+        TableLength(lengths=[1e-3, 5e-3], weights=[0, 1], max=3e-3)
+    NormalLength(mean=1e-3, std=0.0, min=0.5e-3, max=2e-3)      # a degenerate normal in range is taken
+
+
 @pytest.mark.parametrize("orientation, f, g", [
     ({"kind": "isotropic"}, math.pi / 4, 0.5),
     ({"kind": "planar", "tilt": 0.0}, 2 / math.pi, 2 / math.pi),
