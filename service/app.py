@@ -12,6 +12,7 @@ import json
 import math
 import os
 import re
+from typing import Annotated
 
 import h5py
 from fastapi import Depends, FastAPI, Header, HTTPException, Query, Request
@@ -20,17 +21,22 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response, StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from sqlalchemy import func, select
+from sqlalchemy.orm import defer
 
 from engine.spec import ECHO_LIMIT_CHARS, Spec, field_errors, json_safe
 
-from .catalog import ACTIVE, METRICS, STATUSES, Catalog, Job, Sweep, indexed_fields, now
+from .catalog import ACTIVE, METRICS, STATUSES, Catalog, Job, JobTag, Sweep, indexed_fields, now, tag_rows
 from .settings import Settings
+
+
+#: A job's label, filterable with GET /jobs?tag=.
+Tag = Annotated[str, Field(min_length=1, max_length=200)]
 
 
 class JobRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
     spec: Spec
-    tags: list[str] = Field([], max_length=20, description="free labels to filter by")
+    tags: list[Tag] = Field([], max_length=20, description="free labels to filter by, 1-200 characters each")
 
 
 class SweepRequest(BaseModel):
@@ -38,7 +44,7 @@ class SweepRequest(BaseModel):
     base: dict = Field(description="a spec (JSON) that each combination starts from")
     parameters: dict[str, list] = Field(description="dotted spec path -> values; one job per combination",
                                         min_length=1)
-    tags: list[str] = Field([], max_length=20)
+    tags: list[Tag] = Field([], max_length=20, description="labels of every job of the sweep")
 
 
 def _iso(t):
@@ -196,8 +202,8 @@ def create_app(settings: Settings | None = None, dispatcher=None):
             raise HTTPException(429, f"{active} jobs queued or running; the quota is {settings.max_queued_per_user}")
 
     def new_job(session, owner, spec, tags, **extra):
-        job = Job(owner_id=owner.id, spec=json.loads(spec.model_dump_json()), tags=tags, **indexed_fields(spec),
-                  **extra)
+        job = Job(owner_id=owner.id, spec=json.loads(spec.model_dump_json()), tags=tags, tag_rows=tag_rows(tags),
+                  **indexed_fields(spec), **extra)
         session.add(job)
         return job
 
@@ -243,6 +249,8 @@ def create_app(settings: Settings | None = None, dispatcher=None):
                 raise HTTPException(422, [{"loc": ["query", "status"], "input": st, "msg": f"one of {STATUSES}"}])
         if status:
             q = q.where(Job.status.in_(status))
+        if tag is not None:
+            q = q.where(Job.id.in_(select(JobTag.job_id).where(JobTag.tag == tag)))
         for name, value, op in (("created_after", created_after, "ge"), ("created_before", created_before, "le")):
             if value is not None:
                 try:
@@ -286,11 +294,11 @@ def create_app(settings: Settings | None = None, dispatcher=None):
         column = getattr(Job, key)
         q = q.order_by(column.desc() if sort.startswith("-") else column.asc(), Job.id)
         with catalog.session() as s:
-            jobs = s.scalars(q).all()
-            if tag is not None:
-                jobs = [j for j in jobs if tag in (j.tags or [])]
-            total = len(jobs)
-            page = jobs[offset:offset + limit]
+            # The filters, the count and the page are SQL: a page reads its rows only, and not their
+            # specs and summaries, which its documents do not show.
+            total = s.scalar(select(func.count()).select_from(q.order_by(None).subquery()))
+            page = s.scalars(q.options(defer(Job.spec), defer(Job.summary), defer(Job.sweep_values))
+                             .limit(limit).offset(offset)).all()
             items = []
             for j in page:
                 doc = status_document(j)

@@ -10,7 +10,8 @@ import uuid
 
 from sqlalchemy import (JSON, Boolean, DateTime, Float, ForeignKey, Integer, String, Text,
                         UniqueConstraint, create_engine, event, inspect, select, text, update)
-from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, sessionmaker
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship, sessionmaker
 
 STATUSES = ("accepted", "running", "successful", "failed", "dismissed")
 ACTIVE = ("accepted", "running")
@@ -60,7 +61,9 @@ class Job(Base):
     sweep_id: Mapped[str | None] = mapped_column(ForeignKey("sweeps.id"), nullable=True, index=True)
     sweep_values: Mapped[dict | None] = mapped_column(JSON, nullable=True)
     spec: Mapped[dict] = mapped_column(JSON)
+    #: The tags as given, in order, for the job's document; ``tag_rows`` indexes them for filtering.
     tags: Mapped[list] = mapped_column(JSON, default=list)
+    tag_rows: Mapped[list["JobTag"]] = relationship(cascade="all, delete-orphan")
     status: Mapped[str] = mapped_column(String(16), default="accepted", index=True)
     progress: Mapped[float] = mapped_column(Float, default=0.0)
     stage: Mapped[str | None] = mapped_column(String(200), nullable=True)
@@ -97,6 +100,20 @@ class Job(Base):
     deposited_sphere_contacts_per_fibre: Mapped[float | None] = mapped_column(Float, nullable=True)
 
 
+class JobTag(Base):
+    """One tag of one job: what ``GET /jobs?tag=`` filters by in SQL. (Filtering the JSON list instead
+    meant reading every job of the user to serve one page: 1.8-2.0 s a page at 5,000 jobs on SQLite.)
+    Added 2026-12-21; a catalog made before gets it filled from its jobs' tags when it is opened."""
+    __tablename__ = "job_tags"
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id"), primary_key=True)
+    tag: Mapped[str] = mapped_column(Text, primary_key=True, index=True)
+
+
+def tag_rows(tags):
+    """The JobTag rows of a job's tags (each tag once)."""
+    return [JobTag(tag=tag) for tag in dict.fromkeys(tags)]
+
+
 def _set_wal(dbapi_connection, wait_s=30.0):
     """Put an SQLite catalog in WAL mode. The switch needs the database to itself for a moment, and
     SQLite answers "database is locked" at once, without its busy timeout, when another connection
@@ -130,8 +147,11 @@ class Catalog:
             @event.listens_for(self.engine, "connect")
             def _wal(dbapi_connection, record):
                 _set_wal(dbapi_connection)   # readers do not block the worker's writes
-        Base.metadata.create_all(self.engine)
+        tags_indexed = inspect(self.engine).has_table(JobTag.__tablename__)
+        _create_tables(self.engine)
         upgrade_schema(self.engine)
+        if not tags_indexed:
+            _backfill_tags(self.engine)
         self.session = sessionmaker(self.engine, expire_on_commit=False)
 
     def add_user(self, name):
@@ -158,6 +178,22 @@ class Catalog:
                 user = User(name="local", token_hash=hash_token(secrets.token_urlsafe(32)))
                 s.add(user)
             return user
+
+
+def _create_tables(engine, tries=5):
+    """``create_all``, where other processes (API, workers starting together) may be making the same
+    tables: one whose CREATE TABLE another beat ("table job_tags already exists", seen when six processes
+    opened a catalog made before that table) tries again, and every table is there at the end."""
+    for attempt in range(tries):
+        try:
+            Base.metadata.create_all(engine)
+            return
+        except Exception:
+            missing = set(Base.metadata.tables) - set(inspect(engine).get_table_names())
+            if not missing:
+                return
+            if attempt == tries - 1:
+                raise
 
 
 def metric_value(summary, name):
@@ -216,6 +252,29 @@ def _backfill_metrics(engine, names, batch=500):
                 values = {n: v for n in names if (v := metric_value(summary, n)) is not None}
                 if values:
                     conn.execute(update(Job).where(Job.id == job_id).values(**values))
+
+
+def _backfill_tags(engine, batch=500, tries=5):
+    """The job_tags rows of a catalog made before that table, from its jobs' tag lists. Other processes
+    may be filling it at the same time, or adding new jobs' rows (an API that found the table made):
+    rows already there are left alone, and a batch whose rows another transaction wrote first is tried
+    again, so every job's tags are there once at the end."""
+    for attempt in range(tries):
+        try:
+            with engine.begin() as conn:
+                ids = conn.scalars(select(Job.id).order_by(Job.id)).all()
+                for at in range(0, len(ids), batch):
+                    some = ids[at:at + batch]
+                    have = set(conn.execute(select(JobTag.job_id, JobTag.tag).where(JobTag.job_id.in_(some))).all())
+                    rows = conn.execute(select(Job.id, Job.tags).where(Job.id.in_(some))).all()
+                    values = [{"job_id": job_id, "tag": tag} for job_id, tags in rows
+                              for tag in dict.fromkeys(tags or []) if (job_id, tag) not in have]
+                    if values:
+                        conn.execute(JobTag.__table__.insert(), values)
+            return
+        except IntegrityError:
+            if attempt == tries - 1:
+                raise
 
 
 def indexed_fields(spec):

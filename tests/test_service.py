@@ -939,6 +939,82 @@ def test_processes_that_open_an_old_catalog_at_once_all_upgrade_it(database_url)
     engine.dispose()
 
 
+def test_listing_filters_by_tag_counts_and_pages_in_the_database(database_url, tmp_path):
+    """GET /jobs filters, counts and pages in SQL, tags through the job_tags table: it read every job of
+    the user to serve one page (1.8-2.0 s a page at 5,000 jobs on SQLite, 51-77 ms since;
+    benchmarks/catalog_list.py). The pages of a sort cover every job once; a job's tags read as given
+    (a repeated tag too) and it is found once by each; a tag must be 1-200 characters."""
+    settings = Settings(data_dir=str(tmp_path / "data"), database_url=database_url, broker_url="",
+                        max_queued_per_user=20)
+    client = TestClient(create_app(settings))
+    h = _auth(client.app.state.catalog.add_user("alice"))
+    tags = [["even", "all"] if k % 2 == 0 else ["odd", "all", "odd"] for k in range(7)]
+    ids = [client.post("/jobs", json={"spec": FAST, "tags": t}, headers=h).json()["jobID"] for t in tags]
+
+    def listed(**params):
+        return client.get("/jobs", headers=h, params=params).json()
+
+    assert [listed(tag=t)["total"] for t in ("even", "odd", "all", "none")] == [4, 3, 7, 0]
+    odd = listed(tag="odd")["jobs"]
+    assert sorted(j["jobID"] for j in odd) == sorted(ids[1::2]) and odd[0]["tags"] == ["odd", "all", "odd"]
+    pages = [listed(sort="created", limit=2, offset=k) for k in range(0, 8, 2)]
+    assert [p["total"] for p in pages] == [7] * 4 and [len(p["jobs"]) for p in pages] == [2, 2, 2, 1]
+    assert [j["jobID"] for p in pages for j in p["jobs"]] == ids
+    newest_even = listed(tag="even", status="accepted", sort="-created", limit=1)
+    assert newest_even["total"] == 4 and [j["jobID"] for j in newest_even["jobs"]] == [ids[6]]
+    for bad, words in (([""], "at least 1 character"), (["x" * 201], "at most 200 characters")):
+        r = client.post("/jobs", json={"spec": FAST, "tags": bad}, headers=h)
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "tags", 0], r.json()
+        assert words in r.json()["detail"][0]["msg"]
+    client.app.state.catalog.engine.dispose()
+
+
+def test_a_catalog_made_before_the_tag_table_gets_it_filled_from_its_jobs_tags(database_url, tmp_path):
+    """A catalog made before job_tags (here: today's schema with that table dropped) opened by six
+    processes at once: every one opens it, and the table holds each job's tags once (the backfills
+    race; the one that commits first fills it), so GET /jobs?tag= finds the old jobs."""
+    import multiprocessing
+
+    import sqlalchemy as sa
+    from sqlalchemy.orm import Session
+
+    from service.catalog import Base, Job, JobTag, User
+
+    engine = sa.create_engine(database_url)
+    Base.metadata.create_all(engine)
+    with Session(engine) as s, s.begin():
+        user = User(name="old", token_hash="0" * 64)
+        s.add(user)
+        s.flush()
+        for k in range(520):             # more than one backfill batch (500)
+            s.add(Job(id=f"old-{k:04d}", owner_id=user.id, spec={}, tags=["a", "a"] if k % 2 else []))
+        s.add(Job(id="b", owner_id=user.id, spec={}, tags=["b", "a"]))
+    JobTag.__table__.drop(engine)
+    engine.dispose()
+    ctx = multiprocessing.get_context("fork")
+    barrier, results = ctx.Barrier(6), ctx.Queue()
+    processes = [ctx.Process(target=_open_catalog, args=(database_url, barrier, results)) for _ in range(6)]
+    for p in processes:
+        p.start()
+    outcomes = [results.get(timeout=120) for _ in processes]
+    for p in processes:
+        p.join(timeout=60)
+    assert outcomes == ["ok"] * 6
+    catalog = Catalog(database_url)
+    with catalog.session() as s:
+        rows = s.execute(sa.select(JobTag.job_id, JobTag.tag)).all()
+        token = catalog.add_user("reader")
+        s.execute(sa.update(Job).values(owner_id=catalog.user_for_token(token).id))
+        s.commit()
+    assert sorted(rows) == sorted([(f"old-{k:04d}", "a") for k in range(1, 520, 2)] + [("b", "a"), ("b", "b")])
+    catalog.engine.dispose()
+    client = TestClient(create_app(Settings(data_dir=str(tmp_path / "data"), database_url=database_url,
+                                            broker_url="")))
+    assert client.get("/jobs", headers=_auth(token), params={"tag": "a"}).json()["total"] == 261
+    assert [j["jobID"] for j in client.get("/jobs", headers=_auth(token), params={"tag": "b"}).json()["jobs"]] == ["b"]
+    client.app.state.catalog.engine.dispose()
+
+
 def test_the_submit_and_demo_bar_shows_the_job_s_own_eta(capsys):
     """`fibredem submit --wait` and `fibredem demo` follow a job by polling it: the time left they show
     is the job's ``eta_s`` (the worker's pace of this attempt), "?" while it has none, not tqdm's
