@@ -94,6 +94,38 @@ def length_fraction_in_range(distribution):
     return below(high_x) - below(low_x)
 
 
+def mean_length(distribution):
+    """The mean fibre length (m) that ``draw_lengths`` draws from: a fixed length; a table's kept entries
+    at their weights; the normal or lognormal truncated to [min, max], in closed form (Johnson, Kotz &
+    Balakrishnan, Continuous Univariate Distributions vol. 1, 2nd ed.: Eq. 13.134 for the normal; for the
+    lognormal E[L | a < L < b] = exp(mu + s^2/2) [Phi((ln b - mu - s^2)/s) - Phi((ln a - mu - s^2)/s)]
+    / [Phi((ln b - mu)/s) - Phi((ln a - mu)/s)], ch. 14)."""
+    kind = distribution.kind
+    if kind == "fixed":
+        return float(distribution.value)
+    low, high = distribution.min, distribution.max
+    if kind == "table":
+        lengths = np.asarray(distribution.lengths, dtype=float)
+        w = np.where((lengths >= low) & (lengths <= high), np.asarray(distribution.weights, dtype=float), 0.0)
+        return float(np.sum(w * lengths) / np.sum(w))
+
+    def below(x):       # the standard normal's cumulative distribution
+        return 0.5 * math.erfc(-x / math.sqrt(2.0))
+    if kind == "normal":
+        m, s = distribution.mean, distribution.std
+        if s == 0.0:
+            return float(m)
+        a, b = (low - m) / s, (high - m) / s
+        density = lambda x: math.exp(-0.5 * x * x) / math.sqrt(2.0 * math.pi)     # noqa: E731
+        return m + s * (density(a) - density(b)) / (below(b) - below(a))
+    mu, s = _lognormal_parameters(distribution)
+    if s == 0.0:
+        return float(distribution.mean)
+    la, lb = math.log(low), math.log(high)
+    kept = below((lb - mu) / s) - below((la - mu) / s)
+    return math.exp(mu + 0.5 * s * s) * (below((lb - mu - s * s) / s) - below((la - mu - s * s) / s)) / kept
+
+
 def first_direction(orientation, rng):
     """Unit direction of a fibre's first segment drawn from an orientation spec (``_first_direction``)."""
     return _first_direction(rng, orientation.kind == "isotropic", float(getattr(orientation, "tilt", 0.0)))

@@ -597,17 +597,13 @@ class Spec(_Strict):
     def sphere_count(self):
         """Spheres of the network; for a length distribution an estimate from its mean length (the drawn
         network is checked against numerics.max_spheres again when it is built); None for a result file."""
+        from .network import mean_length
+
         net = self.network
         if net.kind == "explicit":
             return sum(len(f.centres) for f in net.fibres)
         if net.kind == "generated":
-            length = net.fibres.length
-            d = self.material.diameter
-            if length.kind == "fixed":
-                return net.fibres.count * max(int(round(length.value / d)), 2)
-            if length.kind == "table":      # (an upper bound: every fibre as long as the longest entry)
-                return net.fibres.count * max(int(round(max(length.kept_lengths) / d)), 2)
-            return net.fibres.count * max(int(round(min(max(length.mean, length.min), length.max) / d)), 2)
+            return net.fibres.count * max(int(round(mean_length(net.fibres.length) / self.material.diameter)), 2)
         return None
 
 

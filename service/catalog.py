@@ -279,15 +279,15 @@ def _backfill_tags(engine, batch=500, tries=5):
 
 def indexed_fields(spec):
     """Spec columns of a job from its validated spec."""
+    from engine.network import mean_length
+
     net = spec.network
     out = {"spheres": spec.sphere_count(), "friction": spec.material.friction, "adhesion": False,
            "fibre_count": None, "fibre_length_m": None}
     if net.kind == "generated":
         length = net.fibres.length
         out["fibre_count"] = net.fibres.count
-        out["fibre_length_m"] = length.value if length.kind == "fixed" else (
-            length.mean if length.kind != "table" else
-            sum(a * w for a, w in zip(length.lengths, length.weights)) / sum(length.weights))
+        out["fibre_length_m"] = mean_length(length)      # (of the distribution as [min, max] truncates it)
     elif net.kind == "explicit":
         out["fibre_count"] = len(net.fibres)
         out["fibre_length_m"] = sum(len(f.centres) for f in net.fibres) * spec.material.diameter / len(net.fibres)

@@ -36,7 +36,7 @@ def test_a_length_range_truncates_the_distribution_instead_of_piling_its_tails_a
     the fraction of each distribution in its range is scipy's."""
     from scipy.stats import lognorm, norm
 
-    from engine.network import length_fraction_in_range
+    from engine.network import length_fraction_in_range, mean_length
 
     rng = np.random.default_rng(1)
     Phi = norm.cdf
@@ -47,6 +47,7 @@ def test_a_length_range_truncates_the_distribution_instead_of_piling_its_tails_a
     x = draw_lengths(normal, 20000, rng)
     assert x.min() > normal.min and x.max() < normal.max
     assert x.mean() == pytest.approx(truncated_mean, rel=0.01)
+    assert mean_length(normal) == pytest.approx(truncated_mean, rel=1e-12)
     assert length_fraction_in_range(normal) == pytest.approx(kept, rel=1e-12)
 
     lognormal = LognormalLength(mean=0.8e-3, std=0.3e-3, min=0.2e-3, max=1.3e-3)     # thesis_compression.json
@@ -58,6 +59,8 @@ def test_a_length_range_truncates_the_distribution_instead_of_piling_its_tails_a
     x = draw_lengths(lognormal, 20000, rng)
     assert x.min() > lognormal.min and x.max() < lognormal.max
     assert x.mean() == pytest.approx(truncated_mean, rel=0.01)
+    assert mean_length(lognormal) == pytest.approx(truncated_mean, rel=1e-12)
+    assert mean_length(LognormalLength(mean=0.8e-3, std=0.3e-3)) == pytest.approx(0.8e-3, rel=1e-3)  # barely cut
     scipy_kept = lognorm.cdf(lognormal.max, s, scale=math.exp(mu)) - lognorm.cdf(lognormal.min, s, scale=math.exp(mu))
     assert length_fraction_in_range(lognormal) == pytest.approx(scipy_kept, rel=1e-9)
     assert 1 - kept == pytest.approx(0.065, abs=0.005)       # what clipping had piled at the ends
@@ -67,6 +70,7 @@ def test_a_length_range_truncates_the_distribution_instead_of_piling_its_tails_a
     assert set(np.unique(x)) == {0.5e-3, 2e-3}
     assert np.mean(x == 0.5e-3) == pytest.approx(0.75, abs=0.01)
     assert length_fraction_in_range(table) == pytest.approx(0.8)
+    assert mean_length(table) == pytest.approx((3 * 0.5e-3 + 2e-3) / 4)
 
 
 def test_a_length_range_that_keeps_almost_none_of_its_distribution_is_refused():
