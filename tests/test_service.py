@@ -840,30 +840,41 @@ def test_service_commands_refuse_a_bad_argument_in_one_line(tmp_path):
     assert Catalog(env["FIBREDEM_DATABASE_URL"]).user_for_token(first.stdout.strip()).name == "alice"
 
 
-def test_a_catalog_made_before_a_metric_column_gains_it_with_the_values_its_summaries_hold(database_url):
-    """A database made by an earlier version (here: today's schema with the two sphere-contact metric
-    columns dropped again) opens: the columns are added, filled from each finished job's stored
-    summary, and can be filtered on; a job without a summary keeps NULL."""
+def _catalog_of_jobs(database_url, jobs):
+    """An engine on a catalog of today's schema holding the given jobs (Job keyword arguments) of one
+    user, "old", for a test to take parts of the schema away from."""
     import sqlalchemy as sa
     from sqlalchemy.orm import Session
 
-    from service.catalog import Base, Job, User, upgrade_schema
+    from service.catalog import Base, Job, User
 
-    new = ("final_sphere_contacts_per_fibre", "deposited_sphere_contacts_per_fibre")
     engine = sa.create_engine(database_url)
     Base.metadata.create_all(engine)
     with Session(engine) as s, s.begin():
         user = User(name="old", token_hash="0" * 64)
         s.add(user)
         s.flush()
-        s.add(Job(id="done", owner_id=user.id, spec={}, status="successful",
-                  summary={"settled_svf": 0.04, "deposited_sphere_contacts_per_fibre": 7.25,
-                           "final_sphere_contacts_per_fibre": 31.5}))
-        s.add(Job(id="queued", owner_id=user.id, spec={}))
+        for job in jobs:
+            s.add(Job(owner_id=user.id, spec={}, **job))
+    return engine
+
+
+def test_a_catalog_made_before_a_metric_column_gains_it_with_the_values_its_summaries_hold(database_url):
+    """A database made by an earlier version (here: today's schema with the two sphere-contact metric
+    columns dropped again) opens: the columns are added, filled from each finished job's stored
+    summary, and can be filtered on; a job without a summary keeps NULL."""
+    import sqlalchemy as sa
+
+    from service.catalog import Job, upgrade_schema
+
+    new = ("final_sphere_contacts_per_fibre", "deposited_sphere_contacts_per_fibre")
+    engine = _catalog_of_jobs(database_url, [
+        {"id": "done", "status": "successful", "summary": {"settled_svf": 0.04, "deposited_sphere_contacts_per_fibre": 7.25,
+                                                           "final_sphere_contacts_per_fibre": 31.5}},
+        {"id": "queued"}] + [
         # More finished jobs than one backfill batch reads (500), each with its own value.
-        for k in range(520):
-            s.add(Job(id=f"old-{k:04d}", owner_id=user.id, spec={}, status="successful",
-                      summary={"deposited_sphere_contacts_per_fibre": 1.0 + k / 1000}))
+        {"id": f"old-{k:04d}", "status": "successful", "summary": {"deposited_sphere_contacts_per_fibre": 1.0 + k / 1000}}
+        for k in range(520)])
     with engine.begin() as conn:
         for name in new:
             conn.execute(sa.text(f"ALTER TABLE jobs DROP COLUMN {name}"))
@@ -909,11 +920,25 @@ def _open_catalog(url, barrier, results):
         results.put(repr(e))
 
 
+def _open_catalog_at_once(url, processes):
+    """What each of ``processes`` forked processes that open the catalog at ``url`` at the same moment
+    (an API and workers starting together) got: "ok", or the exception it raised."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("fork")
+    barrier, results = ctx.Barrier(processes), ctx.Queue()
+    started = [ctx.Process(target=_open_catalog, args=(url, barrier, results)) for _ in range(processes)]
+    for p in started:
+        p.start()
+    outcomes = [results.get(timeout=120) for _ in started]
+    for p in started:
+        p.join(timeout=60)
+    return outcomes
+
+
 def test_processes_that_open_an_old_catalog_at_once_all_upgrade_it(database_url):
     """Six processes (an API and workers starting together) open a catalog that lacks the new
     columns at the same moment: the ALTERs race, every process opens it, and the columns are there."""
-    import multiprocessing
-
     import sqlalchemy as sa
 
     from service.catalog import Base
@@ -925,15 +950,7 @@ def test_processes_that_open_an_old_catalog_at_once_all_upgrade_it(database_url)
         for name in new:
             conn.execute(sa.text(f"ALTER TABLE jobs DROP COLUMN {name}"))
     engine.dispose()
-    ctx = multiprocessing.get_context("fork")
-    barrier, results = ctx.Barrier(6), ctx.Queue()
-    processes = [ctx.Process(target=_open_catalog, args=(database_url, barrier, results)) for _ in range(6)]
-    for p in processes:
-        p.start()
-    outcomes = [results.get(timeout=120) for _ in processes]
-    for p in processes:
-        p.join(timeout=60)
-    assert outcomes == ["ok"] * 6
+    assert _open_catalog_at_once(database_url, 6) == ["ok"] * 6
     engine = sa.create_engine(database_url)
     assert set(new) <= {c["name"] for c in sa.inspect(engine).get_columns("jobs")}
     engine.dispose()
@@ -973,33 +990,16 @@ def test_a_catalog_made_before_the_tag_table_gets_it_filled_from_its_jobs_tags(d
     """A catalog made before job_tags (here: today's schema with that table dropped) opened by six
     processes at once: every one opens it, and the table holds each job's tags once (the backfills
     race; the one that commits first fills it), so GET /jobs?tag= finds the old jobs."""
-    import multiprocessing
-
     import sqlalchemy as sa
-    from sqlalchemy.orm import Session
 
-    from service.catalog import Base, Job, JobTag, User
+    from service.catalog import Job, JobTag
 
-    engine = sa.create_engine(database_url)
-    Base.metadata.create_all(engine)
-    with Session(engine) as s, s.begin():
-        user = User(name="old", token_hash="0" * 64)
-        s.add(user)
-        s.flush()
-        for k in range(520):             # more than one backfill batch (500)
-            s.add(Job(id=f"old-{k:04d}", owner_id=user.id, spec={}, tags=["a", "a"] if k % 2 else []))
-        s.add(Job(id="b", owner_id=user.id, spec={}, tags=["b", "a"]))
+    engine = _catalog_of_jobs(database_url, [       # more jobs than one backfill batch (500)
+        {"id": f"old-{k:04d}", "tags": ["a", "a"] if k % 2 else []} for k in range(520)] + [
+        {"id": "b", "tags": ["b", "a"]}])
     JobTag.__table__.drop(engine)
     engine.dispose()
-    ctx = multiprocessing.get_context("fork")
-    barrier, results = ctx.Barrier(6), ctx.Queue()
-    processes = [ctx.Process(target=_open_catalog, args=(database_url, barrier, results)) for _ in range(6)]
-    for p in processes:
-        p.start()
-    outcomes = [results.get(timeout=120) for _ in processes]
-    for p in processes:
-        p.join(timeout=60)
-    assert outcomes == ["ok"] * 6
+    assert _open_catalog_at_once(database_url, 6) == ["ok"] * 6
     catalog = Catalog(database_url)
     with catalog.session() as s:
         rows = s.execute(sa.select(JobTag.job_id, JobTag.tag)).all()
