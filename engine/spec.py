@@ -592,6 +592,61 @@ class Spec(_Strict):
                     f"wall passes the rest test and its rows are recorded as quasi-static (engine.protocol). "
                     f"Set rest_speed to at most {limit:.3g} m/s, or set numerics.quasi_static."
                     f"weight_tolerance (e.g. 0.05)")
+        if self.network.kind == "explicit":
+            out += self._starting_overlap_advice()
+        return out
+
+    def _starting_overlap_advice(self):
+        """Explicit spheres that start overlapping another sphere they are not bonded to, or a wall, by
+        more than numerics.max_overlap_ratio x radius (the overlap guard's limit). Advice, not a refusal:
+        the first steps push them apart with the contact's whole stiffness, which a run may or may not
+        survive (two crossing fibres of the cantilever's: at 0.5 x radius the run went on, at 1 x radius
+        it stopped on the guard at step 13; 2026-12-21)."""
+        from scipy.spatial import cKDTree
+
+        fibres = self.network.fibres
+        centres = np.concatenate([np.asarray(f.centres, dtype=float) for f in fibres])
+        sizes = np.array([len(f.centres) for f in fibres])
+        fibre_of = np.repeat(np.arange(len(fibres)), sizes)
+        first = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        radius = 0.5 * self.material.diameter
+        limit = self.numerics.max_overlap_ratio
+
+        def where(k):
+            return f"network.fibres.{fibre_of[k]}.centres.{k - first[fibre_of[k]]}"
+
+        out = []
+        # A periodic axis wraps (cKDTree's boxsize); a closed one is given a period too wide to wrap.
+        box = np.asarray(self.box.length, dtype=float)
+        low = centres.min(axis=0)
+        span = centres.max(axis=0) - low
+        period = np.where(self.box.periodic, box, span + 8.0 * radius + 1.0)
+        shifted = np.where(self.box.periodic, np.mod(centres, box), centres - low)
+        tree = cKDTree(np.mod(shifted, period), boxsize=period)
+        pairs = tree.query_pairs(2.0 * radius * (1.0 - 0.5 * limit), output_type="ndarray")
+        bonded = (fibre_of[pairs[:, 0]] == fibre_of[pairs[:, 1]]) & (np.abs(pairs[:, 0] - pairs[:, 1]) == 1)
+        pairs = pairs[~bonded]
+        if len(pairs):
+            gaps = centres[pairs[:, 1]] - centres[pairs[:, 0]]
+            gaps -= np.where(self.box.periodic, box * np.round(gaps / box), 0.0)
+            ratios = (2.0 * radius - np.linalg.norm(gaps, axis=1)) / radius
+            worst = int(np.argmax(ratios))
+            i, j = sorted(pairs[worst])
+            more = f", and {len(pairs) - 1} more pair{'s' if len(pairs) > 2 else ''}" if len(pairs) > 1 else ""
+            out.append(f"{where(i)} and {where(j)} start overlapping by {ratios[worst]:.3g} x radius, above "
+                       f"numerics.max_overlap_ratio = {limit:g}{more}: the first steps push them apart with "
+                       f"their contact's whole stiffness, and a run can stop there on the overlap guard. "
+                       f"Move them apart (centres at least {2.0 * radius * (1.0 - 0.5 * limit):.3g} m apart)")
+        for w, wall in enumerate(self.walls):
+            ratios = (radius - (centres - np.asarray(wall.origin, dtype=float)) @ np.asarray(wall.unit_normal)) / radius
+            over = np.flatnonzero(ratios > limit)
+            if len(over):
+                k = int(over[np.argmax(ratios[over])])
+                more = f", and {len(over) - 1} more sphere{'s' if len(over) > 2 else ''}" if len(over) > 1 else ""
+                out.append(f"{where(k)} starts overlapping walls.{w} by {ratios[k]:.3g} x radius, above "
+                           f"numerics.max_overlap_ratio = {limit:g}{more}: the wall pushes it out with its "
+                           f"whole modulus at the first step. Move it at least "
+                           f"{radius * (1.0 - limit):.3g} m in front of the wall's plane")
         return out
 
     def sphere_count(self):

@@ -91,6 +91,51 @@ def test_bad_specs_name_the_field_and_the_limit(tmp_path):
     assert "out of range" in result.stderr and "11 spheres" in result.stderr
 
 
+def test_explicit_spheres_that_start_overlapping_are_advised_not_refused(tmp_path):
+    """An explicit sphere that starts overlapping another it is not bonded to (across a periodic side
+    too), or a wall, by more than numerics.max_overlap_ratio x radius is named in an advice, with the
+    overlap: a run may survive it (a fibre crossing the cantilever's at 0.5 x radius ran on) or stop on
+    the guard at once (at 1 x radius, at step 13). Bonded neighbours, closer than 2 radii along a fibre
+    of spacing 0.9 D, are not overlaps."""
+    D = 18e-6
+    base = json.loads((ROOT / "examples" / "cantilever.json").read_text())
+    base["network"]["fibres"][0]["constraints"] = []
+    assert Spec.model_validate(base).advisories() == []
+
+    def crossing(ratio):       # a fibre along y over sphere 5 of the cantilever, overlapping by ratio x R
+        doc = json.loads(json.dumps(base))
+        z = D * (1 - ratio / 2)
+        doc["network"]["fibres"].append({"centres": [[5 * D, (k - 2) * D, z] for k in range(5)]})
+        return Spec.model_validate(doc)
+
+    (advice,) = crossing(0.5).advisories()
+    assert advice.startswith("network.fibres.0.centres.5 and network.fibres.1.centres.2 start overlapping by "
+                             "0.5 x radius, above numerics.max_overlap_ratio = 0.1:"), advice
+    assert crossing(0.05).advisories() == []
+    close = json.loads(json.dumps(base))
+    close["network"]["fibres"][0]["centres"] = [[0.9 * D * k, 0.0, 0.0] for k in range(11)]
+    assert Spec.model_validate(close).advisories() == []
+
+    wrapped = {"box": {"length": [1e-3, 1e-3, 1e-3], "periodic": [True, True, False]}, "body": {"gravity": [0, 0, 0]},
+               "network": {"kind": "explicit", "fibres": [
+                   {"centres": [[0.2 * D, 5e-4, 5e-4], [0.2 * D, 5e-4 + D, 5e-4]]},
+                   {"centres": [[1e-3 - 0.6 * D, 5e-4, 5e-4], [1e-3 - 0.6 * D, 5e-4 + D, 5e-4]]}]},
+               "protocol": [{"kind": "run", "steps": 1}]}
+    (advice,) = Spec.model_validate(wrapped).advisories()
+    assert advice.startswith("network.fibres.0.centres.0 and network.fibres.1.centres.0 start overlapping by "
+                             "0.4 x radius") and ", and 1 more pair:" in advice, advice
+
+    on_wall = json.loads(json.dumps(base))
+    on_wall["walls"] = [{"origin": [0.0, 0.0, -0.5 * 9e-6], "normal": [0.0, 0.0, 1.0]}]
+    (advice,) = Spec.model_validate(on_wall).advisories()
+    assert advice.startswith("network.fibres.0.centres.") and "starts overlapping walls.0 by 0.5 x radius" in advice
+    assert "and 10 more spheres" in advice
+    path = tmp_path / "on_wall.json"
+    path.write_text(json.dumps(on_wall))
+    shown = _cli("validate", str(path))
+    assert shown.returncode == 0 and f"advice: {advice}" in shown.stdout
+
+
 def test_a_dt_above_the_stable_limit_is_refused_by_the_cli(tmp_path):
     spec = json.loads((ROOT / "examples" / "cantilever.json").read_text())
     spec["numerics"] = {"dt": 1e-7}
