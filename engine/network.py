@@ -40,9 +40,8 @@ def draw_lengths(distribution, count, rng):
         return np.full(count, distribution.value)
     low, high = distribution.min, distribution.max
     if kind == "table":
-        lengths = np.asarray(distribution.lengths, dtype=float)
-        w = np.where((lengths >= low) & (lengths <= high), np.asarray(distribution.weights, dtype=float), 0.0)
-        return rng.choice(lengths, size=count, p=w / w.sum())
+        lengths, weights = _kept_table(distribution)
+        return rng.choice(lengths, size=count, p=weights / weights.sum())
     if kind not in ("normal", "lognormal"):
         raise ValueError(f"unknown length distribution {kind!r}")
     fraction = length_fraction_in_range(distribution)
@@ -67,6 +66,17 @@ def draw_lengths(distribution, count, rng):
 MIN_LENGTH_FRACTION_IN_RANGE = 1e-3
 
 
+def _kept_table(distribution):
+    """(lengths, weights) of a table, the weights of entries outside [min, max] set to zero."""
+    lengths = np.asarray(distribution.lengths, dtype=float)
+    kept = (lengths >= distribution.min) & (lengths <= distribution.max)
+    return lengths, np.where(kept, np.asarray(distribution.weights, dtype=float), 0.0)
+
+
+def _standard_normal_cdf(x):
+    return 0.5 * math.erfc(-x / math.sqrt(2.0))
+
+
 def _lognormal_parameters(distribution):
     """(mu, sigma) of log L for a lognormal of the given mean and std of L itself."""
     s2 = math.log(1.0 + (distribution.std / distribution.mean) ** 2)
@@ -78,9 +88,8 @@ def length_fraction_in_range(distribution):
     within its [min, max]: the normal's or lognormal's probability there, or the table's weight."""
     low, high = distribution.min, distribution.max
     if distribution.kind == "table":
-        lengths = np.asarray(distribution.lengths, dtype=float)
-        weights = np.asarray(distribution.weights, dtype=float)
-        return float(weights[(lengths >= low) & (lengths <= high)].sum() / weights.sum())
+        _, weights = _kept_table(distribution)
+        return float(weights.sum() / np.sum(distribution.weights))
     if distribution.kind == "normal":
         centre, spread, low_x, high_x = distribution.mean, distribution.std, low, high
     else:
@@ -88,10 +97,7 @@ def length_fraction_in_range(distribution):
         low_x, high_x = math.log(low), math.log(high)
     if spread == 0.0:
         return 1.0 if low_x <= centre <= high_x else 0.0
-
-    def below(x):       # the normal's cumulative distribution
-        return 0.5 * math.erfc((centre - x) / (spread * math.sqrt(2.0)))
-    return below(high_x) - below(low_x)
+    return _standard_normal_cdf((high_x - centre) / spread) - _standard_normal_cdf((low_x - centre) / spread)
 
 
 def mean_length(distribution):
@@ -105,12 +111,9 @@ def mean_length(distribution):
         return float(distribution.value)
     low, high = distribution.min, distribution.max
     if kind == "table":
-        lengths = np.asarray(distribution.lengths, dtype=float)
-        w = np.where((lengths >= low) & (lengths <= high), np.asarray(distribution.weights, dtype=float), 0.0)
-        return float(np.sum(w * lengths) / np.sum(w))
-
-    def below(x):       # the standard normal's cumulative distribution
-        return 0.5 * math.erfc(-x / math.sqrt(2.0))
+        lengths, weights = _kept_table(distribution)
+        return float(np.sum(weights * lengths) / np.sum(weights))
+    below = _standard_normal_cdf
     if kind == "normal":
         m, s = distribution.mean, distribution.std
         if s == 0.0:
