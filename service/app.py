@@ -236,7 +236,8 @@ def create_app(settings: Settings | None = None, dispatcher=None):
     metric_pattern = re.compile(r"^([a-z_0-9]+):([^:]*):([^:]*)$")
 
     @app.get("/jobs")
-    def list_jobs(owner=Depends(user), status: list[str] = Query([]), tag: str | None = None,
+    def list_jobs(owner=Depends(user), status: list[str] = Query([]),
+                  tag: list[str] = Query([], description="jobs carrying this tag; repeated, jobs carrying all"),
                   created_after: str | None = None, created_before: str | None = None,
                   fibre_length_min: float | None = Query(None, allow_inf_nan=False),
                   fibre_length_max: float | None = Query(None, allow_inf_nan=False),
@@ -249,8 +250,8 @@ def create_app(settings: Settings | None = None, dispatcher=None):
                 raise HTTPException(422, [{"loc": ["query", "status"], "input": st, "msg": f"one of {STATUSES}"}])
         if status:
             q = q.where(Job.status.in_(status))
-        if tag is not None:
-            q = q.where(Job.id.in_(select(JobTag.job_id).where(JobTag.tag == tag)))
+        for one in dict.fromkeys(tag):
+            q = q.where(Job.id.in_(select(JobTag.job_id).where(JobTag.tag == one)))
         for name, value, op in (("created_after", created_after, "ge"), ("created_before", created_before, "le")):
             if value is not None:
                 try:

@@ -960,7 +960,8 @@ def test_listing_filters_by_tag_counts_and_pages_in_the_database(database_url, t
     """GET /jobs filters, counts and pages in SQL, tags through the job_tags table: it read every job of
     the user to serve one page (1.8-2.0 s a page at 5,000 jobs on SQLite, 51-77 ms since;
     benchmarks/catalog_list.py). The pages of a sort cover every job once; a job's tags read as given
-    (a repeated tag too) and it is found once by each; a tag must be 1-200 characters."""
+    (a repeated tag too) and it is found once by each; a repeated tag= asks for jobs carrying every one;
+    a tag must be 1-200 characters."""
     settings = Settings(data_dir=str(tmp_path / "data"), database_url=database_url, broker_url="",
                         max_queued_per_user=20)
     client = TestClient(create_app(settings))
@@ -972,6 +973,7 @@ def test_listing_filters_by_tag_counts_and_pages_in_the_database(database_url, t
         return client.get("/jobs", headers=h, params=params).json()
 
     assert [listed(tag=t)["total"] for t in ("even", "odd", "all", "none")] == [4, 3, 7, 0]
+    assert [listed(tag=t)["total"] for t in (["even", "all"], ["odd", "all", "odd"], ["even", "odd"])] == [4, 3, 0]
     odd = listed(tag="odd")["jobs"]
     assert sorted(j["jobID"] for j in odd) == sorted(ids[1::2]) and odd[0]["tags"] == ["odd", "all", "odd"]
     pages = [listed(sort="created", limit=2, offset=k) for k in range(0, 8, 2)]
