@@ -108,6 +108,16 @@ class ExplicitNetwork(_Strict):
     kind: Literal["explicit"] = "explicit"
     fibres: list[ExplicitFibre] = Field(min_length=1)
 
+    def all_centres(self):
+        """Every sphere centre, fibre after fibre, as an (n, 3) array, m."""
+        return np.concatenate([np.asarray(f.centres, dtype=float) for f in self.fibres])
+
+    def sphere_field(self, k):
+        """The field that holds sphere k of all_centres(): ``network.fibres.F.centres.S``."""
+        ends = np.cumsum([len(f.centres) for f in self.fibres])
+        fibre = int(np.searchsorted(ends, k, side="right"))
+        return f"network.fibres.{fibre}.centres.{k - (int(ends[fibre - 1]) if fibre else 0)}"
+
 
 class _Length(_Strict):
     min: float = Field(36e-6, gt=0, description="shortest fibre kept, m: a draw below is drawn again")
@@ -173,7 +183,7 @@ class TableLength(_Length):
         if not self.kept_lengths:
             raise ValueError(f"lengths: no entry lies within [min, max] = [{self.min:g}, {self.max:g}] m, the "
                              f"lengths a draw keeps")
-        if sum(w for l, w in zip(self.lengths, self.weights) if self.min <= l <= self.max) <= 0:
+        if sum(self.kept_weights) <= 0:
             raise ValueError(f"weights: the entries within [min, max] = [{self.min:g}, {self.max:g}] m all "
                              f"weigh zero")
         return self
@@ -182,6 +192,11 @@ class TableLength(_Length):
     def kept_lengths(self):
         """The entries within [min, max]: the lengths a draw can give (engine.network.draw_lengths)."""
         return [length for length in self.lengths if self.min <= length <= self.max]
+
+    @property
+    def kept_weights(self):
+        """The weights of kept_lengths, in the same order."""
+        return [w for length, w in zip(self.lengths, self.weights) if self.min <= length <= self.max]
 
 
 class ShapeSpec(_Strict):
@@ -541,15 +556,12 @@ class Spec(_Strict):
             # A sphere that starts behind a wall is pushed by the wall's whole modulus at once: the run
             # stopped at step 0 on the stability guard, whose words (a time step above the stable limit)
             # point elsewhere.
-            centres = np.concatenate([np.asarray(f.centres, dtype=float) for f in net.fibres])
+            centres = net.all_centres()
             for k, wall in enumerate(self.walls):
                 side = (centres - np.asarray(wall.origin, dtype=float)) @ np.asarray(wall.unit_normal)
                 if side.min() < 0.0:
                     first = int(np.argmin(side >= 0.0))
-                    sizes = np.cumsum([len(f.centres) for f in net.fibres])
-                    fibre = int(np.searchsorted(sizes, first, side="right"))
-                    sphere = first - (int(sizes[fibre - 1]) if fibre else 0)
-                    raise ValueError(f"network.fibres.{fibre}.centres.{sphere}: the centre is behind walls.{k}, "
+                    raise ValueError(f"{net.sphere_field(first)}: the centre is behind walls.{k}, "
                                      f"{-side[first]:.3g} m on the far side of its plane (its normal points "
                                      f"into the domain)")
         if net.kind == "generated" and self.box.periodic[2]:
@@ -604,16 +616,12 @@ class Spec(_Strict):
         it stopped on the guard at step 13; 2026-12-21)."""
         from scipy.spatial import cKDTree
 
-        fibres = self.network.fibres
-        centres = np.concatenate([np.asarray(f.centres, dtype=float) for f in fibres])
-        sizes = np.array([len(f.centres) for f in fibres])
-        fibre_of = np.repeat(np.arange(len(fibres)), sizes)
-        first = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        net = self.network
+        centres = net.all_centres()
+        fibre_of = np.repeat(np.arange(len(net.fibres)), [len(f.centres) for f in net.fibres])
         radius = 0.5 * self.material.diameter
         limit = self.numerics.max_overlap_ratio
-
-        def where(k):
-            return f"network.fibres.{fibre_of[k]}.centres.{k - first[fibre_of[k]]}"
+        where = net.sphere_field
 
         out = []
         # A periodic axis wraps (cKDTree's boxsize); a closed one is given a period too wide to wrap.
