@@ -129,6 +129,31 @@ def mean_length(distribution):
     return math.exp(mu + 0.5 * s * s) * (below((lb - mu - s * s) / s) - below((la - mu - s * s) / s)) / kept
 
 
+def mean_spheres_per_fibre(distribution, diameter):
+    """The expected ``spheres_per_fibre`` of a fibre that ``draw_lengths`` draws: exact, not the spheres
+    of the mean length (round(E[L] / D) was 7 % below the drawn networks' mean for lengths of 4-5 spheres,
+    since the rounding and the two-sphere floor are not linear). A normal's or lognormal's truncated
+    probability is summed over the length bins [(k - 1/2) D, (k + 1/2) D) that round to k spheres."""
+    kind = distribution.kind
+    if kind == "fixed":
+        return float(spheres_per_fibre(distribution.value, diameter))
+    if kind == "table":
+        lengths, weights = _kept_table(distribution)
+        return float(np.sum(weights * spheres_per_fibre(lengths, diameter)) / np.sum(weights))
+    if distribution.std == 0.0:
+        return float(spheres_per_fibre(distribution.mean, diameter))
+    if kind == "normal":
+        centre, spread, to_x = distribution.mean, distribution.std, float
+    else:
+        (centre, spread), to_x = _lognormal_parameters(distribution), math.log
+    low, high = distribution.min, distribution.max
+    ks = np.arange(int(np.rint(low / diameter)), int(np.rint(high / diameter)) + 1)
+    edges = np.clip(np.append(ks - 0.5, ks[-1] + 0.5) * diameter, low, high)
+    below = np.array([_standard_normal_cdf((to_x(e) - centre) / spread) for e in edges])
+    chances = np.diff(below)
+    return float(np.sum(chances * np.maximum(ks, 2)) / np.sum(chances))
+
+
 def first_direction(orientation, rng):
     """Unit direction of a fibre's first segment drawn from an orientation spec (``_first_direction``)."""
     return _first_direction(rng, orientation.kind == "isotropic", float(getattr(orientation, "tilt", 0.0)))

@@ -22,19 +22,27 @@ from .simulation import Simulation, step_compiled_before_here
 from .spec import Spec, build_scene, check_stage_times
 
 
-def make_simulation(spec: Spec, activity=None):
+def make_simulation(spec: Spec, activity=None, max_simulated_time_s=None, max_spheres=None):
     """(scene, simulation) of a spec, with an earlier result's state loaded for ``result`` networks;
-    ``activity(message)`` is told each part as it starts."""
+    ``activity(message)`` is told each part as it starts.
+
+    A server's limits, each a ValueError before anything is compiled or run: ``max_simulated_time_s``
+    on a run or hold stage's simulated time (check_stage_times), checked once dt is known;
+    ``max_spheres`` on the network as built (a length distribution's drawn fibres can hold more spheres
+    than Spec.sphere_count's estimate from the mean length, which the server checks at submission)."""
     say = activity or _silent
     if not step_compiled_before_here():
         say(FIRST_RUN)
     say(_building_in_words(spec.network))
     scene = build_scene(spec)
+    if max_spheres is not None and scene.n_spheres > max_spheres:
+        raise ValueError(f"network: the network as built has {scene.n_spheres} spheres, above this server's "
+                         f"limit of {max_spheres}")
     say(f"setting up {scene.n_spheres} spheres and {len(scene.bond_pairs)} bonds")
     n = spec.numerics
     sim = Simulation(scene, dt=None if n.dt == "auto" else n.dt, safety_factor=n.safety_factor, skin=n.skin,
                      max_overlap_ratio=n.max_overlap_ratio)
-    check_stage_times(spec.protocol, sim.dt)
+    check_stage_times(spec.protocol, sim.dt, max_simulated_time_s)
     if scene.initial_state is not None:
         sim.load_state(scene.initial_state, same_dt=False)
     variants = [None]
@@ -80,9 +88,10 @@ class RunOutcome:
 
 
 def run_spec(spec: Spec, output=None, progress=None, plots=None, checkpoint=None, checkpoint_every_s=300.0,
-             activity=None):
+             activity=None, max_simulated_time_s=None, max_spheres=None):
     """Run ``spec``; with ``output`` write the HDF5 result (+ XDMF, + PNG plots unless disabled).
-    ``activity(message)``: see the module docstring.
+    ``activity(message)``: see the module docstring. ``max_simulated_time_s``, ``max_spheres``: a
+    server's limits, see make_simulation.
 
     With ``checkpoint`` (a path), the full state and everything recorded are saved there (atomically)
     after every completed stage and, inside deposit, compress and unload stages, after the first
@@ -90,7 +99,7 @@ def run_spec(spec: Spec, output=None, progress=None, plots=None, checkpoint=None
     job gives the same result as an uninterrupted one (bitwise: chunked runs are exact).
     """
     say = activity or _silent
-    scene, sim = make_simulation(spec, say)
+    scene, sim = make_simulation(spec, say, max_simulated_time_s, max_spheres)
     runner = ProtocolRunner(spec, scene, sim, progress=progress)
     if checkpoint is not None:
         from .results import load_checkpoint, save_checkpoint

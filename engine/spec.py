@@ -263,15 +263,29 @@ class ResultNetwork(_Strict):
 MAX_STAGE_STEPS = 10**10
 
 
-def check_stage_times(protocol, dt):
+def check_stage_times(protocol, dt, max_time_s=None):
     """Raise ValueError, placed at the field, for the first stage whose simulated time is more than
     MAX_STAGE_STEPS steps of ``dt`` (s): the cap its steps have. The spec applies it where dt is given;
-    the runner where dt is automatic, once the simulation has computed it (before any compiling)."""
+    the runner where dt is automatic, once the simulation has computed it (before any compiling).
+
+    With ``max_time_s`` (a server's limit, service.settings.max_simulated_time_s) a run or hold stage
+    is also refused above that much simulated time, whether given as ``time`` or as ``steps`` x dt.
+    ``dt`` None (automatic, not known yet): only the checks that need no dt."""
     for k, stage in enumerate(protocol):
         t = getattr(stage, "time", None)
-        if t is not None and t / dt > MAX_STAGE_STEPS:
+        if t is not None and dt is not None and t / dt > MAX_STAGE_STEPS:
             raise ValueError(f"protocol.{k}.time: {t:g} s is {t / dt:.3g} steps of dt = {dt:.3g} s, above the "
                              f"{MAX_STAGE_STEPS:.0e} steps a stage may take; at most {MAX_STAGE_STEPS * dt:.3g} s")
+        if max_time_s is None:
+            continue
+        if t is not None and t > max_time_s:
+            raise ValueError(f"protocol.{k}.time: {t:g} s of simulated time is above this server's limit of "
+                             f"{max_time_s:g} s")
+        steps = getattr(stage, "steps", None)
+        if steps is not None and dt is not None and steps * dt > max_time_s:
+            raise ValueError(f"protocol.{k}.steps: {steps} steps of dt = {dt:.3g} s are {steps * dt:.6g} s of "
+                             f"simulated time, above this server's limit of {max_time_s:g} s; at most "
+                             f"{int(max_time_s / dt)} steps")
 
 
 class _Steps(_Strict):
@@ -658,15 +672,16 @@ class Spec(_Strict):
         return out
 
     def sphere_count(self):
-        """Spheres of the network; for a length distribution an estimate from its mean length (the drawn
-        network is checked against numerics.max_spheres again when it is built); None for a result file."""
-        from .network import mean_length
+        """Spheres of the network; for a length distribution the expected count of its draws
+        (engine.network.mean_spheres_per_fibre; the drawn network is checked against numerics.max_spheres
+        again when it is built); None for a result file."""
+        from .network import mean_spheres_per_fibre
 
         net = self.network
         if net.kind == "explicit":
             return sum(len(f.centres) for f in net.fibres)
         if net.kind == "generated":
-            return net.fibres.count * max(int(round(mean_length(net.fibres.length) / self.material.diameter)), 2)
+            return int(round(net.fibres.count * mean_spheres_per_fibre(net.fibres.length, self.material.diameter)))
         return None
 
 

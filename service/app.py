@@ -23,7 +23,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from sqlalchemy import func, select
 from sqlalchemy.orm import defer
 
-from engine.spec import ECHO_LIMIT_CHARS, Spec, field_errors, json_safe
+from engine.spec import ECHO_LIMIT_CHARS, Spec, check_stage_times, field_errors, json_safe
 
 from .catalog import ACTIVE, METRICS, STATUSES, Catalog, Job, JobTag, Sweep, indexed_fields, now, tag_rows
 from .settings import Settings
@@ -185,12 +185,16 @@ def create_app(settings: Settings | None = None, dispatcher=None):
         if n is not None and n > settings.max_spheres:
             raise HTTPException(422, [{"loc": ["body", where, "network"], "input": n,
                                        "msg": f"{n} spheres is above this server's limit of {settings.max_spheres}"}])
-        for k, stage in enumerate(spec.protocol):
-            t = getattr(stage, "time", None)
-            if t is not None and t > settings.max_simulated_time_s:
-                raise HTTPException(422, [{"loc": ["body", where, "protocol", k, "time"], "input": t,
-                                           "msg": f"simulated time above this server's limit of "
-                                                  f"{settings.max_simulated_time_s:g} s"}])
+        # A stage in steps under an automatic dt is checked by the worker once dt is known (the job
+        # fails before it compiles or runs: engine.runner.make_simulation).
+        try:
+            check_stage_times(spec.protocol, None if spec.numerics.dt == "auto" else spec.numerics.dt,
+                              settings.max_simulated_time_s)
+        except ValueError as err:
+            path, msg = str(err).split(": ", 1)
+            k, name = path.split(".")[1:]
+            raise HTTPException(422, [{"loc": ["body", where, "protocol", int(k), name],
+                                       "input": getattr(spec.protocol[int(k)], name), "msg": msg}])
         if spec.network.kind == "result":
             raise HTTPException(422, [{"loc": ["body", where, "network", "kind"], "input": "result",
                                        "msg": "result networks read server files: submit the network explicitly"}])

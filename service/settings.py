@@ -68,6 +68,7 @@ class Settings:
     #: Per-job limits.
     max_spheres: int = field(default_factory=lambda: _env("MAX_SPHERES", 400_000, int))
     max_wall_clock_s: float = field(default_factory=lambda: _env("MAX_WALL_CLOCK_S", 24 * 3600.0, float))
+    #: A run or hold stage's simulated time, s, given as time or as steps x dt (engine.spec.check_stage_times).
     max_simulated_time_s: float = field(default_factory=lambda: _env("MAX_SIMULATED_TIME_S", 10.0, float))
     #: Per-user quota of jobs that are accepted or running.
     max_queued_per_user: int = field(default_factory=lambda: _env("MAX_QUEUED_PER_USER", 20, int))

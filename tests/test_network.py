@@ -73,6 +73,28 @@ def test_a_length_range_truncates_the_distribution_instead_of_piling_its_tails_a
     assert mean_length(table) == pytest.approx((3 * 0.5e-3 + 2e-3) / 4)
 
 
+def test_the_expected_spheres_per_fibre_is_the_mean_of_the_drawn_fibres_spheres():
+    """engine.network.mean_spheres_per_fibre, E[max(round(L / D), 2)] of the truncated distribution
+    (its probability summed over the length bins that round to each sphere count), against the mean
+    of 200,000 drawn fibres' spheres: within 0.5 % (the standard error is under 0.1 % here). For fibres
+    of 4-5 spheres the spheres of the mean length, which Spec.sphere_count used until 2026-12-22, are
+    7 % short of the drawn mean; a fixed length and a table are exact."""
+    from engine.network import mean_length, mean_spheres_per_fibre
+    from engine.spec import FixedLength
+
+    rng = np.random.default_rng(2)
+    short = LognormalLength(mean=0.08e-3, std=0.02e-3, max=0.115e-3)
+    cases = [short, LognormalLength(mean=0.8e-3, std=0.3e-3, min=0.2e-3, max=1.3e-3),
+             NormalLength(mean=0.1e-3, std=0.05e-3, min=20e-6, max=0.2e-3)]     # the 2-sphere floor holds
+    for distribution in cases:
+        drawn = spheres_per_fibre(draw_lengths(distribution, 200_000, rng), D)
+        assert mean_spheres_per_fibre(distribution, D) == pytest.approx(drawn.mean(), rel=0.005), distribution
+    assert round(mean_length(short) / D) == 4 and mean_spheres_per_fibre(short, D) == pytest.approx(4.3, abs=0.05)
+    assert mean_spheres_per_fibre(FixedLength(value=0.107e-3), D) == 6.0
+    table = TableLength(lengths=[20e-6, 0.1e-3, 5e-3], weights=[1, 3, 1], min=10e-6, max=3e-3)
+    assert mean_spheres_per_fibre(table, D) == pytest.approx((2 + 3 * 6) / 4)
+
+
 def test_a_length_range_that_keeps_almost_none_of_its_distribution_is_refused():
     """Under MIN_LENGTH_FRACTION_IN_RANGE (1e-3) of the distribution in [min, max] (here a normal of
     mean 1 mm, std 0.1 mm kept between 1.4 and 2 mm: 3.2e-5) the range, not the distribution, would set

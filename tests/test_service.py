@@ -689,6 +689,66 @@ def test_errors_name_the_field_and_the_limit(api):
     assert client.get("/jobs", params={"metric": "unloaded_svf:0.1:"}, headers=h).status_code == 200
 
 
+def test_the_server_s_simulated_time_limit_holds_for_a_stage_in_steps_as_for_one_in_time(tmp_path):
+    """FIBREDEM_MAX_SIMULATED_TIME_S bounds a run or hold stage's simulated time whether it is given as
+    ``time`` or as ``steps``: until 2026-12-22 only ``time`` was checked, and 1e10 steps of 2e-9 s (20 s)
+    passed a 10 s limit. With a fixed dt POST /jobs refuses it at the field; with an automatic dt the
+    worker refuses it once dt is known, before compiling or running, and the job fails saying so."""
+    from worker.execute import execute_job
+
+    settings = Settings(data_dir=str(tmp_path / "data"), database_url="sqlite:///" + str(tmp_path / "c.db"),
+                        auth=False, max_simulated_time_s=1e-4)
+    app = create_app(settings)
+    client = TestClient(app)
+    in_time = {**LONG, "protocol": [{"kind": "run", "time": 2e-4}]}
+    r = client.post("/jobs", json={"spec": in_time})
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"] == [{"loc": ["body", "spec", "protocol", 0, "time"], "input": 2e-4,
+                                   "msg": "0.0002 s of simulated time is above this server's limit of 0.0001 s"}]
+    fixed = {**LONG, "numerics": {**LONG["numerics"], "dt": 1e-9},
+             "protocol": [{"kind": "hold", "time": 1e-5}, {"kind": "run", "steps": 100_001}]}
+    r = client.post("/jobs", json={"spec": fixed})
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"] == [{"loc": ["body", "spec", "protocol", 1, "steps"], "input": 100_001,
+                                   "msg": "100001 steps of dt = 1e-09 s are 0.000100001 s of simulated time, above "
+                                          "this server's limit of 0.0001 s; at most 100000 steps"}]
+    fixed["protocol"][1]["steps"] = 100_000
+    assert client.post("/jobs", json={"spec": fixed}).status_code == 201
+    automatic = {**LONG, "protocol": [{"kind": "run", "steps": 10**10}]}
+    r = client.post("/jobs", json={"spec": automatic})
+    assert r.status_code == 201, r.text
+    job = r.json()["jobID"]
+    assert execute_job(job, settings, app.state.catalog) == "failed"
+    done = client.get(f"/jobs/{job}").json()
+    assert done["status"] == "failed"
+    assert done["message"].startswith("ValueError: protocol.0.steps: 10000000000 steps of dt = "), done["message"]
+    assert "above this server's limit of 0.0001 s" in done["message"]
+
+
+def test_a_drawn_network_above_the_server_s_sphere_limit_fails_before_it_runs(tmp_path):
+    """POST /jobs checks FIBREDEM_MAX_SPHERES against Spec.sphere_count, the expected count of a length
+    distribution's draws (103 spheres here); the fibres drawn at seed 1 hold 109, which the worker
+    refuses once it has built them, before compiling or running."""
+    from worker.execute import execute_job
+
+    settings = Settings(data_dir=str(tmp_path / "data"), database_url="sqlite:///" + str(tmp_path / "c.db"),
+                        auth=False, max_spheres=105)
+    app = create_app(settings)
+    client = TestClient(app)
+    spec = json.loads(json.dumps(FAST))
+    spec["network"]["fibres"]["length"] = {"kind": "lognormal", "mean": 0.08e-3, "std": 0.02e-3, "max": 0.115e-3}
+    spec["seed"] = 1
+    r = client.post("/jobs", json={"spec": spec})
+    assert r.status_code == 201, r.text
+    assert execute_job(r.json()["jobID"], settings, app.state.catalog) == "failed"
+    done = client.get(f"/jobs/{r.json()['jobID']}").json()
+    assert done["message"] == ("ValueError: network: the network as built has 109 spheres, above this server's "
+                               "limit of 105"), done["message"]
+    spec["seed"] = 3                     # 99 spheres
+    r = client.post("/jobs", json={"spec": spec})
+    assert execute_job(r.json()["jobID"], settings, app.state.catalog) == "successful"
+
+
 def test_a_nan_and_a_check_across_fields_are_422s_at_their_field(api):
     """A NaN in a spec (Python's JSON reader takes it) is a 422 at its path with the input as the string
     'nan'; FastAPI's own handler answered 500, since the response's JSON writer refuses NaN. A check
