@@ -180,11 +180,15 @@ def create_app(settings: Settings | None = None, dispatcher=None):
             raise HTTPException(404, f"no job {job_id}")     # another user's job does not exist for you
         return job
 
-    def check_limits(spec, where="spec"):
+    def check_limits(spec, where="spec", combination=None):
+        """422 for a spec above this server's limits; ``combination``: the sweep values that made it,
+        named in the message as a sweep's validation errors name them."""
+        after = f" (with {combination})" if combination else ""
         n = spec.sphere_count()
         if n is not None and n > settings.max_spheres:
             raise HTTPException(422, [{"loc": ["body", where, "network"], "input": n,
-                                       "msg": f"{n} spheres is above this server's limit of {settings.max_spheres}"}])
+                                       "msg": f"{n} spheres is above this server's limit of "
+                                              f"{settings.max_spheres}{after}"}])
         # A stage in steps under an automatic dt is checked by the worker once dt is known (the job
         # fails before it compiles or runs: engine.runner.make_simulation).
         try:
@@ -194,10 +198,11 @@ def create_app(settings: Settings | None = None, dispatcher=None):
             path, msg = str(err).split(": ", 1)
             k, name = path.split(".")[1:]
             raise HTTPException(422, [{"loc": ["body", where, "protocol", int(k), name],
-                                       "input": getattr(spec.protocol[int(k)], name), "msg": msg}])
+                                       "input": getattr(spec.protocol[int(k)], name), "msg": msg + after}])
         if spec.network.kind == "result":
             raise HTTPException(422, [{"loc": ["body", where, "network", "kind"], "input": "result",
-                                       "msg": "result networks read server files: submit the network explicitly"}])
+                                       "msg": "result networks read server files: submit the network "
+                                              f"explicitly{after}"}])
 
     def check_quota(session, owner, adding=1):
         active = session.scalar(select(func.count()).select_from(Job).where(
@@ -443,7 +448,7 @@ def create_app(settings: Settings | None = None, dispatcher=None):
                 raise HTTPException(422, [{**e, "loc": ["body", "base", *e["loc"]],
                                            "msg": e["msg"] + f" (with {dict(zip(names, values))})"}
                                           for e in field_errors(err.errors(include_url=False), document)])
-            check_limits(spec, where="base")
+            check_limits(spec, where="base", combination=dict(zip(names, values)))
             specs.append((spec, dict(zip(names, values))))
         with catalog.session() as s, s.begin():
             check_quota(s, owner, adding=len(specs))

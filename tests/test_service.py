@@ -714,6 +714,10 @@ def test_the_server_s_simulated_time_limit_holds_for_a_stage_in_steps_as_for_one
                                           "this server's limit of 0.0001 s; at most 100000 steps"}]
     fixed["protocol"][1]["steps"] = 100_000
     assert client.post("/jobs", json={"spec": fixed}).status_code == 201
+    r = client.post("/sweeps", json={"base": fixed, "parameters": {"protocol.1.steps": [1_000, 200_000]}})
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"][0]["loc"] == ["body", "base", "protocol", 1, "steps"]
+    assert r.json()["detail"][0]["msg"].endswith("at most 100000 steps (with {'protocol.1.steps': 200000})")
     automatic = {**LONG, "protocol": [{"kind": "run", "steps": 10**10}]}
     r = client.post("/jobs", json={"spec": automatic})
     assert r.status_code == 201, r.text
