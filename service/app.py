@@ -251,6 +251,7 @@ def create_app(settings: Settings | None = None, dispatcher=None):
                   fibre_length_min: float | None = Query(None, allow_inf_nan=False),
                   fibre_length_max: float | None = Query(None, allow_inf_nan=False),
                   fibre_count: int | None = None, adhesion: bool | None = None,
+                  spheres_min: int | None = None, spheres_max: int | None = None,
                   metric: list[str] = Query([], description="NAME:MIN:MAX (either bound may be empty)"),
                   sort: str = "-created", limit: int = Query(50, ge=1, le=500), offset: int = Query(0, ge=0)):
         q = select(Job).where(Job.owner_id == owner.id)
@@ -278,6 +279,10 @@ def create_app(settings: Settings | None = None, dispatcher=None):
             q = q.where(Job.fibre_count == fibre_count)
         if adhesion is not None:
             q = q.where(Job.adhesion == adhesion)
+        if spheres_min is not None:
+            q = q.where(Job.spheres >= spheres_min)
+        if spheres_max is not None:
+            q = q.where(Job.spheres <= spheres_max)
         for m in metric:
             match = metric_pattern.match(m)
             if not match or match.group(1) not in METRICS:
@@ -298,7 +303,7 @@ def create_app(settings: Settings | None = None, dispatcher=None):
             if hi is not None:
                 q = q.where(column <= hi)
         key = sort.lstrip("-")
-        sortable = ("created", "updated", "progress", "status", "fibre_length_m", "fibre_count") + METRICS
+        sortable = ("created", "updated", "progress", "status", "fibre_length_m", "fibre_count", "spheres") + METRICS
         if key not in sortable:
             raise HTTPException(422, [{"loc": ["query", "sort"], "input": sort, "msg": f"one of {sortable}"}])
         column = getattr(Job, key)
@@ -313,7 +318,7 @@ def create_app(settings: Settings | None = None, dispatcher=None):
             for j in page:
                 doc = status_document(j)
                 doc["metrics"] = {m: getattr(j, m) for m in METRICS}
-                doc["fibre_length_m"] = j.fibre_length_m
+                doc.update(fibre_length_m=j.fibre_length_m, fibre_count=j.fibre_count, spheres=j.spheres)
                 items.append(doc)
         return {"jobs": items, "total": total, "limit": limit, "offset": offset}
 

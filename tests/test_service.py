@@ -732,7 +732,8 @@ def test_the_server_s_simulated_time_limit_holds_for_a_stage_in_steps_as_for_one
 def test_a_drawn_network_above_the_server_s_sphere_limit_fails_before_it_runs(tmp_path):
     """POST /jobs checks FIBREDEM_MAX_SPHERES against Spec.sphere_count, the expected count of a length
     distribution's draws (103 spheres here); the fibres drawn at seed 1 hold 109, which the worker
-    refuses once it has built them, before compiling or running."""
+    refuses once it has built them, before compiling or running. GET /jobs shows, filters and sorts
+    by a job's spheres: expected while it waits, as built once it has run."""
     from worker.execute import execute_job
 
     settings = Settings(data_dir=str(tmp_path / "data"), database_url="sqlite:///" + str(tmp_path / "c.db"),
@@ -749,8 +750,16 @@ def test_a_drawn_network_above_the_server_s_sphere_limit_fails_before_it_runs(tm
     assert done["message"] == ("ValueError: network: the network as built has 109 spheres, above this server's "
                                "limit of 105"), done["message"]
     spec["seed"] = 3                     # 99 spheres
-    r = client.post("/jobs", json={"spec": spec})
-    assert execute_job(r.json()["jobID"], settings, app.state.catalog) == "successful"
+    job = client.post("/jobs", json={"spec": spec}).json()["jobID"]
+
+    def listed(**params):
+        return {j["jobID"]: j for j in client.get("/jobs", params=params).json()["jobs"]}
+
+    assert listed()[job]["spheres"] == 103 and listed()[job]["fibre_count"] == 24      # expected at submission
+    assert execute_job(job, settings, app.state.catalog) == "successful"
+    assert listed()[job]["spheres"] == 99                                               # as built
+    assert list(listed(spheres_max=100)) == [job] and job not in listed(spheres_min=100)
+    assert list(listed(sort="-spheres"))[-1] == job
 
 
 def test_a_nan_and_a_check_across_fields_are_422s_at_their_field(api):

@@ -293,6 +293,8 @@ def _finish(catalog, job_id, attempt, status, message, output=None, summary=None
             job.result_bytes = os.path.getsize(output)
         if summary is not None:
             job.summary = _jsonable(summary)
+            if summary.get("spheres") is not None:
+                job.spheres = int(summary["spheres"])    # as built: the spec's count is an expectation
             for name in METRICS:
                 setattr(job, name, metric_value(summary, name))
     return True
