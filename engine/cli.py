@@ -50,7 +50,10 @@ def _validate(args):
     if spec is None:
         return 2
     n = spec.sphere_count()
-    print(f"{args.spec}: valid ({'?' if n is None else n} spheres, {len(spec.protocol)} stages)")
+    drawn = spec.network.kind == "generated" and spec.network.fibres.length.kind != "fixed"
+    count = "?" if n is None else f"about {n}" if drawn else n
+    print(f"{args.spec}: valid ({count} spheres{', the expected count of the drawn lengths;' if drawn else ','} "
+          f"{len(spec.protocol)} stages)")
     for advice in spec.advisories():
         print(f"advice: {advice}")
     return 0

@@ -43,6 +43,10 @@ def test_schema_and_validate():
     for example in sorted((ROOT / "examples").glob("*.json")):
         ok = _cli("validate", str(example))
         assert ok.returncode == 0 and "valid" in ok.stdout, ok.stderr
+        if example.name == "demo.json":
+            assert "valid (720 spheres, 3 stages)" in ok.stdout
+        if example.name == "thesis_compression.json":      # a lognormal's draws (mean of 100 seeds: 25,027)
+            assert "valid (about 24978 spheres, the expected count of the drawn lengths; 5 stages)" in ok.stdout
 
 
 def test_a_rest_speed_the_quasi_static_drag_outruns_is_advised_not_refused(tmp_path):
