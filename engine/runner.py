@@ -29,7 +29,7 @@ def make_simulation(spec: Spec, activity=None, max_simulated_time_s=None, max_sp
     A server's limits, each a ValueError before anything is compiled or run: ``max_simulated_time_s``
     on a run or hold stage's simulated time (check_stage_times), checked once dt is known;
     ``max_spheres`` on the network as built (a length distribution's drawn fibres can hold more spheres
-    than Spec.sphere_count's estimate from the mean length, which the server checks at submission)."""
+    than Spec.sphere_count, the expected count of its draws, which the server checks at submission)."""
     say = activity or _silent
     if not step_compiled_before_here():
         say(FIRST_RUN)
