@@ -46,6 +46,9 @@ from .network import fibre_directions
 
 
 BRAKE_CHECK = 200     # steps between overlap checks while a wall moves
+#: The longest a run goes between two progress reports, s, whatever numerics.chunk_steps (_advance):
+#: well under the service's stale_after_s (600 s), and what a cancel or the wall-clock limit waits.
+REPORT_EVERY_S = 5.0
 BRAKE_OVERLAP = 0.6   # a moving wall stops when the largest overlap passes this x the guard limit
 
 
@@ -238,6 +241,9 @@ class ProtocolRunner:
         self._resume_state = None
         self._last_checkpoint = time.monotonic()
         self._suspend_requested = False
+        #: The longest a chunk runs between two reports, s (_advance); the pace is measured per piece.
+        self.report_every_s = REPORT_EVERY_S
+        self._seconds_per_step = None
 
     # -- plumbing ----------------------------------------------------------------------------------
     def wall_clock_s(self):
@@ -265,18 +271,39 @@ class ProtocolRunner:
 
     def _advance(self, steps, fraction_from=None, fraction_to=None, message=None):
         """Run ``steps`` steps in chunks, reporting progress between chunks (with ``message``, or the
-        last one reported: a caller that reports its own after the chunk must not blank it between)."""
+        last one reported: a caller that reports its own after the chunk must not blank it between).
+
+        A chunk that would run longer than ``report_every_s`` at the pace measured so far is run in
+        pieces with a report after each: numerics.chunk_steps of a large network (up to 1e7 steps, or
+        2,000 at thesis size on a slow or shared machine) left a job silent past the service's
+        stale_after_s, which then took it for lost and ran it again, and deaf to cancel and to the
+        wall-clock limit. A piece is a multiple of the simulation's guard_every steps and ends inside
+        its chunk, so the guards check the same steps as the whole chunk would (a guard checks every
+        guard_every steps of a ``Simulation.run`` chunk and at its end), and chunking is exact
+        (tests/test_determinism.py): the numbers do not depend on the machine's pace."""
         message = self.stage_message if message is None else message
         chunk = self.spec.numerics.chunk_steps
+        every = self.sim.guard_every
         done = 0
         while done < steps:
             k = min(chunk, steps - done)
-            self.sim.run(k, chunk=k)
-            done += k
-            if fraction_from is not None:
-                self.tick(fraction_from + (fraction_to - fraction_from) * done / steps, message)
-            elif self.progress is not None:
-                self.tick(self.stage_fraction, message)
+            within = 0
+            while within < k:
+                piece = k - within
+                if self._seconds_per_step is None:
+                    piece = min(piece, every)        # a first piece to measure the pace on
+                elif piece * self._seconds_per_step > self.report_every_s:
+                    fits = int(self.report_every_s / max(self._seconds_per_step, 1e-15)) // every * every
+                    piece = min(piece, max(fits, every))
+                started = time.perf_counter()
+                self.sim.run(piece, chunk=piece)
+                self._seconds_per_step = (time.perf_counter() - started) / piece
+                within += piece
+                done += piece
+                if fraction_from is not None:
+                    self.tick(fraction_from + (fraction_to - fraction_from) * done / steps, message)
+                elif self.progress is not None:
+                    self.tick(self.stage_fraction, message)
 
     def _quasi_static_body(self, tau=None):
         tau = self.qs.damping_time if tau is None else tau

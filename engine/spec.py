@@ -480,7 +480,9 @@ class NumericsSpec(_Strict):
     max_spheres: int = Field(2_000_000, ge=1, description="refuse scenes with more spheres than this")
     max_overlap_ratio: float = Field(0.1, gt=0, le=1, description="guard: stop when a contact overlap "
                                      "exceeds this x radius")
-    chunk_steps: int = Field(2000, ge=1, le=10**7, description="steps between progress checks")
+    chunk_steps: int = Field(2000, ge=1, le=10**7, description="steps between progress checks; a chunk "
+                             "that would run longer than 5 s (engine.protocol.REPORT_EVERY_S) is reported in "
+                             "pieces, with the same numbers")
     quasi_static: QuasiStaticSpec = QuasiStaticSpec()
 
 

@@ -81,8 +81,9 @@ class Settings:
     #: A running job saves a checkpoint at least this often (s): what a lost worker can lose.
     checkpoint_every_s: float = field(default_factory=lambda: _env("CHECKPOINT_EVERY_S", 300.0, float))
     #: A running job whose progress has not been written for this long (s) lost its worker: a worker
-    #: that starts requeues it (it resumes from its checkpoint). Well above the longest chunk of a
-    #: thesis-size run (~30 s) and a numba compile (~1 min).
+    #: that starts requeues it (it resumes from its checkpoint). Well above the longest a run goes
+    #: between reports (engine.protocol.REPORT_EVERY_S, 5 s, whatever numerics.chunk_steps), a
+    #: checkpoint's writing and a numba compile (~1 min).
     stale_after_s: float = field(default_factory=lambda: _env("STALE_AFTER_S", 600.0, float))
     #: A worker that shuts down stops its job at the next checkpoint, or after this long (s) at once
     #: (the job then resumes from its last checkpoint). Keep it below the container's stop grace period.

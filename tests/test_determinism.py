@@ -1,10 +1,14 @@
 """Bitwise reproducibility across thread counts and repeated runs, and compiled-out features."""
+import math
+
 import numba
 import numpy as np
 import pytest
 
 import engine
 from engine.network import random_fibres
+from engine.runner import run_spec
+from engine.spec import Spec
 
 D = 18e-6
 
@@ -202,3 +206,47 @@ def test_compiling_the_step_changes_nothing_and_leaves_nothing_for_the_run_to_co
     warmed._loads_known = False
     warmed.run(200)
     assert [set(k.signatures) for k in kernels] == compiled
+
+
+def _falling_fibre(speed, contact_modulus, steps):
+    """A 4-sphere fibre just above a wall, launched at it (tests/test_stability.py's scene), one run
+    stage in a single chunk of numerics.chunk_steps."""
+    fibre = {"centres": [[1e-4 + k * D, 1e-4, 0.505 * D] for k in range(4)], "velocity": [0.0, 0.0, -speed]}
+    return Spec.model_validate({
+        "box": {"length": [4e-4, 4e-4, 4e-4]}, "material": {"contact_modulus": contact_modulus},
+        "body": {"gravity": [0.0, 0.0, -9.81]}, "walls": [{}], "network": {"kind": "explicit", "fibres": [fibre]},
+        "protocol": [{"kind": "run", "steps": steps}], "numerics": {"chunk_steps": 10**6},
+        "outputs": {"plots": False}})
+
+
+def test_a_chunk_longer_than_report_every_s_runs_in_pieces_with_the_same_numbers(monkeypatch):
+    """engine.protocol's _advance runs a chunk that would outlast REPORT_EVERY_S in pieces, reporting
+    after each (numerics.chunk_steps of a large network left a service job silent past stale_after_s,
+    which took it for lost). With the limit at 0 s every piece is the guard's 100 steps: a run stage of
+    3,000 steps in one chunk of 10**6 reports after 30 pieces instead of 2 (a first 100 steps measure
+    the pace), and ends bitwise where the
+    whole chunk does; a run the overlap guard stops (soft contacts at 20 m/s) stops at the same step
+    with the same words, since the pieces end only where the guard checks anyway."""
+    import engine.protocol
+
+    def run(spec, report_every_s):
+        monkeypatch.setattr(engine.protocol, "REPORT_EVERY_S", report_every_s)
+        reports = []
+        out = run_spec(spec, progress=lambda stage, fraction, message: reports.append(fraction))
+        return out, reports
+
+    spec = _falling_fibre(1.0, 1e9, 3000)
+    whole, whole_reports = run(spec, math.inf)
+    pieces, piece_reports = run(spec, 0.0)
+    assert whole.summary["status"] == pieces.summary["status"] == "completed"
+    # The stage reports at its start and end; between, one report per piece: the whole chunk's first
+    # 100 steps (which measure the pace) and the rest, or 30 pieces of 100.
+    assert len(whole_reports) == 2 + 2 and len(piece_reports) == 2 + 30, (whole_reports, len(piece_reports))
+    assert np.array_equal(whole.sim.particles.position, pieces.sim.particles.position)
+    assert np.array_equal(whole.sim.particles.velocity, pieces.sim.particles.velocity)
+    soft = _falling_fibre(20.0, 1e5, 3000)
+    whole, _ = run(soft, math.inf)
+    pieces, _ = run(soft, 0.0)
+    assert whole.summary["status"] == pieces.summary["status"] == "failed"
+    assert whole.summary["reason"] == pieces.summary["reason"] and "overlap" in whole.summary["reason"]
+    assert whole.summary["steps_computed"] == pieces.summary["steps_computed"]
