@@ -83,6 +83,14 @@ def _lognormal_parameters(distribution):
     return math.log(distribution.mean) - 0.5 * s2, math.sqrt(s2)
 
 
+def _underlying_normal(distribution):
+    """(centre, spread, to_x) of the normal a normal or lognormal length distribution is of x = to_x(L):
+    L itself, or log L."""
+    if distribution.kind == "normal":
+        return distribution.mean, distribution.std, float
+    return (*_lognormal_parameters(distribution), math.log)
+
+
 def length_fraction_in_range(distribution):
     """The fraction of a length distribution (``engine.spec.LengthSpec`` variants, not fixed) that lies
     within its [min, max]: the normal's or lognormal's probability there, or the table's weight."""
@@ -90,11 +98,8 @@ def length_fraction_in_range(distribution):
     if distribution.kind == "table":
         _, weights = _kept_table(distribution)
         return float(weights.sum() / np.sum(distribution.weights))
-    if distribution.kind == "normal":
-        centre, spread, low_x, high_x = distribution.mean, distribution.std, low, high
-    else:
-        centre, spread = _lognormal_parameters(distribution)
-        low_x, high_x = math.log(low), math.log(high)
+    centre, spread, to_x = _underlying_normal(distribution)
+    low_x, high_x = to_x(low), to_x(high)
     if spread == 0.0:
         return 1.0 if low_x <= centre <= high_x else 0.0
     return _standard_normal_cdf((high_x - centre) / spread) - _standard_normal_cdf((low_x - centre) / spread)
@@ -142,10 +147,7 @@ def mean_spheres_per_fibre(distribution, diameter):
         return float(np.sum(weights * spheres_per_fibre(lengths, diameter)) / np.sum(weights))
     if distribution.std == 0.0:
         return float(spheres_per_fibre(distribution.mean, diameter))
-    if kind == "normal":
-        centre, spread, to_x = distribution.mean, distribution.std, float
-    else:
-        (centre, spread), to_x = _lognormal_parameters(distribution), math.log
+    centre, spread, to_x = _underlying_normal(distribution)
     low, high = distribution.min, distribution.max
     ks = np.arange(int(np.rint(low / diameter)), int(np.rint(high / diameter)) + 1)
     edges = np.clip(np.append(ks - 0.5, ks[-1] + 0.5) * diameter, low, high)

@@ -58,6 +58,10 @@ class WallSpec(_Strict):
         norm = math.sqrt(sum(c * c for c in self.normal))
         return tuple(c / norm for c in self.normal)
 
+    def distance_of(self, points):
+        """Signed distance (m) of each of the (n, 3) ``points`` from the plane, positive in the domain."""
+        return (np.asarray(points, dtype=float) - np.asarray(self.origin, dtype=float)) @ np.asarray(self.unit_normal)
+
     @model_validator(mode="after")
     def _normal_not_zero(self):
         if not any(self.normal):
@@ -574,7 +578,7 @@ class Spec(_Strict):
             # point elsewhere.
             centres = net.all_centres()
             for k, wall in enumerate(self.walls):
-                side = (centres - np.asarray(wall.origin, dtype=float)) @ np.asarray(wall.unit_normal)
+                side = wall.distance_of(centres)
                 if side.min() < 0.0:
                     first = int(np.argmin(side >= 0.0))
                     raise ValueError(f"{net.sphere_field(first)}: the centre is behind walls.{k}, "
@@ -662,7 +666,7 @@ class Spec(_Strict):
                        f"their contact's whole stiffness, and a run can stop there on the overlap guard. "
                        f"Move them apart (centres at least {2.0 * radius * (1.0 - 0.5 * limit):.3g} m apart)")
         for w, wall in enumerate(self.walls):
-            ratios = (radius - (centres - np.asarray(wall.origin, dtype=float)) @ np.asarray(wall.unit_normal)) / radius
+            ratios = (radius - wall.distance_of(centres)) / radius
             over = np.flatnonzero(ratios > limit)
             if len(over):
                 k = int(over[np.argmax(ratios[over])])
