@@ -60,7 +60,10 @@ def status_document(job, base=""):
     return {"jobID": job.id, "status": job.status, "progress": job.progress, "stage": job.stage,
             "message": job.message, "created": _iso(job.created), "started": _iso(job.started),
             "finished": _iso(job.finished), "updated": _iso(job.updated), "eta_s": job.eta_s,
-            "attempts": job.attempts, "tags": job.tags, "sweepID": job.sweep_id, "links": links}
+            "attempts": job.attempts, "tags": job.tags, "sweepID": job.sweep_id,
+            # The catalog's columns, so that a job reads the same alone as in a listing.
+            "fibre_length_m": job.fibre_length_m, "fibre_count": job.fibre_count, "spheres": job.spheres,
+            "metrics": {m: getattr(job, m) for m in METRICS}, "links": links}
 
 
 def _set_path(document, path, value):
@@ -316,10 +319,7 @@ def create_app(settings: Settings | None = None, dispatcher=None):
                              .limit(limit).offset(offset)).all()
             items = []
             for j in page:
-                doc = status_document(j)
-                doc["metrics"] = {m: getattr(j, m) for m in METRICS}
-                doc.update(fibre_length_m=j.fibre_length_m, fibre_count=j.fibre_count, spheres=j.spheres)
-                items.append(doc)
+                items.append(status_document(j))
         return {"jobs": items, "total": total, "limit": limit, "offset": offset}
 
     def finished_result(s, job_id, owner):

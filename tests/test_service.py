@@ -733,7 +733,8 @@ def test_a_drawn_network_above_the_server_s_sphere_limit_fails_before_it_runs(tm
     """POST /jobs checks FIBREDEM_MAX_SPHERES against Spec.sphere_count, the expected count of a length
     distribution's draws (103 spheres here); the fibres drawn at seed 1 hold 109, which the worker
     refuses once it has built them, before compiling or running. GET /jobs shows, filters and sorts
-    by a job's spheres: expected while it waits, as built once it has run."""
+    by a job's spheres: expected while it waits, as built once it has run; GET /jobs/{id} shows the
+    same document as the listing, spheres and metrics included."""
     from worker.execute import execute_job
 
     settings = Settings(data_dir=str(tmp_path / "data"), database_url="sqlite:///" + str(tmp_path / "c.db"),
@@ -756,8 +757,12 @@ def test_a_drawn_network_above_the_server_s_sphere_limit_fails_before_it_runs(tm
         return {j["jobID"]: j for j in client.get("/jobs", params=params).json()["jobs"]}
 
     assert listed()[job]["spheres"] == 103 and listed()[job]["fibre_count"] == 24      # expected at submission
+    assert client.get(f"/jobs/{job}").json()["spheres"] == 103
     assert execute_job(job, settings, app.state.catalog) == "successful"
     assert listed()[job]["spheres"] == 99                                               # as built
+    alone = client.get(f"/jobs/{job}").json()        # a job reads the same alone as in the listing
+    assert alone == listed()[job] and alone["spheres"] == 99 and alone["fibre_count"] == 24
+    assert alone["metrics"]["settled_svf"] is not None and alone["fibre_length_m"] > 0
     assert list(listed(spheres_max=100)) == [job] and job not in listed(spheres_min=100)
     assert list(listed(sort="-spheres"))[-1] == job
 
