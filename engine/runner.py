@@ -31,14 +31,20 @@ def make_simulation(spec: Spec, activity=None, max_simulated_time_s=None, max_sp
     ``max_spheres`` on the network as built (a length distribution's drawn fibres can hold more spheres
     than Spec.sphere_count, the expected count of its draws, which the server checks at submission)."""
     say = activity or _silent
-    if not step_compiled_before_here():
+    first_run = not step_compiled_before_here()
+    if first_run:
         say(FIRST_RUN)
-    say(_building_in_words(spec.network))
+
+    def say_setting_up(message):
+        # A job's message shows only the latest activity: each set-up step repeats why it is slow.
+        say(f"{message} ({FIRST_RUN_BRIEF})" if first_run else message)
+
+    say_setting_up(_building_in_words(spec.network))
     scene = build_scene(spec)
     if max_spheres is not None and scene.n_spheres > max_spheres:
         raise ValueError(f"network: the network as built has {scene.n_spheres} spheres, above this server's "
                          f"limit of {max_spheres}")
-    say(f"setting up {scene.n_spheres} spheres and {len(scene.bond_pairs)} bonds")
+    say_setting_up(f"setting up {scene.n_spheres} spheres and {len(scene.bond_pairs)} bonds")
     n = spec.numerics
     sim = Simulation(scene, dt=None if n.dt == "auto" else n.dt, safety_factor=n.safety_factor, skin=n.skin,
                      max_overlap_ratio=n.max_overlap_ratio)
@@ -59,6 +65,8 @@ def make_simulation(spec: Spec, activity=None, max_simulated_time_s=None, max_sp
 #: compiles too, for most of a minute on 2 cores, before ``COMPILING``).
 FIRST_RUN = ("a first run on this machine: its kernels compile as they are first used, minutes in all "
              "(`fibredem compile` does it ahead of time)")
+#: What each set-up message of such a run ends with, in brackets: a service job shows only its latest.
+FIRST_RUN_BRIEF = "a first run on this machine: its kernels compile as they are first used"
 #: What a run's set-up says when the step's kernels are not in numba's cache for this machine.
 COMPILING = ("compiling the kernels: a first run on this machine takes minutes more "
              "(`fibredem compile` does it ahead of time)")

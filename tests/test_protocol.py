@@ -12,7 +12,7 @@ from pydantic import ValidationError
 
 from engine.bonds import MODES
 from engine.results import read_state, read_summary, write_state
-from engine.runner import COMPILING, FIRST_RUN, make_simulation, run_spec
+from engine.runner import COMPILING, FIRST_RUN, FIRST_RUN_BRIEF, make_simulation, run_spec
 from conftest import TINY_MAT
 from engine.spec import Spec
 
@@ -142,8 +142,10 @@ def test_a_run_says_what_it_does_before_its_first_report_and_after_its_last(tiny
     (_, outcome, out), reports, activities = tiny_run_and_progress
     scene = outcome.scene
     # (where this is the process' first run of these kernels and the cache lacks them, set-up also
-    # says it compiles: tested on its own below)
-    activities = [a for a in activities if a[1] not in (COMPILING, FIRST_RUN)]
+    # says it compiles, and on a machine's first run its messages say why in brackets: tested in
+    # tests/test_warmup.py)
+    activities = [(k, a.removesuffix(f" ({FIRST_RUN_BRIEF})")) for k, a in activities
+                  if a not in (COMPILING, FIRST_RUN)]
     assert activities == [
         (0, "building the network: placing 24 fibres"),
         (0, f"setting up {scene.n_spheres} spheres and {scene.n_spheres - 24} bonds"),
@@ -163,8 +165,8 @@ def test_setting_up_names_the_network_it_builds(tiny_run):
     # (Given without walls: a protocol of TINY's deposit and compress would be refused, which needs them.)
     explicit = {**doc, "network": {"kind": "explicit", "fibres": [fibre, other]}, "protocol": [{"kind": "run", "steps": 10}]}
     make_simulation(Spec.model_validate(explicit), said.append)
-    assert said[0] == f"reading the network: the final state of {out}"
-    assert said[2] == "building the network: 2 fibres given"
+    assert said[0].removesuffix(f" ({FIRST_RUN_BRIEF})") == f"reading the network: the final state of {out}"
+    assert said[2].removesuffix(f" ({FIRST_RUN_BRIEF})") == "building the network: 2 fibres given"
 
 
 def test_a_compression_to_a_pressure_reports_the_wall_s_approach_as_progress(tiny_run_and_progress):

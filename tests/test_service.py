@@ -565,7 +565,9 @@ def test_a_job_that_sets_up_or_writes_says_so_in_its_message_without_moving_its_
     monkeypatch.setattr(engine.runner, "build_scene", row_while("building", engine.runner.build_scene))
     monkeypatch.setattr(engine.results, "write_result", row_while("writing", engine.results.write_result))
     assert execute_job(job, settings, catalog) == "successful"
-    assert seen["building"][:2] == ("running", "building the network: placing 24 fibres")
+    assert seen["building"][0] == "running"
+    assert seen["building"][1].removesuffix(f" ({engine.runner.FIRST_RUN_BRIEF})") == \
+        "building the network: placing 24 fibres"
     assert seen["building"][2] in (None, 0.0) and seen["building"][3] is None
     assert seen["writing"][:3] == ("running", "writing the result file result.h5", 100.0)
 

@@ -123,7 +123,8 @@ def test_set_up_says_it_compiles_only_where_the_step_is_not_compiled(monkeypatch
 def test_a_first_run_on_a_machine_says_so_before_it_builds_anything(monkeypatch):
     """On an empty cache the demo spent 45 s placing its fibres and setting up (compiling those
     kernels) before set-up's COMPILING: a run whose machine has no step kernel cached at all says so
-    first; one whose machine has says nothing of it."""
+    first, and repeats it in brackets after each set-up message; one whose machine has says nothing
+    of it."""
     import engine.runner as runner
     from engine.spec import Spec
     from engine.warmup import feature_spec
@@ -136,4 +137,6 @@ def test_a_first_run_on_a_machine_says_so_before_it_builds_anything(monkeypatch)
     monkeypatch.setattr(runner, "step_compiled_before_here", lambda: False)
     cold = []
     runner.make_simulation(spec, cold.append)
-    assert cold[:2] == [runner.FIRST_RUN, "building the network: 2 fibres given"]
+    assert cold[:2] == [runner.FIRST_RUN, f"building the network: 2 fibres given ({runner.FIRST_RUN_BRIEF})"]
+    # A service job shows only its latest message: set-up's steps each still say why they are slow.
+    assert cold[2] == f"setting up 8 spheres and 6 bonds ({runner.FIRST_RUN_BRIEF})", cold
