@@ -2,6 +2,7 @@
 
     python benchmarks/threads.py                                  # the demo, 1 and 2 threads, 3 rounds
     python benchmarks/threads.py --spec examples/thesis_like_mat.json --threads 1,2 --rounds 5
+    python benchmarks/threads.py --tile 2 --rounds 2             # the demo on 4x its area: 2,880 spheres
 
 ``throughput.py`` times the step on a fixed state in windows of thousands of steps. A run is more
 than that: short chunks between quasi-static checks (``quasi_static.check_every``, 500 steps), the
@@ -32,7 +33,20 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 
 
-def one_run(spec_path, threads):
+def tiled(document, tile):
+    """The spec ``document`` (a generated network) on ``tile`` x ``tile`` its area: the box's x and y
+    and the fibre count scaled so that the mat has the same grammage, and so about ``tile**2`` times
+    the spheres of the same kind of network (other draws: it is not the original mat repeated)."""
+    document = json.loads(json.dumps(document))
+    if document.get("network", {}).get("kind") != "generated":
+        raise SystemExit("--tile: the spec's network must be generated (network.kind: generated)")
+    document["box"]["length"][0] *= tile
+    document["box"]["length"][1] *= tile
+    document["network"]["fibres"]["count"] *= tile * tile
+    return document
+
+
+def one_run(spec_path, threads, tile=1):
     """Run the spec at ``threads`` numba threads in this process: its timings and what it computed."""
     import numba
     numba.set_num_threads(threads)
@@ -42,10 +56,11 @@ def one_run(spec_path, threads):
     from engine.spec import Spec
 
     if spec_path is None:
-        spec = Spec.model_validate(DEMO_SPEC)
+        document = DEMO_SPEC
     else:
         with open(spec_path) as f:
-            spec = Spec.model_validate_json(f.read())
+            document = json.load(f)
+    spec = Spec.model_validate(tiled(document, tile) if tile != 1 else document)
     stepping = {"s": 0.0}
     run = Simulation.run
 
@@ -65,9 +80,9 @@ def one_run(spec_path, threads):
             "spheres": summary["spheres"], "rebuilds": outcome.sim.rebuilds, "max_pressure_pa": summary.get("max_pressure_pa"), "status": summary["status"]}
 
 
-def child(spec_path, threads):
+def child(spec_path, threads, tile):
     env = dict(os.environ, NUMBA_NUM_THREADS=str(threads))
-    command = [sys.executable, os.path.abspath(__file__), "--child", str(threads)]
+    command = [sys.executable, os.path.abspath(__file__), "--child", str(threads), "--tile", str(tile)]
     if spec_path is not None:
         command += ["--spec", spec_path]
     done = subprocess.run(command, env=env, cwd=ROOT, capture_output=True, text=True)
@@ -81,24 +96,30 @@ def main():
     parser.add_argument("--spec", help="run spec (JSON); default the demo's (engine.demo.DEMO_SPEC)")
     parser.add_argument("--threads", default="1,2", help="comma-separated thread counts; the first is the base")
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--tile", type=int, default=1, metavar="K",
+                        help="run the spec on K x K its area, K^2 times its fibres (a generated network)")
     parser.add_argument("--child", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child is not None:
-        print(json.dumps(one_run(args.spec, args.child)))
+        print(json.dumps(one_run(args.spec, args.child, args.tile)))
         return 0
+    if args.tile < 1:
+        raise SystemExit(f"--tile {args.tile}: at least 1")
     counts = [int(t) for t in args.threads.split(",")]
     if len(counts) < 2 or min(counts) < 1 or len(set(counts)) != len(counts):
         raise SystemExit(f"--threads {args.threads}: give two or more distinct counts >= 1")
     if args.rounds < 1:
         raise SystemExit(f"--rounds {args.rounds}: at least one")
     runs = {t: [] for t in counts}
-    print(f"# {args.spec or 'the demo (engine.demo.DEMO_SPEC)'}, threads {counts}, {args.rounds} rounds, "
-          f"{os.cpu_count()} CPUs")
+    name = (args.spec or "demo") + (f" tiled {args.tile}x{args.tile}" if args.tile != 1 else "")
+    print(f"# {args.spec or 'the demo (engine.demo.DEMO_SPEC)'}"
+          f"{f' on {args.tile} x {args.tile} its area' if args.tile != 1 else ''}, threads {counts}, "
+          f"{args.rounds} rounds, {os.cpu_count()} CPUs")
     print(f"{'round':>5} {'threads':>7} {'wall s':>8} {'stepping s':>10} {'steps':>9} {'rebuilds':>8} "
           f"{'x base':>7}")
     for r in range(args.rounds):
         order = counts if r % 2 == 0 else counts[::-1]
-        this_round = {t: child(args.spec, t) for t in order}
+        this_round = {t: child(args.spec, t, args.tile) for t in order}
         base = this_round[counts[0]]
         for t in counts:
             run = this_round[t]
@@ -116,7 +137,7 @@ def main():
               f"(range {min(ratios):.2f}-{max(ratios):.2f}); under 1: {t} threads faster")
     for t in counts:
         walls = [run["wall_s"] for run in runs[t]]
-        print(json.dumps({"spec": args.spec or "demo", "threads": t, "rounds": args.rounds,
+        print(json.dumps({"spec": name, "threads": t, "rounds": args.rounds,
                           "median_wall_s": statistics.median(walls), "wall_s": walls,
                           "ratio_to_base": [run["ratio_to_base"] for run in runs[t]],
                           "steps": runs[t][0]["steps"], "spheres": runs[t][0]["spheres"],
