@@ -159,7 +159,8 @@ def _run(args):
     previous = {sig: signal.signal(sig, on_stop_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         outcome = run_spec(spec, output=args.output, progress=bar, checkpoint=checkpoint,
-                           checkpoint_every_s=args.checkpoint_every_s, activity=bar.activity)
+                           checkpoint_every_s=args.checkpoint_every_s, activity=bar.activity,
+                           adaptive_threads=args.adaptive_threads)
     except TimeStepError as err:
         print(f"\nnumerics.dt: {err}", file=sys.stderr)
         return 2
@@ -287,6 +288,9 @@ def build_parser():
                      "increment every --checkpoint-every-s; a run that finds the file resumes from it and "
                      "ends bitwise where an uninterrupted run would (the file must come from the same "
                      "spec); removed once the run completes and its -o file is written, kept otherwise")
+    run.add_argument("--adaptive-threads", action="store_true",
+                     help="choose numba's thread count as the run goes, up to NUMBA_NUM_THREADS, by timing the "
+                          "step at two counts every minute (the results do not change; see engine/thread_count.py)")
     run.add_argument("--checkpoint-every-s", type=float, default=300.0, metavar="SECONDS",
                      help="seconds between checkpoints inside a stage (default 300; 0: every increment)")
     run.set_defaults(func=_run)

@@ -37,6 +37,7 @@ save one there and raise ``Suspended``: a worker that shuts down hands its job o
 import math
 import time
 
+import numba
 import numpy as np
 
 from . import integrator as itg
@@ -244,6 +245,9 @@ class ProtocolRunner:
         #: The longest a chunk runs between two reports, s (_advance); the pace is measured per piece.
         self.report_every_s = REPORT_EVERY_S
         self._seconds_per_step = None
+        #: An ``engine.thread_count.AdaptiveThreads`` choosing numba's thread count per piece, or None
+        #: (the count stays as set).
+        self.adaptive_threads = None
 
     # -- plumbing ----------------------------------------------------------------------------------
     def wall_clock_s(self):
@@ -295,9 +299,21 @@ class ProtocolRunner:
                 elif piece * self._seconds_per_step > self.report_every_s:
                     fits = int(self.report_every_s / max(self._seconds_per_step, 1e-15)) // every * every
                     piece = min(piece, max(fits, every))
+                tuner = self.adaptive_threads
+                if tuner is not None:
+                    threads = tuner.threads()
+                    if tuner.probing is not None and self._seconds_per_step is not None:
+                        # A probe's pieces stay short: the probed count may be the slow one.
+                        fits = int(tuner.probe_s / max(self._seconds_per_step, 1e-15)) // every * every
+                        piece = min(piece, max(fits, every))
+                    if threads != numba.get_num_threads():
+                        numba.set_num_threads(threads)
                 started = time.perf_counter()
                 self.sim.run(piece, chunk=piece)
-                self._seconds_per_step = (time.perf_counter() - started) / piece
+                elapsed = time.perf_counter() - started
+                self._seconds_per_step = elapsed / piece
+                if tuner is not None:
+                    tuner.record(threads, piece, elapsed)
                 within += piece
                 done += piece
                 if fraction_from is not None:

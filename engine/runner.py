@@ -12,6 +12,8 @@ over, and its checkpoint holds everything; status ``suspended``.
 """
 import os
 
+import numba
+
 from . import __version__
 from .analysis import summarize
 from .errors import StabilityError
@@ -20,6 +22,7 @@ from .presets import PRESETS
 from .protocol import Cancelled, ProtocolRunner, Suspended
 from .simulation import Simulation, step_compiled_before_here
 from .spec import Spec, build_scene, check_stage_times
+from .thread_count import AdaptiveThreads
 
 
 def make_simulation(spec: Spec, activity=None, max_simulated_time_s=None, max_spheres=None):
@@ -96,10 +99,12 @@ class RunOutcome:
 
 
 def run_spec(spec: Spec, output=None, progress=None, plots=None, checkpoint=None, checkpoint_every_s=300.0,
-             activity=None, max_simulated_time_s=None, max_spheres=None):
+             activity=None, max_simulated_time_s=None, max_spheres=None, adaptive_threads=False):
     """Run ``spec``; with ``output`` write the HDF5 result (+ XDMF, + PNG plots unless disabled).
     ``activity(message)``: see the module docstring. ``max_simulated_time_s``, ``max_spheres``: a
-    server's limits, see make_simulation.
+    server's limits, see make_simulation. ``adaptive_threads``: choose numba's thread count as the
+    run goes, up to the count set when it starts (engine.thread_count; the numbers do not change),
+    which is set again when it ends.
 
     With ``checkpoint`` (a path), the full state and everything recorded are saved there (atomically)
     after every completed stage and, inside deposit, compress and unload stages, after the first
@@ -118,6 +123,9 @@ def run_spec(spec: Spec, output=None, progress=None, plots=None, checkpoint=None
         runner.on_checkpoint = runner.on_stage_end
         runner.checkpoint_every_s = checkpoint_every_s
     status, reason = "completed", None
+    threads = numba.get_num_threads()
+    if adaptive_threads and threads > 1:
+        runner.adaptive_threads = AdaptiveThreads(threads)
     try:
         runner.run()
     except Cancelled:
@@ -126,6 +134,8 @@ def run_spec(spec: Spec, output=None, progress=None, plots=None, checkpoint=None
         status, reason = "suspended", str(why)
     except StabilityError as err:
         status, reason = "failed", str(err)
+    finally:
+        numba.set_num_threads(threads)
     wall = runner.wall_clock_s()
     summary = summary_of(spec, scene, sim, runner, status, reason, wall)
     paths = {}

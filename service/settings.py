@@ -91,6 +91,8 @@ class Settings:
     #: numba threads per job; 0: the host's CPUs shared out among the jobs a worker runs at once
     #: (worker.execute.job_threads).
     numba_threads: int = field(default_factory=lambda: _env("NUMBA_THREADS", 0, int))
+    #: A job chooses its thread count as it runs, up to the above (engine.thread_count; opt-in).
+    adaptive_threads: bool = field(default_factory=lambda: _env("ADAPTIVE_THREADS", False, _boolean))
     progress_every_s: float = field(default_factory=lambda: _env("PROGRESS_EVERY_S", 1.0, float))
     #: Jobs the embedded worker (no broker) runs at once.
     embedded_workers: int = field(default_factory=lambda: _env("EMBEDDED_WORKERS", 1, int))

@@ -250,3 +250,50 @@ def test_a_chunk_longer_than_report_every_s_runs_in_pieces_with_the_same_numbers
     assert whole.summary["status"] == pieces.summary["status"] == "failed"
     assert whole.summary["reason"] == pieces.summary["reason"] and "overlap" in whole.summary["reason"]
     assert whole.summary["steps_computed"] == pieces.summary["steps_computed"]
+
+
+def test_a_run_that_changes_its_thread_count_between_pieces_ends_bitwise_where_a_fixed_count_does(monkeypatch):
+    """engine.thread_count.AdaptiveThreads switches numba's thread count between pieces of a run
+    (run_spec(adaptive_threads=True)); the step's results do not depend on the count, so a run told to
+    switch at every probe (probe_every_s 0, a margin no pace fails) ends bitwise where runs at 1 and at
+    2 threads do, and leaves the count as it found it."""
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("numba sees one CPU: there is no second count to switch to")
+    import engine.protocol
+    import engine.runner
+    from engine.thread_count import AdaptiveThreads
+
+    monkeypatch.setattr(engine.protocol, "REPORT_EVERY_S", 0.0)      # pieces of the guard's 100 steps
+    made = []
+
+    def always_switching(most):
+        made.append(AdaptiveThreads(most, probe_every_s=0.0, probe_s=0.0, margin=-1e9))
+        return made[-1]
+
+    monkeypatch.setattr(engine.runner, "AdaptiveThreads", always_switching)
+    # 24 fibres of 12 spheres in 4 layers 0.02 D apart, the upper ones launched onto the lower: more
+    # spheres and bonds than one BLOCK, so that 2 threads share the work.
+    fibres = [{"centres": [[5e-5 + k * D, 5e-5 + 3 * (j % 6) * D, (0.52 + 1.02 * (j // 6)) * D]
+                           for k in range(12)], "velocity": [0.0, 0.0, -0.2 * (j // 6)]} for j in range(24)]
+    spec = Spec.model_validate({
+        "box": {"length": [4e-4, 4e-4, 4e-4]}, "body": {"gravity": [0.0, 0.0, -2e5]}, "walls": [{}],
+        "network": {"kind": "explicit", "fibres": fibres}, "protocol": [{"kind": "run", "steps": 3000}],
+        "outputs": {"plots": False}})
+    numba.set_num_threads(2)
+    switching = run_spec(spec, adaptive_threads=True)
+    assert numba.get_num_threads() == 2
+    assert len(made) == 1 and len(made[0].switches) >= 10, made[0].switches
+    assert {pair for pair in made[0].switches} == {(2, 1), (1, 2)}
+    fixed = {}
+    for threads in (1, 2):
+        numba.set_num_threads(threads)
+        try:
+            fixed[threads] = run_spec(spec)
+        finally:
+            numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    for field in ("position", "velocity", "orientation", "angular_velocity"):
+        for threads in (1, 2):
+            assert np.array_equal(getattr(switching.sim.particles, field),
+                                  getattr(fixed[threads].sim.particles, field)), (field, threads)
+    assert switching.summary["steps"] == fixed[1].summary["steps"] == 3000
+    assert switching.sim.particles.position.shape[0] == 288 and switching.sim.contacts() > 0

@@ -30,6 +30,9 @@ def test_defaults_and_values_from_the_environment(env):
     env.setenv("FIBREDEM_SUSPEND_GRACE_S", "0")
     s = Settings()
     assert (s.max_attempts, s.checkpoint_every_s, s.auth, s.suspend_grace_s) == (5, 12.5, False, 0.0)
+    assert s.adaptive_threads is False                  # opt-in (engine.thread_count)
+    env.setenv("FIBREDEM_ADAPTIVE_THREADS", "yes")
+    assert Settings().adaptive_threads is True
 
 
 @pytest.mark.parametrize("name, value, message", [
@@ -37,6 +40,7 @@ def test_defaults_and_values_from_the_environment(env):
     ("NUMBA_THREADS", "1.5", "FIBREDEM_NUMBA_THREADS='1.5': not an integer"),
     ("CHECKPOINT_EVERY_S", "soon", "FIBREDEM_CHECKPOINT_EVERY_S='soon': not a number"),
     ("AUTH", "maybe", "FIBREDEM_AUTH='maybe': not one of 1, true, yes, on, 0, false, no, off"),
+    ("ADAPTIVE_THREADS", "2", "FIBREDEM_ADAPTIVE_THREADS='2': not one of 1, true, yes, on, 0, false, no, off"),
     ("MAX_ATTEMPTS", "0", "FIBREDEM_MAX_ATTEMPTS (max_attempts) = 0: must be at least 1"),
     ("EMBEDDED_WORKERS", "0", "FIBREDEM_EMBEDDED_WORKERS (embedded_workers) = 0: must be at least 1"),
     ("NUMBA_THREADS", "-1", "FIBREDEM_NUMBA_THREADS (numba_threads) = -1: must be at least 0"),

@@ -35,6 +35,12 @@ def test_cantilever_example_runs_from_the_cli_and_matches_timoshenko(tmp_path):
     expected = 1e-9 * length**3 / (3 * e * math.pi * r**4 / 4) + 1e-9 * length / (g * math.pi * r**2)
     assert tip == pytest.approx(expected, rel=0.01)
     assert not list(tmp_path.glob(".tmp-*"))
+    # --adaptive-threads (engine.thread_count) changes the time, never the numbers.
+    adaptive = tmp_path / "adaptive.h5"
+    again = _cli("run", "examples/cantilever.json", "-o", str(adaptive), "-q", "--adaptive-threads")
+    assert again.returncode == 0, again.stderr
+    with h5py.File(adaptive) as f:
+        assert f["state/particles/position"][-1, 2] == tip
 
 
 def test_schema_and_validate():

@@ -205,7 +205,8 @@ def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
     try:
         outcome = run_spec(spec, output=output, progress=progress, checkpoint=checkpoint,
                            checkpoint_every_s=settings.checkpoint_every_s, activity=activity,
-                           max_simulated_time_s=settings.max_simulated_time_s, max_spheres=settings.max_spheres)
+                           max_simulated_time_s=settings.max_simulated_time_s, max_spheres=settings.max_spheres,
+                           adaptive_threads=settings.adaptive_threads)
     except (TimeStepError, ValueError) as err:
         _finish(catalog, job_id, attempt, "failed", f"{type(err).__name__}: {err}")
         return "failed"
