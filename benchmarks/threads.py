@@ -3,6 +3,7 @@
     python benchmarks/threads.py                                  # the demo, 1 and 2 threads, 3 rounds
     python benchmarks/threads.py --spec examples/thesis_like_mat.json --threads 1,2 --rounds 5
     python benchmarks/threads.py --tile 2 --rounds 2             # the demo on 4x its area: 2,880 spheres
+    python benchmarks/threads.py --threads 1,2,2a                 # 2a: up to 2, run_spec(adaptive_threads=True)
 
 ``throughput.py`` times the step on a fixed state in windows of thousands of steps. A run is more
 than that: short chunks between quasi-static checks (``quasi_static.check_every``, 500 steps), the
@@ -46,9 +47,11 @@ def tiled(document, tile):
     return document
 
 
-def one_run(spec_path, threads, tile=1):
-    """Run the spec at ``threads`` numba threads in this process: its timings and what it computed."""
+def one_run(spec_path, count, tile=1):
+    """Run the spec at ``count`` numba threads in this process ("2", or "2a": up to 2, the run choosing
+    as it goes, engine.thread_count): its timings and what it computed."""
     import numba
+    threads, adaptive = int(count.rstrip("a")), count.endswith("a")
     numba.set_num_threads(threads)
     from engine.demo import DEMO_SPEC
     from engine.runner import run_spec
@@ -73,40 +76,41 @@ def one_run(spec_path, threads, tile=1):
 
     Simulation.run = timed_run
     started = time.perf_counter()
-    outcome = run_spec(spec, plots=False)
+    outcome = run_spec(spec, plots=False, adaptive_threads=adaptive)
     wall = time.perf_counter() - started
     summary = outcome.summary
-    return {"threads": threads, "wall_s": wall, "stepping_s": stepping["s"], "steps": summary["steps"],
+    return {"threads": count, "wall_s": wall, "stepping_s": stepping["s"], "steps": summary["steps"],
             "spheres": summary["spheres"], "rebuilds": outcome.sim.rebuilds, "max_pressure_pa": summary.get("max_pressure_pa"), "status": summary["status"]}
 
 
-def child(spec_path, threads, tile):
-    env = dict(os.environ, NUMBA_NUM_THREADS=str(threads))
-    command = [sys.executable, os.path.abspath(__file__), "--child", str(threads), "--tile", str(tile)]
+def child(spec_path, count, tile):
+    env = dict(os.environ, NUMBA_NUM_THREADS=count.rstrip("a"))
+    command = [sys.executable, os.path.abspath(__file__), "--child", count, "--tile", str(tile)]
     if spec_path is not None:
         command += ["--spec", spec_path]
     done = subprocess.run(command, env=env, cwd=ROOT, capture_output=True, text=True)
     if done.returncode != 0:
-        raise SystemExit(f"the {threads}-thread run failed:\n{done.stderr[-3000:]}")
+        raise SystemExit(f"the {count}-thread run failed:\n{done.stderr[-3000:]}")
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--spec", help="run spec (JSON); default the demo's (engine.demo.DEMO_SPEC)")
-    parser.add_argument("--threads", default="1,2", help="comma-separated thread counts; the first is the base")
+    parser.add_argument("--threads", default="1,2", help="comma-separated thread counts, N or Na (adaptive, up to N); the first is the base")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--tile", type=int, default=1, metavar="K",
                         help="run the spec on K x K its area, K^2 times its fibres (a generated network)")
-    parser.add_argument("--child", type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--child", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child is not None:
         print(json.dumps(one_run(args.spec, args.child, args.tile)))
         return 0
     if args.tile < 1:
         raise SystemExit(f"--tile {args.tile}: at least 1")
-    counts = [int(t) for t in args.threads.split(",")]
-    if len(counts) < 2 or min(counts) < 1 or len(set(counts)) != len(counts):
+    counts = args.threads.split(",")
+    if len(counts) < 2 or len(set(counts)) != len(counts) or \
+            not all(c.rstrip("a").isdigit() and int(c.rstrip("a")) >= 1 and c.count("a") <= 1 for c in counts):
         raise SystemExit(f"--threads {args.threads}: give two or more distinct counts >= 1")
     if args.rounds < 1:
         raise SystemExit(f"--rounds {args.rounds}: at least one")
