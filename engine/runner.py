@@ -175,6 +175,11 @@ def summary_of(spec, scene, sim, runner, status, reason, wall_clock_s):
         "numerics_preset_measured": PRESETS[spec.numerics.preset]["measured"] if spec.numerics.preset else None,
         "mass_scaling": spec.numerics.mass_scaling,
         "advisories": spec.advisories(),
+        # The thread count the run was given, and with adaptive_threads the switches it made (from, to).
+        "numba_threads": runner.adaptive_threads.most if runner.adaptive_threads else numba.get_num_threads(),
+        "adaptive_threads": runner.adaptive_threads is not None,
+        "thread_switches": [list(pair) for pair in runner.adaptive_threads.switches] if runner.adaptive_threads
+        else [],
         "stages_completed": sum(1 for _ in runner.stage_results),
         "stages_total": len(spec.protocol),
     })

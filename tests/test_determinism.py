@@ -284,6 +284,9 @@ def test_a_run_that_changes_its_thread_count_between_pieces_ends_bitwise_where_a
     assert numba.get_num_threads() == 2
     assert len(made) == 1 and len(made[0].switches) >= 10, made[0].switches
     assert {pair for pair in made[0].switches} == {(2, 1), (1, 2)}
+    # ... and its summary says so: the count it was given, and each switch in order.
+    assert switching.summary["adaptive_threads"] is True and switching.summary["numba_threads"] == 2
+    assert switching.summary["thread_switches"] == [list(pair) for pair in made[0].switches]
     fixed = {}
     for threads in (1, 2):
         numba.set_num_threads(threads)
@@ -291,6 +294,9 @@ def test_a_run_that_changes_its_thread_count_between_pieces_ends_bitwise_where_a
             fixed[threads] = run_spec(spec)
         finally:
             numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    for threads in (1, 2):
+        assert fixed[threads].summary["adaptive_threads"] is False
+        assert fixed[threads].summary["numba_threads"] == threads and fixed[threads].summary["thread_switches"] == []
     for field in ("position", "velocity", "orientation", "angular_velocity"):
         for threads in (1, 2):
             assert np.array_equal(getattr(switching.sim.particles, field),
