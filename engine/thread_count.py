@@ -16,6 +16,9 @@ piece of steps and tells it how long the piece took (``ProtocolRunner._advance``
 """
 
 
+from collections import deque
+
+
 class AdaptiveThreads:
     """The thread count for each piece of a run, from the pace of the pieces before it."""
 
@@ -31,7 +34,9 @@ class AdaptiveThreads:
         # Stepping since the last probe ended, s; the first probe comes after first_probe_s (a run
         # that starts on a busy host should not wait a minute to find out).
         self._since_probe_s = float(probe_every_s) - min(float(first_probe_s), float(probe_every_s))
-        self._recent = []              # (steps, seconds) of the current count's latest pieces
+        self._recent = deque()         # (steps, seconds) of the current count's latest pieces
+        self._recent_steps = 0         # ... and their sums, kept as they come and go
+        self._recent_s = 0.0
         self._probe = [0, 0.0]         # steps, seconds of the probe so far
         self._go_down = True           # the next probe: half the count, or double it
         self.switches = []             # (from, to) in order: what the run did
@@ -60,9 +65,13 @@ class AdaptiveThreads:
             return
         self._since_probe_s += seconds
         self._recent.append((steps, seconds))
+        self._recent_steps += steps
+        self._recent_s += seconds
         # Keep about probe_s of the latest stepping: the pace the probe is compared with.
-        while len(self._recent) > 1 and sum(s for _, s in self._recent[1:]) >= self.probe_s:
-            self._recent.pop(0)
+        while len(self._recent) > 1 and self._recent_s - self._recent[0][1] >= self.probe_s:
+            old_steps, old_s = self._recent.popleft()
+            self._recent_steps -= old_steps
+            self._recent_s -= old_s
 
     def _neighbour(self):
         down = self.current // 2 if self.current > 1 else None
@@ -72,13 +81,13 @@ class AdaptiveThreads:
         return first if first is not None else second
 
     def _decide(self):
-        steps = sum(n for n, _ in self._recent)
-        if steps:
-            pace_now = sum(s for _, s in self._recent) / steps
+        if self._recent_steps:
+            pace_now = self._recent_s / self._recent_steps
             pace_probe = self._probe[1] / self._probe[0]
             if pace_probe < (1.0 - self.margin) * pace_now:
                 self.switches.append((self.current, self.probing))
                 self.current = self.probing
-                self._recent = []
+                self._recent.clear()
+                self._recent_steps, self._recent_s = 0, 0.0
         self.probing = None
         self._since_probe_s = 0.0
