@@ -30,7 +30,7 @@ sys.path.insert(0, HERE)
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--spec", help="run spec (JSON); default the demo's (engine.demo.DEMO_SPEC)")
-    parser.add_argument("--tile", type=int, default=2, metavar="K", help="K x K the spec's area (threads.tiled)")
+    parser.add_argument("--tile", type=int, default=2, metavar="K", help="K x K the spec's area (threads.spec_of)")
     parser.add_argument("--at", type=int, default=150_000, help="the step at which the windows start")
     parser.add_argument("--steps", type=int, default=2000, help="steps per window")
     parser.add_argument("--rounds", type=int, default=6, help="pairs of windows")
@@ -44,21 +44,14 @@ def main():
     os.environ.setdefault("NUMBA_NUM_THREADS", str(args.threads))
     import numba
 
-    from engine.demo import DEMO_SPEC
     from engine.protocol import Cancelled, ProtocolRunner
     from engine.runner import make_simulation
-    from engine.spec import Spec
-    from threads import tiled
+    from threads import spec_of
 
     if numba.config.NUMBA_NUM_THREADS < args.threads:
         raise SystemExit(f"--threads {args.threads}: numba's pool has {numba.config.NUMBA_NUM_THREADS} "
                          f"(NUMBA_NUM_THREADS)")
-    if args.spec is None:
-        document = DEMO_SPEC
-    else:
-        with open(args.spec) as f:
-            document = json.load(f)
-    spec = Spec.model_validate(tiled(document, args.tile) if args.tile != 1 else document)
+    spec = spec_of(args.spec, args.tile)
     numba.set_num_threads(args.threads)
     scene, sim = make_simulation(spec)
     runner = ProtocolRunner(spec, scene, sim, progress=lambda stage, fraction, message: sim.step >= args.at)

@@ -47,15 +47,10 @@ def tiled(document, tile):
     return document
 
 
-def one_run(spec_path, count, tile=1):
-    """Run the spec at ``count`` numba threads in this process ("2", or "2a": up to 2, the run choosing
-    as it goes, engine.thread_count): its timings and what it computed."""
-    import numba
-    threads, adaptive = int(count.rstrip("a")), count.endswith("a")
-    numba.set_num_threads(threads)
+def spec_of(spec_path, tile=1):
+    """The Spec of ``spec_path`` (JSON; None: the demo's, engine.demo.DEMO_SPEC) on ``tile`` x ``tile``
+    its area (``tiled``)."""
     from engine.demo import DEMO_SPEC
-    from engine.runner import run_spec
-    from engine.simulation import Simulation
     from engine.spec import Spec
 
     if spec_path is None:
@@ -63,7 +58,19 @@ def one_run(spec_path, count, tile=1):
     else:
         with open(spec_path) as f:
             document = json.load(f)
-    spec = Spec.model_validate(tiled(document, tile) if tile != 1 else document)
+    return Spec.model_validate(tiled(document, tile) if tile != 1 else document)
+
+
+def one_run(spec_path, count, tile=1):
+    """Run the spec at ``count`` numba threads in this process ("2", or "2a": up to 2, the run choosing
+    as it goes, engine.thread_count): its timings and what it computed."""
+    import numba
+    threads, adaptive = int(count.rstrip("a")), count.endswith("a")
+    numba.set_num_threads(threads)
+    from engine.runner import run_spec
+    from engine.simulation import Simulation
+
+    spec = spec_of(spec_path, tile)
     stepping = {"s": 0.0}
     run = Simulation.run
 
