@@ -87,7 +87,17 @@ def one_run(spec_path, count, tile=1):
     wall = time.perf_counter() - started
     summary = outcome.summary
     return {"threads": count, "wall_s": wall, "stepping_s": stepping["s"], "steps": summary["steps"],
-            "spheres": summary["spheres"], "rebuilds": outcome.sim.rebuilds, "max_pressure_pa": summary.get("max_pressure_pa"), "status": summary["status"]}
+            "spheres": summary["spheres"], "rebuilds": outcome.sim.rebuilds,
+            "max_pressure_pa": summary.get("max_pressure_pa"), "status": summary["status"],
+            "thread_switches": summary.get("thread_switches", [])}
+
+
+def _switches(run):
+    """An adaptive run's switches as 2>1>2 (the count it started at, then each it switched to)."""
+    if not run["threads"].endswith("a"):
+        return ""
+    switches = run["thread_switches"]
+    return ">".join([run["threads"].rstrip("a")] + [str(to) for _, to in switches]) if switches else "none"
 
 
 def child(spec_path, count, tile):
@@ -127,7 +137,7 @@ def main():
           f"{f' on {args.tile} x {args.tile} its area' if args.tile != 1 else ''}, threads {counts}, "
           f"{args.rounds} rounds, {os.cpu_count()} CPUs")
     print(f"{'round':>5} {'threads':>7} {'wall s':>8} {'stepping s':>10} {'steps':>9} {'rebuilds':>8} "
-          f"{'x base':>7}")
+          f"{'x base':>7}  switches (adaptive)")
     for r in range(args.rounds):
         order = counts if r % 2 == 0 else counts[::-1]
         this_round = {t: child(args.spec, t, args.tile) for t in order}
@@ -141,7 +151,7 @@ def main():
             run["ratio_to_base"] = run["wall_s"] / base["wall_s"]
             runs[t].append(run)
             print(f"{r:>5} {t:>7} {run['wall_s']:>8.1f} {run['stepping_s']:>10.1f} {run['steps']:>9} "
-                  f"{run['rebuilds']:>8} {run['ratio_to_base']:>7.2f}", flush=True)
+                  f"{run['rebuilds']:>8} {run['ratio_to_base']:>7.2f}  {_switches(run)}", flush=True)
     for t in counts[1:]:
         ratios = [run["ratio_to_base"] for run in runs[t]]
         print(f"# {t} threads / {counts[0]} thread(s), time per round: median {statistics.median(ratios):.2f} "
@@ -152,7 +162,8 @@ def main():
                           "median_wall_s": statistics.median(walls), "wall_s": walls,
                           "ratio_to_base": [run["ratio_to_base"] for run in runs[t]],
                           "steps": runs[t][0]["steps"], "spheres": runs[t][0]["spheres"],
-                          "max_pressure_pa": runs[t][0]["max_pressure_pa"]}))
+                          "max_pressure_pa": runs[t][0]["max_pressure_pa"],
+                          "thread_switches": [run["thread_switches"] for run in runs[t]]}))
     return 0
 
 
