@@ -184,12 +184,24 @@ def _run(args):
     return {"completed": 0, "cancelled": 130, "failed": 3}[outcome.summary["status"]]
 
 
+def _threads_of(summary):
+    """The numba threads a run stepped on, as one line: "2", or with adaptive_threads "up to 2, chosen
+    as it went: 2 > 1" (each switch in order; engine.thread_count). None for a result file written
+    before the summary recorded them (2026-12-22)."""
+    most = summary.get("numba_threads")
+    if most is None or not summary.get("adaptive_threads"):
+        return most
+    switches = summary.get("thread_switches") or []
+    path = " > ".join(str(count) for count in [most] + [to for _, to in switches])
+    return f"up to {most}, chosen as it went: {path if switches else f'{most} throughout'}"
+
+
 def _print_summary(summary, paths=None, as_json=False):
     if as_json:
         print(json.dumps({"summary": summary, "files": paths or {}}, indent=2))
         return
     keys = ("status", "reason", "spheres", "fibres", "steps", "steps_computed", "simulated_time_s", "dt_s", "wall_clock_s",
-            "sphere_steps_per_s", "settled_svf", "deposited_contacts_per_fibre",
+            "sphere_steps_per_s", "threads", "settled_svf", "deposited_contacts_per_fibre",
             "deposited_sphere_contacts_per_fibre", "deposited_toll_contacts_per_fibre",
             "deposited_svf_around_fibres", "deposited_toll_contacts_per_fibre_around", "unloaded_svf",
             "unloaded_svf_per_loading",
@@ -197,9 +209,10 @@ def _print_summary(summary, paths=None, as_json=False):
             "unloaded_bulk_svf_per_loading", "unloaded_bulk_svf_change",
             "threshold_svf", "van_wyk_n", "van_wyk_k_pa", "van_wyk_r2", "max_pressure_pa", "final_svf",
             "final_contacts_per_fibre", "final_sphere_contacts_per_fibre")
+    summary = {**summary, "threads": _threads_of(summary)}
     for k in keys:
         v = summary.get(k)
-        if v is None:
+        if v is None or (isinstance(v, list) and not v):    # not measured, or no cycle to measure it on
             continue
         if isinstance(v, float):
             v = f"{v:.6g}" if math.isfinite(v) else str(v)

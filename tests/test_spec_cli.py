@@ -41,6 +41,19 @@ def test_cantilever_example_runs_from_the_cli_and_matches_timoshenko(tmp_path):
     assert again.returncode == 0, again.stderr
     with h5py.File(adaptive) as f:
         assert f["state/particles/position"][-1, 2] == tip
+        summary = json.loads(f["summary"].attrs["json"])
+    # fibredem show says which thread count each run stepped on.
+    threads = _threads_line(_cli("show", str(out)).stdout)
+    assert threads == str(json.loads(_cli("show", "--json", str(out)).stdout)["summary"]["numba_threads"])
+    path = " > ".join(str(n) for n in [summary["numba_threads"]] + [to for _, to in summary["thread_switches"]])
+    expected = path if summary["thread_switches"] else f"{summary['numba_threads']} throughout"
+    assert _threads_line(_cli("show", str(adaptive)).stdout) == \
+        f"up to {summary['numba_threads']}, chosen as it went: {expected}"
+
+
+def _threads_line(shown):
+    [line] = [line for line in shown.splitlines() if line.strip().startswith("threads:")]
+    return line.split(":", 1)[1].strip()
 
 
 def test_schema_and_validate():
