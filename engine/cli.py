@@ -320,10 +320,23 @@ def build_parser():
     return parser, sub
 
 
+def stdout_gone():
+    """The exit status of a command whose reader went away (``fibredem show OUT.h5 | head``): one line
+    of the reader's choosing is not an error worth a traceback. Standard output is pointed at the null
+    device so that the interpreter's last flush at exit does not raise again (Python's signal module
+    documentation, "Note on SIGPIPE")."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    return 1
+
+
 def main(argv=None):
     parser, _ = build_parser()
     args = parser.parse_args(argv)
-    return args.func(args)
+    try:
+        return args.func(args)
+    except BrokenPipeError:
+        return stdout_gone()
 
 
 if __name__ == "__main__":

@@ -175,7 +175,7 @@ def _demo(args):
 
 
 def main(argv=None):
-    from engine.cli import build_parser
+    from engine.cli import build_parser, stdout_gone
 
     parser, sub = build_parser()
     demo = sub.choices["demo"]
@@ -218,6 +218,8 @@ def main(argv=None):
         print(f"fibredem: cannot reach the server at {getattr(args, 'server', '?')}: {err} (is `fibredem "
               f"serve` running there? --server or FIBREDEM_SERVER say where)", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        return stdout_gone()
 
 
 if __name__ == "__main__":

@@ -487,3 +487,16 @@ def test_a_path_that_is_not_a_result_or_a_spec_is_named_not_a_traceback(tmp_path
         assert main(argv) == 2, argv
         err = capsys.readouterr().err
         assert words in err and "Traceback" not in err, (argv, err)
+
+
+def test_a_reader_that_goes_away_ends_the_command_without_a_traceback():
+    """``fibredem schema | head``: the reader closes the pipe before the command writes, so every write
+    meets a broken pipe. Both doors (``fibredem``, service.cli; ``python -m engine.cli``) stop with
+    status 1 and nothing on standard error, as a shell tool does, instead of two tracebacks."""
+    for module in ("engine.cli", "service.cli"):
+        child = subprocess.Popen([sys.executable, "-m", module, "schema"], cwd=ROOT, stdout=subprocess.PIPE,
+                                 stderr=subprocess.PIPE)
+        child.stdout.close()                     # before the interpreter has even imported the engine
+        err = child.stderr.read().decode()
+        assert child.wait(timeout=120) == 1, (module, err)
+        assert err == "", (module, err)
