@@ -731,6 +731,31 @@ def test_the_server_s_simulated_time_limit_holds_for_a_stage_in_steps_as_for_one
     assert "above this server's limit of 0.0001 s" in done["message"]
 
 
+def test_a_worker_with_adaptive_threads_runs_its_job_so_and_computes_the_same_numbers(tmp_path):
+    """FIBREDEM_ADAPTIVE_THREADS (Settings.adaptive_threads) reaches the job's run: its summary says the
+    count was chosen as it went (engine.thread_count), and the job computes what the same job on a
+    worker without it computes, bitwise (the count never changes a step's numbers)."""
+    from worker.execute import execute_job
+
+    summaries = {}
+    for adaptive in (False, True):
+        folder = tmp_path / str(adaptive)
+        settings = Settings(data_dir=str(folder / "data"), database_url="sqlite:///" + str(folder / "c.db"),
+                            auth=False, adaptive_threads=adaptive)
+        app = create_app(settings)
+        client = TestClient(app)
+        job = client.post("/jobs", json={"spec": FAST}).json()["jobID"]
+        assert execute_job(job, settings, app.state.catalog) == "successful"
+        summaries[adaptive] = client.get(f"/jobs/{job}/results").json()["summary"]
+    fixed, chosen = summaries[False], summaries[True]
+    assert fixed["adaptive_threads"] is False and fixed["thread_switches"] == []
+    assert chosen["adaptive_threads"] is True
+    assert all(len(pair) == 2 for pair in chosen["thread_switches"])
+    assert chosen["numba_threads"] == fixed["numba_threads"]          # the count it may use at most
+    for key in ("steps", "settled_svf", "deposited_contacts_per_fibre"):
+        assert chosen[key] == fixed[key], key
+
+
 def test_a_drawn_network_above_the_server_s_sphere_limit_fails_before_it_runs(tmp_path):
     """POST /jobs checks FIBREDEM_MAX_SPHERES against Spec.sphere_count, the expected count of a length
     distribution's draws (103 spheres here); the fibres drawn at seed 1 hold 109, which the worker
