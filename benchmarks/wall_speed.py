@@ -16,7 +16,6 @@ run takes 3-10 minutes on one core (the deposit about 8); run two at once with `
 """
 import argparse
 import concurrent.futures
-import copy
 import json
 import math
 import os

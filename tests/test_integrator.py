@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import engine
-from conftest import D, R, straight_fibre
+from conftest import D, straight_fibre
 
 
 def _two_fibres(frictionless=True, gravity=(0.0, 0.0, 0.0), restitution=1.0):
