@@ -3,6 +3,7 @@ import argparse
 import json
 import math
 import os
+import select
 import signal
 import sys
 
@@ -320,11 +321,25 @@ def build_parser():
     return parser, sub
 
 
-def stdout_gone():
+def _stdout_reader_gone():
+    """Whether standard output is a pipe whose reading end was closed: poll reports POLLERR on its
+    writing end on Linux (POLLHUP taken too, for systems that report that instead)."""
+    try:
+        poll = select.poll()
+        poll.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(events & (select.POLLERR | select.POLLHUP) for _, events in poll.poll(0))
+    except (AttributeError, OSError, ValueError):        # no poll here, or stdout is no file
+        return False
+
+
+def stdout_gone(err):
     """The exit status of a command whose reader went away (``fibredem show OUT.h5 | head``): one line
     of the reader's choosing is not an error worth a traceback. Standard output is pointed at the null
     device so that the interpreter's last flush at exit does not raise again (Python's signal module
-    documentation, "Note on SIGPIPE")."""
+    documentation, "Note on SIGPIPE"). A broken pipe that is not standard output's (a socket's) is
+    raised again: that one is an error."""
+    if not _stdout_reader_gone():
+        raise err
     devnull = os.open(os.devnull, os.O_WRONLY)
     os.dup2(devnull, sys.stdout.fileno())
     return 1
@@ -335,8 +350,8 @@ def main(argv=None):
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except BrokenPipeError:
-        return stdout_gone()
+    except BrokenPipeError as err:
+        return stdout_gone(err)
 
 
 if __name__ == "__main__":

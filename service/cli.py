@@ -218,8 +218,8 @@ def main(argv=None):
         print(f"fibredem: cannot reach the server at {getattr(args, 'server', '?')}: {err} (is `fibredem "
               f"serve` running there? --server or FIBREDEM_SERVER say where)", file=sys.stderr)
         return 2
-    except BrokenPipeError:
-        return stdout_gone()
+    except BrokenPipeError as err:
+        return stdout_gone(err)
 
 
 if __name__ == "__main__":

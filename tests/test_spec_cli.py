@@ -500,3 +500,16 @@ def test_a_reader_that_goes_away_ends_the_command_without_a_traceback():
         err = child.stderr.read().decode()
         assert child.wait(timeout=120) == 1, (module, err)
         assert err == "", (module, err)
+
+
+def test_a_broken_pipe_that_is_not_standard_output_s_is_still_an_error(monkeypatch):
+    """The quiet exit above is for standard output's reader only: a socket's broken pipe (a server
+    gone mid-request) inside a command still raises, so it is not read as a reader closing ``head``."""
+    import engine.cli
+
+    def lost_socket(args):
+        raise BrokenPipeError(32, "Broken pipe")
+
+    monkeypatch.setattr(engine.cli, "_show", lost_socket)
+    with pytest.raises(BrokenPipeError):
+        engine.cli.main(["show", "any.h5"])
