@@ -289,7 +289,8 @@ def summarize(columns, stages, aspect_ratio, read_at=100.0):
     for s in stages:
         a, b = s["first_row"], s["first_row"] + s["rows"]
         rows = {k: v[a:b] for k, v in columns.items()}
-        entry = {"index": s["index"], "kind": s["kind"], "rows": s["rows"], "steps": s["steps"]}
+        entry = {"index": s["index"], "kind": s["kind"], "rows": s["rows"], "steps": s["steps"],
+                 "wall_clock_s": s.get("wall_clock_s")}
         entry.update({k: v for k, v in s.items() if k in ("converged", "reached", "settled_svf", "mat_height_m",
                                                             "fall_steps", "settle_steps", "increments", "jammed")})
         if s["rows"]:

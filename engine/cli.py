@@ -222,8 +222,10 @@ def _print_summary(summary, paths=None, as_json=False):
         final = stage.get("final") or {}
         svf = final.get("svf")
         p = final.get("pressure_pa")
+        seconds = stage.get("wall_clock_s")
         print(f"{'stage ' + str(stage['index']):>40}: {stage['kind']}, {stage['rows']} rows, {stage['steps']} "
-              f"steps" + (f", final SVF {svf:.4g}" if svf else "") + (f", P {p:.4g} Pa" if p else "")
+              f"steps" + (f" in {seconds:.3g} s" if seconds is not None else "")
+              + (f", final SVF {svf:.4g}" if svf else "") + (f", P {p:.4g} Pa" if p else "")
               + (f", contacts retrace loading within {100 * stage['contacts_retrace_max_abs']:.3g} % "
                  f"(RMS {100 * stage['contacts_retrace_rms']:.3g} %, {stage['contacts_retrace_rows']} rows)"
                  if stage.get("contacts_retrace_rms") is not None else "")

@@ -338,9 +338,9 @@ class ProtocolRunner:
 
     def _increment_done(self, **loop):
         """Record the loop state after an increment (or a deposit's check); checkpoint if one is due."""
-        first, started = self._stage_first
-        self.stage_state = {"first_row": first, "first_step": started, "increment": self.increment,
-                            "fraction": self.stage_fraction, **loop}
+        first, started, clock = self._stage_first
+        self.stage_state = {"first_row": first, "first_step": started, "first_wall_clock_s": clock,
+                            "increment": self.increment, "fraction": self.stage_fraction, **loop}
         if self.on_checkpoint is None:
             return
         if self._suspend_requested:
@@ -596,15 +596,18 @@ class ProtocolRunner:
             stage = self.spec.protocol[index]
             first = len(self.recorder)
             started = self.sim.step
+            clock = self.wall_clock_s()
             self.stage_fraction = 0.0
             begins = "started"
             if self._resume_state is not None:        # resuming inside this stage
                 first, started = self._resume_state["first_row"], self._resume_state["first_step"]
+                # (A checkpoint from before the stage's clock was kept: its time is not known.)
+                clock = self._resume_state.get("first_wall_clock_s")
                 self.increment = self._resume_state["increment"]
                 # (A checkpoint from before the fraction was kept: from 0, up at the stage's first report.)
                 self.stage_fraction = self._resume_state.get("fraction", 0.0)
                 begins = "resumed"
-            self._stage_first = (first, started)
+            self._stage_first = (first, started, clock)
             own = getattr(stage, "ke_ratio", None)
             self.ke_ratio = self.qs.ke_ratio if own is None else own
             outcome = {"interrupted": True}
@@ -614,9 +617,13 @@ class ProtocolRunner:
             finally:
                 # A stage that was cancelled or failed keeps its rows, marked as interrupted.
                 self.snapshot()
+                # The stage's wall clock, s, over every attempt that ran it (a resumed run's clock goes
+                # on from its checkpoint's); a run's first stage also holds the kernels' compiling.
+                spent = None if clock is None else self.wall_clock_s() - clock
                 self.stage_results.append({"index": index, "kind": stage.kind, "first_row": first,
                                            "rows": len(self.recorder) - first,
-                                           "steps": self.sim.step - started, **outcome})
+                                           "steps": self.sim.step - started, "wall_clock_s": spent,
+                                           **outcome})
             self.stage_index = index + 1          # what a checkpoint taken now resumes from
             self.stage_state = None
             self._last_checkpoint = time.monotonic()

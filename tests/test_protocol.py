@@ -52,6 +52,10 @@ def test_tiny_run_completes_and_writes_an_h5md_file(tiny_run):
     spec, outcome, out = tiny_run
     assert outcome.summary["status"] == "completed", outcome.summary["reason"]
     assert outcome.summary["advisories"] == []
+    # Each stage's seconds: the stages are the run's time, less only what passes between them.
+    clocks = [stage["wall_clock_s"] for stage in outcome.summary["stages"]]
+    assert all(seconds > 0.0 for seconds in clocks)
+    assert 0.9 * outcome.summary["wall_clock_s"] < sum(clocks) <= outcome.summary["wall_clock_s"], clocks
     assert not list(out.parent.glob(".tmp-*"))
     with h5py.File(out) as f:
         assert list(f["h5md"].attrs["version"]) == [1, 1]
@@ -925,6 +929,13 @@ def test_a_run_resumed_from_a_mid_stage_checkpoint_matches_an_uninterrupted_run(
     # Its wall clock and rate take in the first run's time to the checkpoint, as its steps do.
     assert 0.0 < earlier_s < first.summary["wall_clock_s"]
     assert resumed.runner.earlier_wall_clock_s == earlier_s < resumed.summary["wall_clock_s"]
+    # So does each stage's: the deposit keeps the first run's seconds, and the compression's run from
+    # where the first run began it, through both runs (more than the first run's part of it).
+    clocks = [stage["wall_clock_s"] for stage in resumed.runner.stage_results]
+    assert clocks[0] == first.runner.stage_results[0]["wall_clock_s"] > 0.0
+    assert clocks[1] > earlier_s - state["first_wall_clock_s"] > 0.0
+    assert [stage["wall_clock_s"] for stage in resumed.summary["stages"]] == clocks
+    assert sum(clocks) <= resumed.summary["wall_clock_s"]
     assert resumed.summary["steps_computed"] == whole.sim.step
     # Its progress goes on from where the checkpoint left it, and never goes back.
     assert reports[0] == (1, state["fraction"], "compress resumed")
@@ -1013,7 +1024,9 @@ def test_a_deposit_resumed_from_a_mid_stage_checkpoint_matches_an_uninterrupted_
     assert np.array_equal(resumed.sim.particles.position, whole.sim.particles.position)
     a, b = resumed.runner.recorder.columns(), whole.runner.recorder.columns()
     assert np.array_equal(a["pressure_top_pa"], b["pressure_top_pa"])
-    assert resumed.runner.stage_results[0] == whole.runner.stage_results[0]
+    # (The same stage outcome; the seconds it took are the machine's.)
+    assert {**resumed.runner.stage_results[0], "wall_clock_s": None} == \
+        {**whole.runner.stage_results[0], "wall_clock_s": None}
 
 
 def test_result_files_get_the_mode_of_an_ordinary_file(tmp_path):
