@@ -290,7 +290,7 @@ def summarize(columns, stages, aspect_ratio, read_at=100.0):
         a, b = s["first_row"], s["first_row"] + s["rows"]
         rows = {k: v[a:b] for k, v in columns.items()}
         entry = {"index": s["index"], "kind": s["kind"], "rows": s["rows"], "steps": s["steps"],
-                 "wall_clock_s": s.get("wall_clock_s")}
+                 "wall_clock_s": s.get("wall_clock_s"), "progress_steps": s.get("progress_steps")}
         entry.update({k: v for k, v in s.items() if k in ("converged", "reached", "settled_svf", "mat_height_m",
                                                             "fall_steps", "settle_steps", "increments", "jammed")})
         if s["rows"]:

@@ -61,21 +61,25 @@ def _validate(args):
 
 
 class _ProgressBar:
-    """tqdm bar over the whole protocol: stage i of n at fraction f is (i + f) / n of the run.
+    """tqdm bar over the whole protocol (engine.progress.RunProgress): each stage an equal share, or
+    with ``earlier`` what an earlier run of the same protocol recorded of its stages, their steps.
 
     The bar starts at the run's first report, where a run resumed from a checkpoint already stands
     part-way (tqdm's ``initial``): its ETA is then this run's pace, not the earlier run's work over
     this run's minutes."""
 
-    def __init__(self, spec, enabled=True):
+    def __init__(self, spec, enabled=True, earlier=None):
+        from .progress import RunProgress
+
         self.kinds = [s.kind for s in spec.protocol]
+        self.run_progress = RunProgress(len(self.kinds), earlier)
         self.enabled = enabled
         self.bar = None
         self.stop = False
 
     def __call__(self, stage, fraction, message):
         n = len(self.kinds)
-        target = int(1000 * (stage + fraction) / n)
+        target = int(1000 * self.run_progress(stage, fraction))
         description = f"stage {stage + 1}/{n} {self.kinds[stage]}: {message}"[:60]
         if self.bar is None:
             from tqdm import tqdm
@@ -99,6 +103,27 @@ class _ProgressBar:
     def close(self):
         if self.bar is not None:
             self.bar.close()
+
+
+def _earlier_progress(path, spec):
+    """What the result file at ``path`` (the one this run is to replace) recorded of its stages
+    (engine.progress.earlier_progress), where that run went through the same protocol to its end;
+    else None."""
+    from .errors import ResultFileError
+    from .progress import earlier_progress
+    from .results import read_summary
+
+    if not path or not os.path.isfile(path):
+        return None
+    try:
+        summary, parameters, _ = read_summary(path)
+        earlier_protocol = json.loads(parameters["spec"])["protocol"]
+    except (ResultFileError, OSError, KeyError, TypeError, ValueError):
+        return None         # not a result file this version reads: the bar has equal shares
+    if summary.get("status") != "completed":
+        return None
+    return earlier_progress(json.loads(spec.model_dump_json())["protocol"], earlier_protocol,
+                            summary.get("stages"))
 
 
 def _make_folder_of(path):
@@ -151,7 +176,11 @@ def _run(args):
         print(f"advice: {advice}", file=sys.stderr)
     if not args.output:
         print("advice: no -o: the summary is printed at the end and nothing is saved", file=sys.stderr)
-    bar = _ProgressBar(spec, enabled=not args.quiet)
+    earlier = _earlier_progress(args.output, spec)
+    if earlier is not None and not args.quiet:
+        print(f"  progress: read by the steps each stage took in {args.output}, which ran the same protocol",
+              file=sys.stderr)
+    bar = _ProgressBar(spec, enabled=not args.quiet, earlier=earlier)
 
     def on_stop_signal(signum, frame):
         bar.stop = True    # the run stops after the current chunk and writes what it has

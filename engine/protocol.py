@@ -44,6 +44,7 @@ from . import integrator as itg
 from .analysis import fibre_contacts, orientation_scalars, svf_around_fibres, toll_contacts
 from .contact_hertz_mindlin import max_overlap_ratio, pair_overlaps
 from .network import fibre_directions
+from .progress import completed_levels, record_levels, record_levels_of_line
 
 
 BRAKE_CHECK = 200     # steps between overlap checks while a wall moves
@@ -231,6 +232,11 @@ class ProtocolRunner:
         self.started = time.perf_counter()
         self.stage_fraction = 0.0
         self.stage_message = ""
+        #: The steps into the running stage at which its fraction first reached each level
+        #: (engine.progress.record_levels): its record's ``progress_steps``, what a later run of the
+        #: same protocol weighs its progress by.
+        self.stage_levels = []
+        self._stage_first = None
         self.stage_results = []
         self.on_stage_end = on_stage_end     # called with the runner after each completed stage
         #: Mid-stage checkpoints: ``on_checkpoint(runner)`` after an increment (a deposit: after a check)
@@ -261,6 +267,8 @@ class ProtocolRunner:
         energy rises again), so the highest shown so far stands (``run`` resets it per stage)."""
         self.stage_fraction = min(max(fraction, self.stage_fraction), 1.0)
         self.stage_message = message
+        if self._stage_first is not None:
+            record_levels(self.stage_levels, self.stage_fraction, self.sim.step - self._stage_first[1])
         if self.progress is None:
             return
         answer = self.progress(self.stage_index, self.stage_fraction, message)
@@ -317,6 +325,11 @@ class ProtocolRunner:
                 within += piece
                 done += piece
                 if fraction_from is not None:
+                    if fraction_to > fraction_from and self._stage_first is not None:
+                        # The levels this piece passed fall at their exact steps, not at the piece's
+                        # end: pieces follow the machine's pace, and a stage's record must not.
+                        into = self.sim.step - done - self._stage_first[1]
+                        record_levels_of_line(self.stage_levels, fraction_from, fraction_to, steps, done, into)
                     self.tick(fraction_from + (fraction_to - fraction_from) * done / steps, message)
                 elif self.progress is not None:
                     self.tick(self.stage_fraction, message)
@@ -340,7 +353,8 @@ class ProtocolRunner:
         """Record the loop state after an increment (or a deposit's check); checkpoint if one is due."""
         first, started, clock = self._stage_first
         self.stage_state = {"first_row": first, "first_step": started, "first_wall_clock_s": clock,
-                            "increment": self.increment, "fraction": self.stage_fraction, **loop}
+                            "increment": self.increment, "fraction": self.stage_fraction,
+                            "progress_steps": list(self.stage_levels), **loop}
         if self.on_checkpoint is None:
             return
         if self._suspend_requested:
@@ -598,6 +612,7 @@ class ProtocolRunner:
             started = self.sim.step
             clock = self.wall_clock_s()
             self.stage_fraction = 0.0
+            self.stage_levels = []
             begins = "started"
             if self._resume_state is not None:        # resuming inside this stage
                 first, started = self._resume_state["first_row"], self._resume_state["first_step"]
@@ -606,6 +621,8 @@ class ProtocolRunner:
                 self.increment = self._resume_state["increment"]
                 # (A checkpoint from before the fraction was kept: from 0, up at the stage's first report.)
                 self.stage_fraction = self._resume_state.get("fraction", 0.0)
+                # (From before the levels were kept: those the fraction had reached fall at this step.)
+                self.stage_levels = list(self._resume_state.get("progress_steps", []))
                 begins = "resumed"
             self._stage_first = (first, started, clock)
             own = getattr(stage, "ke_ratio", None)
@@ -620,10 +637,12 @@ class ProtocolRunner:
                 # The stage's wall clock, s, over every attempt that ran it (a resumed run's clock goes
                 # on from its checkpoint's); a run's first stage also holds the kernels' compiling.
                 spent = None if clock is None else self.wall_clock_s() - clock
+                steps = self.sim.step - started
+                levels = (self.stage_levels if outcome.get("interrupted") else
+                          completed_levels(self.stage_levels, steps))
                 self.stage_results.append({"index": index, "kind": stage.kind, "first_row": first,
-                                           "rows": len(self.recorder) - first,
-                                           "steps": self.sim.step - started, "wall_clock_s": spent,
-                                           **outcome})
+                                           "rows": len(self.recorder) - first, "steps": steps,
+                                           "wall_clock_s": spent, "progress_steps": list(levels), **outcome})
             self.stage_index = index + 1          # what a checkpoint taken now resumes from
             self.stage_state = None
             self._last_checkpoint = time.monotonic()

@@ -11,6 +11,8 @@ import pytest
 from pydantic import ValidationError
 
 from engine.bonds import MODES
+from engine.progress import PROFILE_LEVELS, RunProgress, earlier_progress
+from engine.protocol import ProtocolRunner
 from engine.results import read_state, read_summary, write_state
 from engine.runner import COMPILING, FIRST_RUN, FIRST_RUN_BRIEF, make_simulation, run_spec
 from conftest import TINY_MAT
@@ -129,6 +131,67 @@ def test_an_unloading_s_relaxations_move_its_progress_towards_what_the_row_reads
     assert len(moved) >= 3, unload
     last_move = max(k for k, (f, message) in enumerate(unload) if message == "unloading")
     assert max(f for f, message in unload[last_move:] if message == "relaxing") > unload[last_move][0] + 0.1
+
+
+def test_each_stage_records_the_steps_at_which_its_fraction_reached_each_twentieth(tiny_run):
+    """``progress_steps`` (engine.progress): 20 step counts into the stage, never falling, the last
+    the stage's steps; in the summary's stages and in the result file's /stages."""
+    from engine.results import read_stages
+
+    _, outcome, out = tiny_run
+    for stage in outcome.runner.stage_results:
+        levels = stage["progress_steps"]
+        assert len(levels) == PROFILE_LEVELS and all(type(n) is int for n in levels)
+        assert 0 <= levels[0] and levels == sorted(levels) and levels[-1] == stage["steps"] > 0
+    assert [s["progress_steps"] for s in outcome.summary["stages"]] == \
+        [s["progress_steps"] for s in outcome.runner.stage_results] == [s["progress_steps"] for s in read_stages(out)]
+
+
+def test_a_rerun_s_progress_read_by_the_earlier_run_follows_its_steps(tiny_run):
+    """The same spec run again, its progress read by the first run's records (RunProgress): at each
+    report the run's progress is the share of its steps done, within the steps between two levels of
+    the stage (linear between them); with equal shares and the fractions as reported it was not.
+    Measured 2026-12-22: largest difference 0.095 (against 0.52 with equal shares), median 0.0024
+    (against 0.19). The records of the second run are those of the first: they follow the steps, not
+    the machine's pace."""
+    spec, whole, _ = tiny_run
+    protocol = json.loads(spec.model_dump_json())["protocol"]
+    earlier = earlier_progress(protocol, protocol, whole.summary["stages"])
+    learned, equal = RunProgress(len(protocol), earlier), RunProgress(len(protocol))
+    total = sum(stage["steps"] for stage in earlier)
+    scene, sim = make_simulation(spec)
+    start = sim.step
+    off = {"learned": [], "equal": []}
+
+    def progress(stage, fraction, message):
+        done = (sim.step - start) / total
+        off["learned"].append(abs(learned(stage, fraction) - done))
+        off["equal"].append(abs(equal(stage, fraction) - done))
+        return False
+
+    runner = ProtocolRunner(spec, scene, sim, progress=progress)
+    runner.run()
+    widest = max(stage["steps"] / total * max(np.diff([0] + stage["progress_steps"])) / stage["steps"]
+                 for stage in earlier)
+    assert max(off["learned"]) <= widest + 1e-12, (max(off["learned"]), widest)
+    assert np.median(off["learned"]) < 0.1 * np.median(off["equal"]), (np.median(off["learned"]),
+                                                                       np.median(off["equal"]))
+    assert [s["progress_steps"] for s in runner.stage_results] == [s["progress_steps"] for s in earlier]
+
+
+def test_a_cli_run_reads_its_progress_by_the_result_file_it_replaces_where_that_ran_the_same_protocol(
+        tiny_run, tmp_path):
+    from engine.cli import _earlier_progress
+
+    spec, whole, out = tiny_run
+    protocol = json.loads(spec.model_dump_json())["protocol"]
+    assert _earlier_progress(str(out), spec) == earlier_progress(protocol, protocol, whole.summary["stages"])
+    other = Spec.model_validate({**TINY, "protocol": [*TINY["protocol"][:2], {"kind": "unload", "wall_speed": 0.4}]})
+    assert _earlier_progress(str(out), other) is None
+    assert _earlier_progress(str(tmp_path / "none.h5"), spec) is None
+    (tmp_path / "junk.h5").write_bytes(b"not hdf5")
+    assert _earlier_progress(str(tmp_path / "junk.h5"), spec) is None
+    assert _earlier_progress(None, spec) is None
 
 
 def test_every_progress_report_says_what_the_stage_is_doing(tiny_run_and_progress):
@@ -565,6 +628,9 @@ def test_a_cancelled_run_keeps_what_it_computed(tmp_path):
     assert outcome.summary["status"] == "cancelled"
     summary, _, curves = read_summary(out)
     assert summary["status"] == "cancelled"
+    # (A later run to the same file reads no progress by it: its stages did not all run.)
+    from engine.cli import _earlier_progress
+    assert _earlier_progress(str(out), spec) is None
     assert curves["step"].shape[0] >= 2        # the deposit row and at least one increment
     assert summary["stages"][-1]["kind"] == "compress"
     del calls
@@ -718,6 +784,11 @@ def test_cli_run_show_plot(tmp_path):
                           capture_output=True, text=True)
     assert plot.returncode == 0, plot.stderr
     assert (tmp_path / "out" / "cli_pressure.png").exists()
+    # Run again to the same file: the bar reads its progress by the run it replaces.
+    again = subprocess.run([sys.executable, "-m", "engine.cli", "run", str(path), "-o", str(out)],
+                           cwd=ROOT, capture_output=True, text=True)
+    assert again.returncode == 0, again.stderr
+    assert f"progress: read by the steps each stage took in {out}, which ran the same protocol" in again.stderr
 
 
 def _stop_cli_run_in_its_second_stage(command):
@@ -945,6 +1016,9 @@ def test_a_run_resumed_from_a_mid_stage_checkpoint_matches_an_uninterrupted_run(
     a, b = resumed.runner.recorder.columns(), whole.runner.recorder.columns()
     assert np.array_equal(a["pressure_top_pa"], b["pressure_top_pa"])
     assert [s["rows"] for s in resumed.runner.stage_results] == [s["rows"] for s in whole.runner.stage_results]
+    # The levels its fraction reached before the checkpoint came with it (engine.progress).
+    assert [s["progress_steps"] for s in resumed.runner.stage_results] == \
+        [s["progress_steps"] for s in whole.runner.stage_results]
 
 
 def test_a_suspended_run_checkpoints_at_its_next_increment_and_resumes_bitwise(tiny_run, tmp_path):

@@ -1,0 +1,107 @@
+"""A run's progress over its protocol: what share of the whole each stage is, and how a stage's own
+fraction maps onto its steps.
+
+Each stage reports its own fraction (``engine.protocol``) from what it measures: a deposit how many
+fibres have landed and how far the kinetic energy has fallen, a compression how far the wall has
+come and the pressure has risen. Nothing in a spec tells what a deposit or a pressure-targeted
+compression costs before it runs, so with nothing else known the run's progress gives every stage
+the same share and takes the stage's fraction as it comes. Neither is close to the time it takes:
+the demo's deposit is 57 % of its steps, and its fibres have landed (half its fraction) after about
+15 % of its time; an ETA read from that progress was off by a median factor of 2.03-2.19 in four
+runs, and read as below by 1.05-1.35 (2026-12-22, ``benchmarks/eta.py``,
+``benchmarks/results/eta_demo.txt``).
+
+An earlier run of the same protocol knows better, and ``RunProgress`` uses what it recorded: the
+steps each stage took, for the stage's share, and ``progress_steps``, the steps into the stage at
+which its fraction first reached each twentieth (``PROFILE_LEVELS``), to map the fraction reported
+now onto steps. Steps rather than seconds, because they are the same on every machine (for the same
+spec and seed exactly the same) and because a machine's first run spends a minute of its first stage
+compiling the kernels; a step's cost varies less between stages than their lengths do (the demo's
+deposit: 57 % of its steps, 56 % of its seconds).
+"""
+import math
+
+import numpy as np
+
+#: A stage's ``progress_steps`` has the steps at which its fraction first reached 1/20, 2/20, ... 1.
+PROFILE_LEVELS = 20
+
+
+def record_levels(profile, fraction, steps_into_stage):
+    """Append to ``profile`` (a stage's ``progress_steps`` so far) ``steps_into_stage`` for each
+    level the stage's ``fraction`` has now reached for the first time."""
+    while len(profile) < PROFILE_LEVELS and fraction * PROFILE_LEVELS >= len(profile) + 1 - 1e-9:
+        profile.append(int(steps_into_stage))
+
+
+def record_levels_of_line(profile, fraction_from, fraction_to, steps, done, steps_before):
+    """``record_levels`` for a fraction that rises in a line from ``fraction_from`` to ``fraction_to``
+    over ``steps`` steps (a run or hold stage), of which ``done`` are done, begun ``steps_before``
+    steps into the stage: each level reached is recorded at the first step at which the line reaches
+    it, wherever the reports fall."""
+    rise = fraction_to - fraction_from
+    now = fraction_from + rise * done / steps
+    while len(profile) < PROFILE_LEVELS and now * PROFILE_LEVELS >= len(profile) + 1 - 1e-9:
+        level = (len(profile) + 1) / PROFILE_LEVELS
+        first = max(math.ceil((level - fraction_from) / rise * steps - 1e-9), 0)
+        profile.append(int(steps_before + min(first, done)))
+
+
+def completed_levels(profile, stage_steps):
+    """A completed stage's ``progress_steps``: the levels its fraction had not reached before it
+    ended (a compression's last relaxation at its target reports 1 only once done) at its end."""
+    return list(profile) + [int(stage_steps)] * (PROFILE_LEVELS - len(profile))
+
+
+def earlier_progress(protocol, earlier_protocol, earlier_stages):
+    """What an earlier run recorded of each stage (``{"steps", "progress_steps"}``, the latter None
+    where that run did not record it), where it went through the same protocol to its end:
+    ``protocol`` and ``earlier_protocol`` the lists of stage dicts with defaults filled in
+    (``json.loads(spec.model_dump_json())["protocol"]``), equal; ``earlier_stages`` its stage records
+    (``summary["stages"]``), one per stage, in order. Else None."""
+    if earlier_protocol != protocol or not isinstance(earlier_stages, list) or len(earlier_stages) != len(protocol):
+        return None
+    out = []
+    for k, (stage, record) in enumerate(zip(protocol, earlier_stages)):
+        if not isinstance(record, dict):
+            return None
+        n = record.get("steps")
+        if record.get("index", k) != k or record.get("kind") != stage.get("kind") or type(n) is not int or n < 0:
+            return None
+        levels = record.get("progress_steps")
+        good = (isinstance(levels, list) and len(levels) == PROFILE_LEVELS
+                and all(type(v) is int and 0 <= v <= n for v in levels)
+                and all(a <= b for a, b in zip(levels, levels[1:])))
+        out.append({"steps": n, "progress_steps": levels if good else None})
+    return out if sum(s["steps"] for s in out) > 0 else None
+
+
+class RunProgress:
+    """The run's progress, 0 to 1, at a stage's fraction: ``RunProgress(n)(stage, fraction)``.
+
+    With ``earlier`` (``earlier_progress``), each stage's share is its steps in that run, and its
+    fraction is mapped through that run's ``progress_steps`` onto the share of the stage's steps it
+    had taken when it reported the same fraction (linear between levels). Without, equal shares and
+    the fraction as reported."""
+
+    def __init__(self, n_stages, earlier=None):
+        if earlier is not None and len(earlier) != n_stages:
+            raise ValueError(f"earlier: {len(earlier)} stages recorded for a protocol of {n_stages}")
+        if earlier is None:
+            self.shares = np.full(n_stages, 1.0 / max(n_stages, 1))
+            self.profiles = [None] * n_stages
+        else:
+            steps = np.array([s["steps"] for s in earlier], dtype=np.float64)
+            self.shares = steps / steps.sum()
+            self.profiles = [None if s["progress_steps"] is None or s["steps"] == 0
+                             else np.array([0] + s["progress_steps"], dtype=np.float64) / s["steps"]
+                             for s in earlier]
+        self.before = np.concatenate([[0.0], np.cumsum(self.shares)[:-1]]) if n_stages else np.zeros(0)
+        self.levels = np.linspace(0.0, 1.0, PROFILE_LEVELS + 1)
+        self.learned = earlier is not None
+
+    def __call__(self, stage, fraction):
+        fraction = min(max(float(fraction), 0.0), 1.0)
+        profile = self.profiles[stage]
+        within = fraction if profile is None else float(np.interp(fraction, self.levels, profile))
+        return min(float(self.before[stage]) + float(self.shares[stage]) * within, 1.0)
