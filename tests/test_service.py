@@ -756,6 +756,73 @@ def test_a_worker_with_adaptive_threads_runs_its_job_so_and_computes_the_same_nu
         assert chosen[key] == fixed[key], key
 
 
+def test_a_job_reads_its_progress_by_its_owner_s_latest_job_of_the_same_protocol(tmp_path, monkeypatch):
+    """worker.execute.earlier_progress: of the owner's successful jobs, the latest that ran the same
+    protocol with the same network, else the latest with the same protocol; never another user's, a
+    failed one's, or another protocol's. And execute_job reads the job's progress by it
+    (engine.progress.RunProgress, watched here as it is made)."""
+    import engine.progress
+    from service.catalog import Job, now
+    from worker.execute import earlier_progress, execute_job
+
+    settings = Settings(data_dir=str(tmp_path / "data"), database_url="sqlite:///" + str(tmp_path / "c.db"),
+                        auth=False)
+    app = create_app(settings)
+    client = TestClient(app)
+    catalog = app.state.catalog
+    first = client.post("/jobs", json={"spec": FAST}).json()["jobID"]
+    assert execute_job(first, settings, catalog) == "successful"
+    second = client.post("/jobs", json={"spec": FAST}).json()["jobID"]
+    with catalog.session() as s:
+        spec_json, owner = s.get(Job, second).spec, s.get(Job, second).owner_id
+        ran = s.get(Job, first).summary["stages"]
+    protocol = spec_json["protocol"]
+    assert earlier_progress(catalog, second, spec_json) == engine.progress.earlier_progress(protocol, protocol, ran)
+    made = []
+
+    class Watched(engine.progress.RunProgress):
+        def __init__(self, n_stages, earlier=None):
+            made.append(earlier)
+            super().__init__(n_stages, earlier)
+
+    monkeypatch.setattr(engine.progress, "RunProgress", Watched)
+    assert execute_job(second, settings, catalog) == "successful"
+    assert made == [engine.progress.earlier_progress(protocol, protocol, ran)] and made[0] is not None
+    monkeypatch.undo()
+
+    # Recorded jobs, the latest last: what a job of the same protocol and network gets read by.
+    other_network = json.loads(json.dumps(spec_json))
+    other_network["network"]["fibres"]["count"] += 1
+    other_protocol = json.loads(json.dumps(spec_json))
+    other_protocol["protocol"][0]["max_steps"] += 1
+    stranger = catalog.user_for_token(catalog.add_user("stranger")).id
+
+    def recorded(steps, spec=spec_json, owner_id=owner, status="successful"):
+        stages = [dict(ran[0], steps=steps, progress_steps=[steps] * engine.progress.PROFILE_LEVELS)]
+        with catalog.session() as s, s.begin():
+            s.add(Job(owner_id=owner_id, spec=spec, status=status, summary={"stages": stages}, finished=now()))
+
+    def steps_read(job_spec=spec_json):
+        earlier = earlier_progress(catalog, second, job_spec)
+        return None if earlier is None else earlier[0]["steps"]
+
+    recorded(11)
+    recorded(12, spec=other_network)                 # later, but another network
+    assert steps_read() == 11
+    assert steps_read(other_network) == 12
+    recorded(13, status="failed")
+    recorded(14, owner_id=stranger)
+    recorded(15, spec=other_protocol)
+    assert steps_read() == 11
+    assert steps_read(other_protocol) == 15
+    third = json.loads(json.dumps(spec_json))
+    third["network"]["fibres"]["count"] += 2         # a network no job ran: the latest of the protocol
+    assert steps_read(third) == 12
+    fourth = json.loads(json.dumps(spec_json))
+    fourth["protocol"][0]["max_steps"] += 2          # a protocol no job ran: nothing
+    assert steps_read(fourth) is None
+
+
 def test_a_drawn_network_above_the_server_s_sphere_limit_fails_before_it_runs(tmp_path):
     """POST /jobs checks FIBREDEM_MAX_SPHERES against Spec.sphere_count, the expected count of a length
     distribution's draws (103 spheres here); the fibres drawn at seed 1 hold 109, which the worker

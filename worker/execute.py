@@ -2,7 +2,9 @@
 
 A job receives only its id. Between chunks the engine calls ``progress``: it writes progress, stage,
 message and ETA to the catalog (at most every ``progress_every_s``), and stops the run when the job's
-cancel flag is set or its wall-clock limit is passed. After every stage the full state is checkpointed
+cancel flag is set or its wall-clock limit is passed. The progress is read by what the owner's latest
+successful job of the same protocol recorded of its stages (``earlier_progress``,
+engine.progress.RunProgress), where there is one. After every stage the full state is checkpointed
 (``engine.runner.run_spec(checkpoint=...)``), so a redelivered job resumes after its last completed
 stage and ends with the same result as an uninterrupted run. The result file is written to a temporary
 name and renamed; its sha256 and summary metrics go to the catalog.
@@ -22,6 +24,7 @@ beside it, 2026-12-14); ``thread_budget_warning`` says so when a worker starts w
 """
 import datetime as dt
 import hashlib
+import json
 import os
 import shutil
 import time
@@ -67,6 +70,31 @@ class RemainingTime:
         progress0, t0 = self.first
         made = progress - progress0
         return (t - t0) * (1.0 - progress) / made if made >= 0.01 else None
+
+
+def earlier_progress(catalog, job_id, spec_json, recent=200):
+    """What the owner's latest successful job that ran the same protocol as job ``job_id``
+    (``spec_json``, its spec with defaults filled in) recorded of its stages, one with the same network
+    too where there is one among the ``recent`` latest: what the job's progress and ETA are read by
+    (engine.progress.RunProgress). None where there is none. Only the owner's jobs: another user's
+    would tell, through the ETA, how that user's runs went."""
+    from engine.progress import earlier_progress as progress_of
+
+    protocol = spec_json.get("protocol")
+    with catalog.session() as s:
+        owner = s.get(Job, job_id).owner_id
+        rows = s.execute(select(Job.spec, Job.summary)
+                         .where(Job.owner_id == owner, Job.status == "successful", Job.id != job_id)
+                         .order_by(Job.finished.desc()).limit(recent)).all()
+    same_protocol = None
+    for earlier_spec, summary in rows:
+        earlier = progress_of(protocol, earlier_spec.get("protocol"), (summary or {}).get("stages"))
+        if earlier is None:
+            continue
+        if earlier_spec.get("network") == spec_json.get("network"):
+            return earlier
+        same_protocol = same_protocol or earlier
+    return same_protocol
 
 
 def thread_budget_warning(numba_threads, concurrent_jobs, cpus, max_threads=None):
@@ -125,6 +153,7 @@ def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
     worker claimed the job meanwhile, and the job's status when it was not runnable.
     ``concurrent_jobs``: how many jobs this worker runs at once (they share its host's CPUs)."""
     from engine.errors import TimeStepError
+    from engine.progress import RunProgress
     from engine.protocol import SUSPEND, SUSPEND_NOW
     from engine.runner import run_spec
     from engine.spec import Spec
@@ -166,11 +195,12 @@ def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
         return False
 
     n_stages = len(spec.protocol)
+    run_progress = RunProgress(n_stages, earlier_progress(catalog, job_id, json.loads(spec.model_dump_json())))
     remaining_time = RemainingTime()
 
     def progress(stage, fraction, message):
         t = time.monotonic()
-        overall = (stage + fraction) / n_stages
+        overall = run_progress(stage, fraction)
         eta_s = remaining_time(overall, t)
         if t - state["last"] < settings.progress_every_s and fraction < 1.0:
             return answer()
