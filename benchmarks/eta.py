@@ -1,0 +1,128 @@
+"""How far off is a run's ETA, read from its progress with nothing known before it, and read with what
+an earlier run of the same protocol recorded (engine.progress.RunProgress)?
+
+    python benchmarks/eta.py                                      # the demo
+    python benchmarks/eta.py --spec examples/thesis_like_mat.json
+
+One run of the spec, in this process, without writing files. Every progress report is kept with its
+time. Then, for each report, the ETA the service's worker would have given (worker.execute's
+RemainingTime: this run's pace since its first report over what is left) is computed three ways,
+from the run's progress with
+- ``equal``: every stage the same share, its fraction as reported (nothing known before the run);
+- ``shares``: each stage's share its steps in the earlier run, its fraction as reported;
+- ``learned``: as ``shares``, and the stage's fraction mapped onto its steps through the earlier
+  run's ``progress_steps`` (what a job or ``fibredem run`` does after an earlier run).
+The run's own records stand in for the earlier run's: the same spec and seed give the same steps
+(tests/test_determinism.py), so an earlier run of it would have recorded these. (A sweep's earlier
+job differs in its parameters, and so less exactly.) The ETA is compared with the time the run then
+still took (to its last report).
+
+The span measured runs from the first report to the last: before the first, the network is built
+and, on a machine's first run, the kernels compile, and no ETA is shown. Prints a table of
+ETA / time left at points through that span, then the median of |log(ETA / time
+left)| over every report after the first 5 % of the run, and one JSON line.
+"""
+import argparse
+import json
+import math
+import os
+import statistics
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.dirname(HERE))
+
+POINTS = (0.1, 0.25, 0.4, 0.5, 0.6, 0.75, 0.9)
+
+
+def trace_of(spec):
+    """Run ``spec``: its progress reports as (seconds since the run began, stage, fraction), the
+    summary, and the seconds to its last report."""
+    from engine.runner import run_spec
+
+    reports = []
+    started = time.perf_counter()
+
+    def progress(stage, fraction, message):
+        reports.append((time.perf_counter() - started, stage, fraction))
+        return False
+
+    outcome = run_spec(spec, plots=False, progress=progress)
+    return reports, outcome.summary
+
+
+def etas(reports, run_progress):
+    """(time, ETA) of each report, ETA by worker.execute.RemainingTime over ``run_progress``."""
+    from worker.execute import RemainingTime
+
+    remaining = RemainingTime()
+    return [(t, remaining(run_progress(stage, fraction), t)) for t, stage, fraction in reports]
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--spec", help="run spec (JSON); default the demo's (engine.demo.DEMO_SPEC)")
+    parser.add_argument("--trace", help="write the progress reports (seconds, stage, fraction) to this JSON file")
+    args = parser.parse_args()
+
+    from engine.demo import DEMO_SPEC
+    from engine.progress import RunProgress, earlier_progress
+    from engine.spec import Spec
+
+    if args.spec:
+        with open(args.spec) as f:
+            spec = Spec.model_validate(json.load(f))
+    else:
+        spec = Spec.model_validate(DEMO_SPEC)
+    reports, summary = trace_of(spec)
+    if summary["status"] != "completed":
+        raise SystemExit(f"the run ended {summary['status']}: {summary.get('reason')}")
+    steps = [s["steps"] for s in summary["stages"]]
+    seconds = [s["wall_clock_s"] for s in summary["stages"]]
+    n = len(spec.protocol)
+    protocol = json.loads(spec.model_dump_json())["protocol"]
+    earlier = earlier_progress(protocol, protocol, summary["stages"])
+    ways = {"equal": RunProgress(n),
+            "shares": RunProgress(n, [dict(s, progress_steps=None) for s in earlier]),
+            "learned": RunProgress(n, earlier)}
+    if args.trace:
+        with open(args.trace, "w") as f:
+            json.dump({"reports": reports, "stage_steps": steps}, f)
+    # The span measured: from the first report to the last. Before the first come building the
+    # network and, on a machine's first run, compiling the kernels: no ETA is shown then.
+    begin, end = reports[0][0], reports[-1][0]
+    curves = {name: etas(reports, run_progress) for name, run_progress in ways.items()}
+
+    def ratio_at(curve, share_of_run):
+        for t, eta in curve:
+            if t >= begin + share_of_run * (end - begin) and eta is not None and end - t > 0:
+                return eta / (end - t)
+        return None
+
+    print(f"{len(reports)} progress reports over {end - begin:.1f} s (the first {begin:.1f} s after the start); stages "
+          + ", ".join(f"{s.kind} {k} steps ({100 * k / sum(steps):.0f} %) in {w:.1f} s"
+                      for s, k, w in zip(spec.protocol, steps, seconds)))
+    print(f"{'through the run':>16} | " + " | ".join(f"{'ETA/left, ' + name:>22}" for name in ways))
+    table = {name: {} for name in ways}
+    for p in POINTS:
+        row = []
+        for name, curve in curves.items():
+            r = ratio_at(curve, p)
+            table[name][str(p)] = r
+            row.append(f"{'-' if r is None else f'{r:.2f}':>22}")
+        print(f"{100 * p:>15.0f}% | " + " | ".join(row))
+    medians = {}
+    for name, curve in curves.items():
+        errors = [abs(math.log(eta / (end - t))) for t, eta in curve
+                  if eta is not None and eta > 0 and begin + 0.05 * (end - begin) <= t < end]
+        medians[name] = statistics.median(errors) if errors else None
+    print("median |log(ETA/left)| after 5 %: "
+          + ", ".join(f"{name} {m:.3f} (a factor {math.exp(m):.2f})" for name, m in medians.items()))
+    print(json.dumps({"spec": args.spec or "demo", "seconds": end - begin, "first_report_s": begin, "stage_steps": steps,
+                      "stage_wall_clock_s": seconds, "eta_over_left": table,
+                      "median_abs_log_error": medians}))
+
+
+if __name__ == "__main__":
+    main()
