@@ -62,7 +62,7 @@ def _validate(args):
 
 class _ProgressBar:
     """tqdm bar over the whole protocol (engine.progress.RunProgress): each stage an equal share, or
-    with ``earlier`` what an earlier run of the same protocol recorded of its stages, their steps.
+    with ``earlier`` what an earlier run of the same spec recorded of its stages, their steps.
 
     The bar starts at the run's first report, where a run resumed from a checkpoint already stands
     part-way (tqdm's ``initial``): its ETA is then this run's pace, not the earlier run's work over
@@ -107,8 +107,8 @@ class _ProgressBar:
 
 def _earlier_progress(path, spec):
     """What the result file at ``path`` (the one this run is to replace) recorded of its stages
-    (engine.progress.earlier_progress), where that run went through the same protocol to its end;
-    else None."""
+    (engine.progress.earlier_progress), where that run ran the same spec (apart from its outputs)
+    to its end; else None."""
     from .errors import ResultFileError
     from .progress import earlier_progress
     from .results import read_summary
@@ -117,13 +117,12 @@ def _earlier_progress(path, spec):
         return None
     try:
         summary, parameters, _ = read_summary(path)
-        earlier_protocol = json.loads(parameters["spec"])["protocol"]
+        earlier_spec = json.loads(parameters["spec"])
     except (ResultFileError, OSError, KeyError, TypeError, ValueError):
         return None         # not a result file this version reads: the bar has equal shares
     if summary.get("status") != "completed":
         return None
-    return earlier_progress(json.loads(spec.model_dump_json())["protocol"], earlier_protocol,
-                            summary.get("stages"))
+    return earlier_progress(json.loads(spec.model_dump_json()), earlier_spec, summary.get("stages"))
 
 
 def _make_folder_of(path):
@@ -178,7 +177,7 @@ def _run(args):
         print("advice: no -o: the summary is printed at the end and nothing is saved", file=sys.stderr)
     earlier = _earlier_progress(args.output, spec)
     if earlier is not None and not args.quiet:
-        print(f"  progress: read by the steps each stage took in {args.output}, which ran the same protocol",
+        print(f"  progress: read by the steps each stage took in {args.output}, which ran the same spec",
               file=sys.stderr)
     bar = _ProgressBar(spec, enabled=not args.quiet, earlier=earlier)
 

@@ -11,13 +11,18 @@ the demo's deposit is 57 % of its steps, and its fibres have landed (half its fr
 runs, and read as below by 1.05-1.35 (2026-12-22, ``benchmarks/eta.py``,
 ``benchmarks/results/eta_demo.txt``).
 
-An earlier run of the same protocol knows better, and ``RunProgress`` uses what it recorded: the
-steps each stage took, for the stage's share, and ``progress_steps``, the steps into the stage at
-which its fraction first reached each twentieth (``PROFILE_LEVELS``), to map the fraction reported
-now onto steps. Steps rather than seconds, because they are the same on every machine (for the same
-spec and seed exactly the same) and because a machine's first run spends a minute of its first stage
+An earlier run of the same spec knows better, and ``RunProgress`` uses what it recorded: the steps
+each stage took, for the stage's share, and ``progress_steps``, the steps into the stage at which its
+fraction first reached each twentieth (``PROFILE_LEVELS``), to map the fraction reported now onto
+steps. Steps rather than seconds, because they are the same on every machine (for the same spec and
+seed exactly the same) and because a machine's first run spends a minute of its first stage
 compiling the kernels; a step's cost varies less between stages than their lengths do (the demo's
 deposit: 57 % of its steps, 56 % of its seconds).
+
+Only a run of the same spec (``same_run``: apart from ``outputs``, which change what is written, not
+a step) is read so. A run of the same recipe at another seed or friction is another network, whose
+stages' steps differ by 2-4x: read by one, the demo's ETA was off by a median factor of 1.94-2.51
+against 2.03-2.21 with equal shares, and the demo on 4x its area by 1.34 against 1.30 (2026-12-22).
 """
 import math
 
@@ -53,13 +58,28 @@ def completed_levels(profile, stage_steps):
     return list(profile) + [int(stage_steps)] * (PROFILE_LEVELS - len(profile))
 
 
-def earlier_progress(protocol, earlier_protocol, earlier_stages):
+#: The spec's blocks that change what a run writes, not what it computes.
+NOT_COMPUTED = ("outputs",)
+
+
+def same_run(spec_json, earlier_spec_json):
+    """Whether two specs (dicts with defaults filled in: ``json.loads(spec.model_dump_json())``)
+    compute the same steps: equal apart from ``NOT_COMPUTED``."""
+    if not isinstance(spec_json, dict) or not isinstance(earlier_spec_json, dict):
+        return False
+    computed = set(spec_json) | set(earlier_spec_json)
+    return all(spec_json.get(k) == earlier_spec_json.get(k) for k in computed if k not in NOT_COMPUTED)
+
+
+def earlier_progress(spec_json, earlier_spec_json, earlier_stages):
     """What an earlier run recorded of each stage (``{"steps", "progress_steps"}``, the latter None
-    where that run did not record it), where it went through the same protocol to its end:
-    ``protocol`` and ``earlier_protocol`` the lists of stage dicts with defaults filled in
-    (``json.loads(spec.model_dump_json())["protocol"]``), equal; ``earlier_stages`` its stage records
-    (``summary["stages"]``), one per stage, in order. Else None."""
-    if earlier_protocol != protocol or not isinstance(earlier_stages, list) or len(earlier_stages) != len(protocol):
+    where that run did not record it), where it ran the same spec (``same_run``) through its protocol
+    to its end: ``earlier_stages`` its stage records (``summary["stages"]``), one per stage, in order.
+    Else None."""
+    if not same_run(spec_json, earlier_spec_json):
+        return None
+    protocol = spec_json.get("protocol")
+    if not isinstance(protocol, list) or not isinstance(earlier_stages, list) or len(earlier_stages) != len(protocol):
         return None
     out = []
     for k, (stage, record) in enumerate(zip(protocol, earlier_stages)):

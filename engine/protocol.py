@@ -234,7 +234,7 @@ class ProtocolRunner:
         self.stage_message = ""
         #: The steps into the running stage at which its fraction first reached each level
         #: (engine.progress.record_levels): its record's ``progress_steps``, what a later run of the
-        #: same protocol weighs its progress by.
+        #: same spec reads its progress by.
         self.stage_levels = []
         self._stage_first = None
         self.stage_results = []

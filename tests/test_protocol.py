@@ -155,9 +155,9 @@ def test_a_rerun_s_progress_read_by_the_earlier_run_follows_its_steps(tiny_run):
     (against 0.19). The records of the second run are those of the first: they follow the steps, not
     the machine's pace."""
     spec, whole, _ = tiny_run
-    protocol = json.loads(spec.model_dump_json())["protocol"]
-    earlier = earlier_progress(protocol, protocol, whole.summary["stages"])
-    learned, equal = RunProgress(len(protocol), earlier), RunProgress(len(protocol))
+    spec_json = json.loads(spec.model_dump_json())
+    earlier = earlier_progress(spec_json, spec_json, whole.summary["stages"])
+    learned, equal = RunProgress(len(spec.protocol), earlier), RunProgress(len(spec.protocol))
     total = sum(stage["steps"] for stage in earlier)
     scene, sim = make_simulation(spec)
     start = sim.step
@@ -179,15 +179,19 @@ def test_a_rerun_s_progress_read_by_the_earlier_run_follows_its_steps(tiny_run):
     assert [s["progress_steps"] for s in runner.stage_results] == [s["progress_steps"] for s in earlier]
 
 
-def test_a_cli_run_reads_its_progress_by_the_result_file_it_replaces_where_that_ran_the_same_protocol(
+def test_a_cli_run_reads_its_progress_by_the_result_file_it_replaces_where_that_ran_the_same_spec(
         tiny_run, tmp_path):
     from engine.cli import _earlier_progress
 
     spec, whole, out = tiny_run
-    protocol = json.loads(spec.model_dump_json())["protocol"]
-    assert _earlier_progress(str(out), spec) == earlier_progress(protocol, protocol, whole.summary["stages"])
-    other = Spec.model_validate({**TINY, "protocol": [*TINY["protocol"][:2], {"kind": "unload", "wall_speed": 0.4}]})
-    assert _earlier_progress(str(out), other) is None
+    spec_json = json.loads(spec.model_dump_json())
+    assert _earlier_progress(str(out), spec) == earlier_progress(spec_json, spec_json, whole.summary["stages"])
+    assert _earlier_progress(str(out), spec) is not None
+    fewer_snapshots = Spec.model_validate({**TINY, "outputs": {"snapshot_every": 0, "plots": False}})
+    assert _earlier_progress(str(out), fewer_snapshots) == _earlier_progress(str(out), spec)
+    for other in ({**TINY, "protocol": [*TINY["protocol"][:2], {"kind": "unload", "wall_speed": 0.4}]},
+                  {**TINY, "seed": TINY.get("seed", 0) + 1}):
+        assert _earlier_progress(str(out), Spec.model_validate(other)) is None
     assert _earlier_progress(str(tmp_path / "none.h5"), spec) is None
     (tmp_path / "junk.h5").write_bytes(b"not hdf5")
     assert _earlier_progress(str(tmp_path / "junk.h5"), spec) is None
@@ -788,7 +792,7 @@ def test_cli_run_show_plot(tmp_path):
     again = subprocess.run([sys.executable, "-m", "engine.cli", "run", str(path), "-o", str(out)],
                            cwd=ROOT, capture_output=True, text=True)
     assert again.returncode == 0, again.stderr
-    assert f"progress: read by the steps each stage took in {out}, which ran the same protocol" in again.stderr
+    assert f"progress: read by the steps each stage took in {out}, which ran the same spec" in again.stderr
 
 
 def _stop_cli_run_in_its_second_stage(command):

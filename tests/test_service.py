@@ -756,10 +756,10 @@ def test_a_worker_with_adaptive_threads_runs_its_job_so_and_computes_the_same_nu
         assert chosen[key] == fixed[key], key
 
 
-def test_a_job_reads_its_progress_by_its_owner_s_latest_job_of_the_same_protocol(tmp_path, monkeypatch):
+def test_a_job_reads_its_progress_by_its_owner_s_latest_job_of_the_same_spec(tmp_path, monkeypatch):
     """worker.execute.earlier_progress: of the owner's successful jobs, the latest that ran the same
-    protocol with the same network, else the latest with the same protocol; never another user's, a
-    failed one's, or another protocol's. And execute_job reads the job's progress by it
+    spec apart from its outputs (engine.progress.same_run); never another user's, a failed one's, or
+    one of another seed, network or protocol. And execute_job reads the job's progress by it
     (engine.progress.RunProgress, watched here as it is made)."""
     import engine.progress
     from service.catalog import Job, now
@@ -776,8 +776,8 @@ def test_a_job_reads_its_progress_by_its_owner_s_latest_job_of_the_same_protocol
     with catalog.session() as s:
         spec_json, owner = s.get(Job, second).spec, s.get(Job, second).owner_id
         ran = s.get(Job, first).summary["stages"]
-    protocol = spec_json["protocol"]
-    assert earlier_progress(catalog, second, spec_json) == engine.progress.earlier_progress(protocol, protocol, ran)
+    expected = engine.progress.earlier_progress(spec_json, spec_json, ran)
+    assert expected is not None and earlier_progress(catalog, second, spec_json) == expected
     made = []
 
     class Watched(engine.progress.RunProgress):
@@ -787,14 +787,21 @@ def test_a_job_reads_its_progress_by_its_owner_s_latest_job_of_the_same_protocol
 
     monkeypatch.setattr(engine.progress, "RunProgress", Watched)
     assert execute_job(second, settings, catalog) == "successful"
-    assert made == [engine.progress.earlier_progress(protocol, protocol, ran)] and made[0] is not None
+    assert made == [expected]
     monkeypatch.undo()
 
-    # Recorded jobs, the latest last: what a job of the same protocol and network gets read by.
-    other_network = json.loads(json.dumps(spec_json))
-    other_network["network"]["fibres"]["count"] += 1
+    # Jobs recorded later, each in turn the latest: which of them a job of FAST is read by.
+    def changed(block, key, value):
+        spec = json.loads(json.dumps(spec_json))
+        (spec[block] if block else spec)[key] = value
+        return spec
+
+    other_network = changed("network", "spawn_svf", spec_json["network"]["spawn_svf"] / 2)
+    other_material = changed("material", "friction", 0.2)
     other_protocol = json.loads(json.dumps(spec_json))
     other_protocol["protocol"][0]["max_steps"] += 1
+    other_seed = changed(None, "seed", spec_json["seed"] + 1)
+    other_outputs = changed("outputs", "snapshot_every", 0)
     stranger = catalog.user_for_token(catalog.add_user("stranger")).id
 
     def recorded(steps, spec=spec_json, owner_id=owner, status="successful"):
@@ -806,21 +813,17 @@ def test_a_job_reads_its_progress_by_its_owner_s_latest_job_of_the_same_protocol
         earlier = earlier_progress(catalog, second, job_spec)
         return None if earlier is None else earlier[0]["steps"]
 
-    recorded(11)
-    recorded(12, spec=other_network)                 # later, but another network
-    assert steps_read() == 11
-    assert steps_read(other_network) == 12
+    for spec in (other_network, other_material, other_protocol, other_seed):
+        recorded(10, spec=spec)
     recorded(13, status="failed")
     recorded(14, owner_id=stranger)
-    recorded(15, spec=other_protocol)
+    assert steps_read() == ran[0]["steps"]           # still the first job's, older but the same spec
+    assert steps_read(other_seed) == 10
+    recorded(11, spec=other_outputs)                 # the same run, with fewer snapshots
     assert steps_read() == 11
-    assert steps_read(other_protocol) == 15
-    third = json.loads(json.dumps(spec_json))
-    third["network"]["fibres"]["count"] += 2         # a network no job ran: the latest of the protocol
-    assert steps_read(third) == 12
-    fourth = json.loads(json.dumps(spec_json))
-    fourth["protocol"][0]["max_steps"] += 2          # a protocol no job ran: nothing
-    assert steps_read(fourth) is None
+    recorded(12)
+    assert steps_read() == 12
+    assert steps_read(changed(None, "seed", spec_json["seed"] + 2)) is None     # a spec no job ran
 
 
 def test_a_drawn_network_above_the_server_s_sphere_limit_fails_before_it_runs(tmp_path):

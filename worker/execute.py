@@ -3,7 +3,7 @@
 A job receives only its id. Between chunks the engine calls ``progress``: it writes progress, stage,
 message and ETA to the catalog (at most every ``progress_every_s``), and stops the run when the job's
 cancel flag is set or its wall-clock limit is passed. The progress is read by what the owner's latest
-successful job of the same protocol recorded of its stages (``earlier_progress``,
+successful job of the same spec recorded of its stages (``earlier_progress``,
 engine.progress.RunProgress), where there is one. After every stage the full state is checkpointed
 (``engine.runner.run_spec(checkpoint=...)``), so a redelivered job resumes after its last completed
 stage and ends with the same result as an uninterrupted run. The result file is written to a temporary
@@ -72,29 +72,27 @@ class RemainingTime:
         return (t - t0) * (1.0 - progress) / made if made >= 0.01 else None
 
 
-def earlier_progress(catalog, job_id, spec_json, recent=200):
-    """What the owner's latest successful job that ran the same protocol as job ``job_id``
-    (``spec_json``, its spec with defaults filled in) recorded of its stages, one with the same network
-    too where there is one among the ``recent`` latest: what the job's progress and ETA are read by
-    (engine.progress.RunProgress). None where there is none. Only the owner's jobs: another user's
-    would tell, through the ETA, how that user's runs went."""
+def earlier_progress(catalog, job_id, spec_json, recent=50):
+    """What the latest of the owner's ``recent`` latest successful jobs that ran the same spec as job
+    ``job_id`` (``spec_json``, its spec with defaults filled in; engine.progress.same_run: apart from
+    its outputs) recorded of its stages: what the job's progress and ETA are read by
+    (engine.progress.RunProgress). None where there is none, and then equal shares: a job of the same
+    recipe at another seed or friction made the ETA no closer (engine.progress). Only the owner's
+    jobs: another user's would tell, through the ETA, how that user's runs went. The jobs are read one
+    at a time, newest first: an explicit network's spec holds every sphere, megabytes at 100,000."""
     from engine.progress import earlier_progress as progress_of
 
-    protocol = spec_json.get("protocol")
     with catalog.session() as s:
         owner = s.get(Job, job_id).owner_id
-        rows = s.execute(select(Job.spec, Job.summary)
-                         .where(Job.owner_id == owner, Job.status == "successful", Job.id != job_id)
-                         .order_by(Job.finished.desc()).limit(recent)).all()
-    same_protocol = None
-    for earlier_spec, summary in rows:
-        earlier = progress_of(protocol, earlier_spec.get("protocol"), (summary or {}).get("stages"))
-        if earlier is None:
-            continue
-        if earlier_spec.get("network") == spec_json.get("network"):
-            return earlier
-        same_protocol = same_protocol or earlier
-    return same_protocol
+        ids = s.scalars(select(Job.id).where(Job.owner_id == owner, Job.status == "successful", Job.id != job_id)
+                        .order_by(Job.finished.desc()).limit(recent)).all()
+        for earlier_id in ids:
+            earlier_spec, summary = s.execute(select(Job.spec, Job.summary).where(Job.id == earlier_id)).one()
+            earlier = progress_of(spec_json, earlier_spec, summary.get("stages") if isinstance(summary, dict)
+                                  else None)
+            if earlier is not None:
+                return earlier
+    return None
 
 
 def thread_budget_warning(numba_threads, concurrent_jobs, cpus, max_threads=None):
