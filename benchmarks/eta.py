@@ -1,8 +1,9 @@
 """How far off is a run's ETA, read from its progress with nothing known before it, and read with what
-an earlier run of the same protocol recorded (engine.progress.RunProgress)?
+an earlier run of the same spec recorded (engine.progress.RunProgress)?
 
     python benchmarks/eta.py                                      # the demo
     python benchmarks/eta.py --spec examples/thesis_like_mat.json
+    python benchmarks/eta.py --tile 2 --earlier-seed 2            # the demo on 4x its area, read by seed 2
 
 One run of the spec, in this process, without writing files. Every progress report is kept with its
 time. Then, for each report, the ETA the service's worker would have given (worker.execute's
@@ -11,11 +12,14 @@ from the run's progress with
 - ``equal``: every stage the same share, its fraction as reported (nothing known before the run);
 - ``shares``: each stage's share its steps in the earlier run, its fraction as reported;
 - ``learned``: as ``shares``, and the stage's fraction mapped onto its steps through the earlier
-  run's ``progress_steps`` (what a job or ``fibredem run`` does after an earlier run).
+  run's ``progress_steps`` (what a job or ``fibredem run`` does after an earlier run of its spec).
 The run's own records stand in for the earlier run's: the same spec and seed give the same steps
-(tests/test_determinism.py), so an earlier run of it would have recorded these. (A sweep's earlier
-job differs in its parameters, and so less exactly.) The ETA is compared with the time the run then
-still took (to its last report).
+(tests/test_determinism.py), so an earlier run of it would have recorded these. With
+``--earlier-seed S`` the spec is also run at seed S (after it), and that run's records are read
+instead: a sweep over seeds, whose earlier job built another network from the same recipe;
+``--earlier-set material.friction=0.2`` the same with a field changed, a sweep over that field. (A job
+or ``fibredem run`` reads no such run, engine.progress.same_run: this measures why.) The ETA is
+compared with the time the run then still took (to its last report).
 
 The span measured runs from the first report to the last: before the first, the network is built
 and, on a machine's first run, the kernels compile, and no ETA is shown. Prints a table of
@@ -32,6 +36,7 @@ import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
+sys.path.insert(0, HERE)
 
 POINTS = (0.1, 0.25, 0.4, 0.5, 0.6, 0.75, 0.9)
 
@@ -63,26 +68,49 @@ def etas(reports, run_progress):
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--spec", help="run spec (JSON); default the demo's (engine.demo.DEMO_SPEC)")
+    parser.add_argument("--tile", type=int, default=1, metavar="K",
+                        help="run the spec on K x K its area, K^2 times its fibres (threads.py's tiled)")
+    parser.add_argument("--earlier-seed", type=int,
+                        help="read the run by the records of a run of the spec at this seed (run after it)")
+    parser.add_argument("--earlier-set", action="append", default=[], metavar="FIELD=JSON",
+                        help="read the run by the records of a run of the spec with this field changed, "
+                             "e.g. material.friction=0.2 (run after it; may be repeated)")
     parser.add_argument("--trace", help="write the progress reports (seconds, stage, fraction) to this JSON file")
     args = parser.parse_args()
 
-    from engine.demo import DEMO_SPEC
     from engine.progress import RunProgress, earlier_progress
     from engine.spec import Spec
+    from threads import spec_of
 
-    if args.spec:
-        with open(args.spec) as f:
-            spec = Spec.model_validate(json.load(f))
-    else:
-        spec = Spec.model_validate(DEMO_SPEC)
+    spec = spec_of(args.spec, args.tile)
     reports, summary = trace_of(spec)
     if summary["status"] != "completed":
         raise SystemExit(f"the run ended {summary['status']}: {summary.get('reason')}")
     steps = [s["steps"] for s in summary["stages"]]
     seconds = [s["wall_clock_s"] for s in summary["stages"]]
     n = len(spec.protocol)
-    protocol = json.loads(spec.model_dump_json())["protocol"]
-    earlier = earlier_progress(protocol, protocol, summary["stages"])
+    spec_json = json.loads(spec.model_dump_json())
+    read_by = summary
+    changes = ([f"seed={args.earlier_seed}"] if args.earlier_seed is not None else []) + args.earlier_set
+    if changes:
+        document = json.loads(spec.model_dump_json())
+        for change in changes:
+            field, _, value = change.partition("=")
+            *path, last = field.split(".")
+            target = document
+            for key in path:
+                target = target[key]
+            if last not in target:
+                raise SystemExit(f"--earlier-set {change}: the spec has no field {field}")
+            target[last] = json.loads(value)
+        _, read_by = trace_of(Spec.model_validate(document))
+        if read_by["status"] != "completed":
+            raise SystemExit(f"the run with {', '.join(changes)} ended {read_by['status']}")
+        print(f"read by a run with {', '.join(changes)}: stage steps "
+              + ", ".join(str(s["steps"]) for s in read_by["stages"]))
+    # (As if the changed run had run this spec: a job or fibredem run reads only a run of the same
+    # spec, engine.progress.same_run; this measures what reading another would do.)
+    earlier = earlier_progress(spec_json, spec_json, read_by["stages"])
     ways = {"equal": RunProgress(n),
             "shares": RunProgress(n, [dict(s, progress_steps=None) for s in earlier]),
             "learned": RunProgress(n, earlier)}
@@ -119,7 +147,9 @@ def main():
         medians[name] = statistics.median(errors) if errors else None
     print("median |log(ETA/left)| after 5 %: "
           + ", ".join(f"{name} {m:.3f} (a factor {math.exp(m):.2f})" for name, m in medians.items()))
-    print(json.dumps({"spec": args.spec or "demo", "seconds": end - begin, "first_report_s": begin, "stage_steps": steps,
+    print(json.dumps({"spec": args.spec or "demo", "tile": args.tile, "seed": spec.seed,
+                      "earlier_changes": changes, "seconds": end - begin, "first_report_s": begin,
+                      "stage_steps": steps,
                       "stage_wall_clock_s": seconds, "eta_over_left": table,
                       "median_abs_log_error": medians}))
 
