@@ -24,6 +24,8 @@ a step) is read so. A run of the same recipe at another seed or friction is anot
 stages' steps differ by 2-4x: read by one, the demo's ETA was off by a median factor of 1.94-2.51
 against 2.03-2.21 with equal shares, and the demo on 4x its area by 1.34 against 1.30 (2026-12-22).
 """
+import hashlib
+import json
 import math
 
 import numpy as np
@@ -62,13 +64,24 @@ def completed_levels(profile, stage_steps):
 NOT_COMPUTED = ("outputs",)
 
 
+def run_key(spec_json):
+    """The SHA-256 (hex) of what a spec computes: its JSON (a dict with defaults filled in,
+    ``json.loads(spec.model_dump_json())``) without ``NOT_COMPUTED``, keys sorted. Two specs compute
+    the same steps where their keys are equal (``same_run``); the catalog keeps it as a column, so a
+    job finds the earlier jobs of its spec by one indexed query instead of reading their specs."""
+    if not isinstance(spec_json, dict):
+        raise TypeError(f"a spec's JSON is a dict (got {type(spec_json).__name__})")
+    computed = {k: v for k, v in spec_json.items() if k not in NOT_COMPUTED}
+    text = json.dumps(computed, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
 def same_run(spec_json, earlier_spec_json):
     """Whether two specs (dicts with defaults filled in: ``json.loads(spec.model_dump_json())``)
-    compute the same steps: equal apart from ``NOT_COMPUTED``."""
+    compute the same steps: equal apart from ``NOT_COMPUTED`` (their ``run_key`` is the same)."""
     if not isinstance(spec_json, dict) or not isinstance(earlier_spec_json, dict):
         return False
-    computed = set(spec_json) | set(earlier_spec_json)
-    return all(spec_json.get(k) == earlier_spec_json.get(k) for k in computed if k not in NOT_COMPUTED)
+    return run_key(spec_json) == run_key(earlier_spec_json)
 
 
 def earlier_progress(spec_json, earlier_spec_json, earlier_stages):

@@ -28,6 +28,14 @@ def now():
     return dt.datetime.now(dt.timezone.utc)
 
 
+def _run_key_of_row(context):
+    """A new job row's ``run_key``, from the spec it is inserted with."""
+    from engine.progress import run_key
+
+    spec = context.get_current_parameters().get("spec")
+    return run_key(spec) if isinstance(spec, dict) else None
+
+
 def hash_token(token):
     return hashlib.sha256(token.encode()).hexdigest()
 
@@ -61,6 +69,13 @@ class Job(Base):
     sweep_id: Mapped[str | None] = mapped_column(ForeignKey("sweeps.id"), nullable=True, index=True)
     sweep_values: Mapped[dict | None] = mapped_column(JSON, nullable=True)
     spec: Mapped[dict] = mapped_column(JSON)
+    #: engine.progress.run_key of the spec: the jobs that computed the same steps, by one indexed query
+    #: (worker.execute.earlier_progress). Set from the spec whenever a row is inserted; catalogs made
+    #: before 2026-12-22 get it for their jobs from ``upgrade_schema``.
+    run_key: Mapped[str | None] = mapped_column(String(64), nullable=True, index=True, default=_run_key_of_row)
+    #: The job whose records an earlier attempt of this job read its progress by (its id; "" for none,
+    #: equal shares), so that every attempt reads it the same way; None before the first attempt.
+    progress_read_by: Mapped[str | None] = mapped_column(String(32), nullable=True)
     #: The tags as given, in order, for the job's document; ``tag_rows`` indexes them for filtering.
     tags: Mapped[list] = mapped_column(JSON, default=list)
     tag_rows: Mapped[list["JobTag"]] = relationship(cascade="all, delete-orphan")
@@ -238,6 +253,9 @@ def upgrade_schema(engine, metadata=None):
     metrics = [name for name in METRICS if f"{Job.__tablename__}.{name}" in added]
     if metrics:
         _backfill_metrics(engine, metrics)
+    # Every open, not only the one that adds the column: the rows an older process inserted since
+    # (it knows no run_key) get theirs too. One indexed query where there are none.
+    _backfill_run_keys(engine)
     return added
 
 
@@ -252,6 +270,21 @@ def _backfill_metrics(engine, names, batch=500):
                 values = {n: v for n in names if (v := metric_value(summary, n)) is not None}
                 if values:
                     conn.execute(update(Job).where(Job.id == job_id).values(**values))
+
+
+def _backfill_run_keys(engine, batch=100):
+    """The ``run_key`` of the jobs without one (inserted before the column, or since by a process of
+    an earlier version), from each job's stored spec, ``batch`` at a time (an explicit network's spec
+    holds every sphere). Another process filling them at the same time writes the same keys."""
+    from engine.progress import run_key
+
+    with engine.begin() as conn:
+        ids = conn.scalars(select(Job.id).where(Job.run_key.is_(None)).order_by(Job.id)).all()
+        for at in range(0, len(ids), batch):
+            rows = conn.execute(select(Job.id, Job.spec).where(Job.id.in_(ids[at:at + batch]))).all()
+            for job_id, spec in rows:
+                if isinstance(spec, dict):
+                    conn.execute(update(Job).where(Job.id == job_id).values(run_key=run_key(spec)))
 
 
 def _backfill_tags(engine, batch=500, tries=5):

@@ -3,7 +3,7 @@ earlier run of the same spec. (The runs that record ``progress_steps`` are in te
 import pytest
 
 from engine.progress import (PROFILE_LEVELS, RunProgress, completed_levels, earlier_progress, record_levels,
-                             record_levels_of_line, same_run)
+                             record_levels_of_line, run_key, same_run)
 
 PROTOCOL = [{"kind": "deposit", "max_steps": 100}, {"kind": "compress", "target_pressure": 5e3},
             {"kind": "unload"}]
@@ -74,6 +74,21 @@ def test_only_a_run_of_the_same_spec_apart_from_its_outputs_is_the_same_run():
     stages = _stages([600, 300, 100], [60, 150, 90])
     assert earlier_progress(SPEC, dict(SPEC, outputs={}), stages) is not None
     assert earlier_progress(SPEC, dict(SPEC, seed=2), stages) is None
+
+
+def test_a_spec_s_run_key_is_the_same_where_it_computes_the_same_run():
+    """run_key (the catalog's column the worker finds earlier jobs by): a SHA-256 of the spec without
+    its outputs, whatever the keys' order; another where same_run says another run."""
+    key = run_key(SPEC)
+    assert len(key) == 64 and int(key, 16) >= 0
+    reordered = {k: SPEC[k] for k in reversed(list(SPEC))}
+    reordered["material"] = {"friction": 0.3}
+    assert run_key(reordered) == key == run_key(dict(SPEC, outputs={"plots": False}))
+    assert run_key({k: v for k, v in SPEC.items() if k != "outputs"}) == key
+    assert len({key, run_key(dict(SPEC, seed=2)), run_key(dict(SPEC, material={"friction": 0.2})),
+                run_key(dict(SPEC, material={"friction": 0.3, "restitution": 0.5}))}) == 4
+    with pytest.raises(TypeError, match="dict"):
+        run_key(None)
 
 
 @pytest.mark.parametrize("change", ["another protocol", "another kind", "a stage missing", "steps missing",

@@ -757,13 +757,15 @@ def test_a_worker_with_adaptive_threads_runs_its_job_so_and_computes_the_same_nu
 
 
 def test_a_job_reads_its_progress_by_its_owner_s_latest_job_of_the_same_spec(tmp_path, monkeypatch):
-    """worker.execute.earlier_progress: of the owner's successful jobs, the latest that ran the same
-    spec apart from its outputs (engine.progress.same_run); never another user's, a failed one's, or
-    one of another seed, network or protocol. And execute_job reads the job's progress by it
-    (engine.progress.RunProgress, watched here as it is made)."""
+    """worker.execute.latest_same_run: of the owner's successful jobs, the latest that ran the same
+    spec apart from its outputs (engine.progress.run_key, the catalog's column); never another
+    user's, a failed one's, or one of another seed, network or protocol. And execute_job reads the
+    job's progress by it (engine.progress.RunProgress, watched here as it is made); every later
+    attempt of a job reads by what its first chose (worker.execute.earlier_progress), though a newer
+    job of its spec finished since, until that job is gone."""
     import engine.progress
     from service.catalog import Job, now
-    from worker.execute import earlier_progress, execute_job
+    from worker.execute import earlier_progress, execute_job, latest_same_run
 
     settings = Settings(data_dir=str(tmp_path / "data"), database_url="sqlite:///" + str(tmp_path / "c.db"),
                         auth=False)
@@ -807,10 +809,13 @@ def test_a_job_reads_its_progress_by_its_owner_s_latest_job_of_the_same_spec(tmp
     def recorded(steps, spec=spec_json, owner_id=owner, status="successful"):
         stages = [dict(ran[0], steps=steps, progress_steps=[steps] * engine.progress.PROFILE_LEVELS)]
         with catalog.session() as s, s.begin():
-            s.add(Job(owner_id=owner_id, spec=spec, status=status, summary={"stages": stages}, finished=now()))
+            job = Job(owner_id=owner_id, spec=spec, status=status, summary={"stages": stages}, finished=now())
+            s.add(job)
+            s.flush()
+            return job.id
 
     def steps_read(job_spec=spec_json):
-        earlier = earlier_progress(catalog, second, job_spec)
+        earlier = latest_same_run(catalog, owner, job_spec, exclude_id=second)[1]
         return None if earlier is None else earlier[0]["steps"]
 
     for spec in (other_network, other_material, other_protocol, other_seed):
@@ -821,9 +826,38 @@ def test_a_job_reads_its_progress_by_its_owner_s_latest_job_of_the_same_spec(tmp
     assert steps_read(other_seed) == 10
     recorded(11, spec=other_outputs)                 # the same run, with fewer snapshots
     assert steps_read() == 11
-    recorded(12)
+    twelve = recorded(12)
     assert steps_read() == 12
     assert steps_read(changed(None, "seed", spec_json["seed"] + 2)) is None     # a spec no job ran
+
+    # A job's attempts: the first chooses (its choice is kept in the job), the later ones read by it.
+    def attempt(job_id, job_spec=spec_json):
+        earlier = earlier_progress(catalog, job_id, job_spec)
+        return None if earlier is None else earlier[0]["steps"]
+
+    def new_job(job_spec):
+        with catalog.session() as s, s.begin():
+            job = Job(owner_id=owner, spec=job_spec, status="running")
+            s.add(job)
+            s.flush()
+            return job.id
+
+    third, lone = new_job(spec_json), new_job(changed(None, "seed", spec_json["seed"] + 2))
+    assert attempt(third) == 12 and attempt(lone, changed(None, "seed", spec_json["seed"] + 2)) is None
+    recorded(15)
+    recorded(16, spec=changed(None, "seed", spec_json["seed"] + 2))
+    assert steps_read() == 15
+    assert attempt(third) == 12                                  # as the first attempt read it
+    assert attempt(lone, changed(None, "seed", spec_json["seed"] + 2)) is None     # equal shares, as before
+    with catalog.session() as s, s.begin():
+        assert s.get(Job, third).progress_read_by == twelve and s.get(Job, lone).progress_read_by == ""
+        s.get(Job, twelve).status = "dismissed"                  # DELETE on a finished job: still read by
+    assert attempt(third) == 12
+    with catalog.session() as s, s.begin():
+        s.delete(s.get(Job, twelve))
+    assert attempt(third) == 15                                  # gone: chosen again, and kept
+    with catalog.session() as s:
+        assert s.get(Job, third).progress_read_by != twelve
 
 
 def test_a_drawn_network_above_the_server_s_sphere_limit_fails_before_it_runs(tmp_path):
@@ -1030,7 +1064,7 @@ def _catalog_of_jobs(database_url, jobs):
         s.add(user)
         s.flush()
         for job in jobs:
-            s.add(Job(owner_id=user.id, spec={}, **job))
+            s.add(Job(owner_id=user.id, **{"spec": {}, **job}))
     return engine
 
 
@@ -1083,6 +1117,50 @@ def test_a_catalog_made_before_a_metric_column_gains_it_with_the_values_its_summ
     assert upgrade_schema(catalog.engine, later) == ["jobs.later_metric"]
     indexes = sa.inspect(catalog.engine).get_indexes("jobs")
     assert any(ix["column_names"] == ["later_metric"] for ix in indexes)
+    catalog.engine.dispose()
+
+
+def test_a_catalog_made_before_the_run_key_column_gains_it_from_its_jobs_specs(database_url):
+    """A database made before jobs.run_key (here: today's schema with it dropped again) opens with the
+    column added and each job's key computed from its stored spec (engine.progress.run_key), in more
+    than one batch; a row an older process inserts without one gets it at the next open; and the
+    worker's lookup (worker.execute.latest_same_run) finds the old jobs by it."""
+    import datetime as dt
+
+    import sqlalchemy as sa
+
+    from engine.progress import PROFILE_LEVELS, run_key
+    from engine.spec import Spec
+    from service.catalog import Job
+    from worker.execute import latest_same_run
+
+    spec = json.loads(Spec.model_validate(FAST).model_dump_json())
+    other = dict(spec, seed=spec["seed"] + 1)
+    stages = [{"index": 0, "kind": "deposit", "steps": 7, "progress_steps": [7] * PROFILE_LEVELS}]
+    engine = _catalog_of_jobs(database_url, [
+        {"id": f"old-{k:03d}", "spec": other if k % 2 else spec, "status": "successful",
+         "summary": {"stages": [dict(stages[0], steps=k)]},
+         "finished": dt.datetime(2026, 12, 1, tzinfo=dt.timezone.utc) + dt.timedelta(minutes=k)}
+        for k in range(1, 231)])
+    with engine.begin() as conn:
+        conn.execute(sa.text("DROP INDEX ix_jobs_run_key"))
+        conn.execute(sa.text("ALTER TABLE jobs DROP COLUMN run_key"))
+    engine.dispose()
+
+    catalog = Catalog(database_url)           # upgrades on open
+    with catalog.session() as s:
+        keys = dict(s.execute(sa.select(Job.id, Job.run_key)).all())
+        owner = s.scalar(sa.select(Job.owner_id).where(Job.id == "old-001"))
+    assert keys == {f"old-{k:03d}": run_key(other if k % 2 else spec) for k in range(1, 231)}
+    assert latest_same_run(catalog, owner, spec)[0] == "old-230"
+    assert latest_same_run(catalog, owner, other)[0] == "old-229"
+    assert latest_same_run(catalog, owner, dict(spec, outputs={"snapshot_every": 0}))[0] == "old-230"
+    with catalog.engine.begin() as conn:       # as a process of the earlier version inserts it
+        conn.execute(sa.text("UPDATE jobs SET run_key = NULL WHERE id = 'old-230'"))
+    assert latest_same_run(catalog, owner, spec)[0] == "old-228"
+    catalog.engine.dispose()
+    catalog = Catalog(database_url)
+    assert latest_same_run(catalog, owner, spec)[0] == "old-230"
     catalog.engine.dispose()
 
 

@@ -30,7 +30,7 @@ import shutil
 import time
 import traceback
 
-from sqlalchemy import select
+from sqlalchemy import select, update
 
 from service.catalog import METRICS, Job, metric_value, now
 
@@ -72,27 +72,70 @@ class RemainingTime:
         return (t - t0) * (1.0 - progress) / made if made >= 0.01 else None
 
 
-def earlier_progress(catalog, job_id, spec_json, recent=50):
-    """What the latest of the owner's ``recent`` latest successful jobs that ran the same spec as job
-    ``job_id`` (``spec_json``, its spec with defaults filled in; engine.progress.same_run: apart from
-    its outputs) recorded of its stages: what the job's progress and ETA are read by
-    (engine.progress.RunProgress). None where there is none, and then equal shares: a job of the same
-    recipe at another seed or friction made the ETA no closer (engine.progress). Only the owner's
-    jobs: another user's would tell, through the ETA, how that user's runs went. The jobs are read one
-    at a time, newest first: an explicit network's spec holds every sphere, megabytes at 100,000."""
+def earlier_progress(catalog, job_id, spec_json, _raced=False):
+    """What job ``job_id``'s progress and ETA are read by (engine.progress.RunProgress): what the
+    owner's latest successful job of the same spec recorded of its stages (``latest_same_run``;
+    ``spec_json``: the job's spec with defaults filled in), or None, and then equal shares.
+
+    The first attempt keeps its choice in the job's ``progress_read_by`` and every later attempt reads
+    by the same job (or by none, as the first did), so a job resumed from its checkpoint shows the
+    progress it showed, not one read by a job of its spec that finished in between. Where that job is
+    gone from the catalog, the choice is made again."""
+    with catalog.session() as s:
+        job = s.get(Job, job_id)
+        owner_id, pinned = job.owner_id, job.progress_read_by
+    if pinned == "":
+        return None
+    if pinned is not None:
+        # (Its status is not asked again: it was successful when chosen, and a dismissal since,
+        # DELETE on a finished job, leaves its records as they were.)
+        earlier = _records_of(catalog, pinned, spec_json)
+        if earlier is not None:
+            return earlier
+    chosen, earlier = latest_same_run(catalog, owner_id, spec_json, exclude_id=job_id)
+    as_read = Job.progress_read_by.is_(None) if pinned is None else Job.progress_read_by == pinned
+    with catalog.session() as s, s.begin():
+        won = s.execute(update(Job).where(Job.id == job_id, as_read).values(progress_read_by=chosen or "")).rowcount
+    if not won and not _raced:   # another attempt of the job chose at the same time: read by its choice
+        return earlier_progress(catalog, job_id, spec_json, _raced=True)
+    return earlier
+
+
+def latest_same_run(catalog, owner_id, spec_json, exclude_id=None, candidates=5):
+    """(id, records) of the latest of user ``owner_id``'s successful jobs that ran the same spec as
+    ``spec_json`` (engine.progress.run_key: apart from its outputs), but job ``exclude_id``; records
+    as engine.progress.earlier_progress gives them. (None, None) where there is none. Only the owner's
+    jobs: another user's would tell, through the ETA, how that user's runs went; and only the same
+    spec: a job of the same recipe at another seed or friction made the ETA no closer
+    (engine.progress).
+
+    The jobs are found by the catalog's ``run_key`` column, newest first; of those, at most
+    ``candidates`` are read, one at a time (an explicit network's spec holds every sphere, megabytes
+    at 100,000), until one's records fit."""
+    from engine.progress import run_key
+
+    with catalog.session() as s:
+        ids = s.scalars(select(Job.id).where(Job.owner_id == owner_id, Job.status == "successful",
+                                             Job.run_key == run_key(spec_json), Job.id != exclude_id)
+                        .order_by(Job.finished.desc()).limit(candidates)).all()
+    for earlier_id in ids:
+        earlier = _records_of(catalog, earlier_id, spec_json)
+        if earlier is not None:
+            return earlier_id, earlier
+    return None, None
+
+
+def _records_of(catalog, earlier_id, spec_json):
+    """engine.progress.earlier_progress of job ``earlier_id``'s spec and stages, or None (also where
+    that job is not in the catalog)."""
     from engine.progress import earlier_progress as progress_of
 
     with catalog.session() as s:
-        owner = s.get(Job, job_id).owner_id
-        ids = s.scalars(select(Job.id).where(Job.owner_id == owner, Job.status == "successful", Job.id != job_id)
-                        .order_by(Job.finished.desc()).limit(recent)).all()
-        for earlier_id in ids:
-            earlier_spec, summary = s.execute(select(Job.spec, Job.summary).where(Job.id == earlier_id)).one()
-            earlier = progress_of(spec_json, earlier_spec, summary.get("stages") if isinstance(summary, dict)
-                                  else None)
-            if earlier is not None:
-                return earlier
-    return None
+        row = s.execute(select(Job.spec, Job.summary).where(Job.id == earlier_id)).one_or_none()
+    if row is None:
+        return None
+    spec, summary = row
+    return progress_of(spec_json, spec, summary.get("stages") if isinstance(summary, dict) else None)
 
 
 def thread_budget_warning(numba_threads, concurrent_jobs, cpus, max_threads=None):
