@@ -6,13 +6,16 @@ an earlier run of the same spec recorded (engine.progress.RunProgress)?
     python benchmarks/eta.py --tile 2 --earlier-seed 2            # the demo on 4x its area, read by seed 2
 
 One run of the spec, in this process, without writing files. Every progress report is kept with its
-time. Then, for each report, the ETA the service's worker would have given (worker.execute's
-RemainingTime: this run's pace since its first report over what is left) is computed three ways,
-from the run's progress with
+time. Then, for each report, the ETA a job's worker and `fibredem run`'s bar would have given
+(engine.progress.RemainingTime: this run's pace since its first report over what is left) is
+computed three ways, from the run's progress with
 - ``equal``: every stage the same share, its fraction as reported (nothing known before the run);
 - ``shares``: each stage's share its steps in the earlier run, its fraction as reported;
 - ``learned``: as ``shares``, and the stage's fraction mapped onto its steps through the earlier
-  run's ``progress_steps`` (what a job or ``fibredem run`` does after an earlier run of its spec).
+  run's ``progress_steps`` (what a job or ``fibredem run`` does after an earlier run of its spec);
+and ``tqdm, equal`` and ``tqdm, learned``: the time left a tqdm bar gives over the ``equal`` and
+``learned`` progress (its rate a moving average of its last updates), which `fibredem run`'s bar
+showed until 2026-12-22.
 The run's own records stand in for the earlier run's: the same spec and seed give the same steps
 (tests/test_determinism.py), so an earlier run of it would have recorded these. With
 ``--earlier-seed S`` the spec is also run at seed S (after it), and that run's records are read
@@ -58,11 +61,38 @@ def trace_of(spec):
 
 
 def etas(reports, run_progress):
-    """(time, ETA) of each report, ETA by worker.execute.RemainingTime over ``run_progress``."""
-    from worker.execute import RemainingTime
+    """(time, ETA) of each report, ETA by engine.progress.RemainingTime over ``run_progress``."""
+    from engine.progress import RemainingTime
 
     remaining = RemainingTime()
     return [(t, remaining(run_progress(stage, fraction), t)) for t, stage, fraction in reports]
+
+
+def tqdm_etas(reports, run_progress):
+    """(time, ETA) of each report as a tqdm bar (its defaults: the rate an exponential moving average
+    of the last updates, smoothing 0.3, at most 10 a second) over ``run_progress`` showed it: what
+    `fibredem run`'s bar showed until 2026-12-22. The bar is fed the reports on their own clock,
+    begun at the first, as the CLI's was."""
+    import io
+
+    from tqdm import tqdm
+
+    clock = [reports[0][0]]
+    bar, out = None, []
+    for t, stage, fraction in reports:
+        clock[0] = t
+        target = int(1000 * run_progress(stage, fraction))
+        if bar is None:
+            bar = tqdm(total=1000, initial=target, file=io.StringIO())
+            bar._time = lambda: clock[0]
+            bar.start_t = bar.last_print_t = t
+        if target > bar.n:
+            bar.update(target - bar.n)
+        d = bar.format_dict
+        rate = d["rate"] or ((bar.n - d["initial"]) / d["elapsed"] if d["elapsed"] > 0 else None)
+        out.append((t, (1000 - bar.n) / rate if rate else None))
+    bar.close()
+    return out
 
 
 def main():
@@ -121,6 +151,8 @@ def main():
     # network and, on a machine's first run, compiling the kernels: no ETA is shown then.
     begin, end = reports[0][0], reports[-1][0]
     curves = {name: etas(reports, run_progress) for name, run_progress in ways.items()}
+    curves["tqdm, equal"] = tqdm_etas(reports, ways["equal"])
+    curves["tqdm, learned"] = tqdm_etas(reports, ways["learned"])
 
     def ratio_at(curve, share_of_run):
         for t, eta in curve:
@@ -131,8 +163,8 @@ def main():
     print(f"{len(reports)} progress reports over {end - begin:.1f} s (the first {begin:.1f} s after the start); stages "
           + ", ".join(f"{s.kind} {k} steps ({100 * k / sum(steps):.0f} %) in {w:.1f} s"
                       for s, k, w in zip(spec.protocol, steps, seconds)))
-    print(f"{'through the run':>16} | " + " | ".join(f"{'ETA/left, ' + name:>22}" for name in ways))
-    table = {name: {} for name in ways}
+    print(f"{'through the run':>16} | " + " | ".join(f"{'ETA/left, ' + name:>22}" for name in curves))
+    table = {name: {} for name in curves}
     for p in POINTS:
         row = []
         for name, curve in curves.items():

@@ -6,6 +6,7 @@ import os
 import select
 import signal
 import sys
+import time
 
 
 def _load_spec(path):
@@ -65,26 +66,39 @@ class _ProgressBar:
     with ``earlier`` what an earlier run of the same spec recorded of its stages, their steps.
 
     The bar starts at the run's first report, where a run resumed from a checkpoint already stands
-    part-way (tqdm's ``initial``): its ETA is then this run's pace, not the earlier run's work over
-    this run's minutes."""
+    part-way (tqdm's ``initial``). Its time left is engine.progress.RemainingTime, as a service job's
+    ETA is: this run's pace since its first report (not the earlier run's work over this run's
+    minutes), "?" until 1 % is made. tqdm's own, shown until 2026-12-22, is a moving average of the
+    rate of its last updates, which swings wherever a stage's fraction runs ahead of its time or
+    lags it: on the demo it read 0.11-10.8x the time left and was off by a median factor of
+    2.31-2.88 on a first run and 1.26-1.30 on a rerun, against 1.99-2.36 and 1.04-1.10 for this one
+    (three runs, ``benchmarks/eta.py``, ``benchmarks/results/eta_demo.txt``). ``clock``: the seconds
+    it reads (time.monotonic)."""
 
-    def __init__(self, spec, enabled=True, earlier=None):
-        from .progress import RunProgress
+    LAYOUT = "{l_bar}{bar}| {elapsed}<"
+
+    def __init__(self, spec, enabled=True, earlier=None, clock=None):
+        from .progress import RemainingTime, RunProgress
 
         self.kinds = [s.kind for s in spec.protocol]
         self.run_progress = RunProgress(len(self.kinds), earlier)
+        self.remaining_time = RemainingTime()
+        self.clock = clock or time.monotonic
         self.enabled = enabled
         self.bar = None
         self.stop = False
 
     def __call__(self, stage, fraction, message):
         n = len(self.kinds)
-        target = int(1000 * self.run_progress(stage, fraction))
+        overall = self.run_progress(stage, fraction)
+        eta_s = self.remaining_time(overall, self.clock())
+        target = int(1000 * overall)
         description = f"stage {stage + 1}/{n} {self.kinds[stage]}: {message}"[:60]
         if self.bar is None:
             from tqdm import tqdm
             self.bar = tqdm(total=1000, initial=target, desc=description, disable=not self.enabled, unit="‰",
-                            file=sys.stderr, bar_format="{l_bar}{bar}| {elapsed}<{remaining}")
+                            file=sys.stderr, bar_format=self.LAYOUT + "?")
+        self.bar.bar_format = self.LAYOUT + ("?" if eta_s is None else self.bar.format_interval(round(eta_s)))
         if target > self.bar.n:
             self.bar.update(target - self.bar.n)
         self.bar.set_description_str(description)

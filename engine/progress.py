@@ -138,3 +138,26 @@ class RunProgress:
         profile = self.profiles[stage]
         within = fraction if profile is None else float(np.interp(fraction, self.levels, profile))
         return min(float(self.before[stage]) + float(self.shares[stage]) * within, 1.0)
+
+
+class RemainingTime:
+    """A run's ETA from its progress (0 to 1, ``RunProgress``) and the time (s): this run's pace since
+    its first report, over what is left. A service job's ``eta_s`` (worker.execute) and the time left
+    on `fibredem run`'s bar; ``benchmarks/eta.py`` measures it.
+
+    An attempt that resumes from a checkpoint starts part-way through the run. Its elapsed time over
+    the run's progress (the estimate until 2026-12-14) credited it with the earlier attempts' work: a
+    job resumed at half way read an ETA 6x short after a tenth more. Here only the progress made since
+    this attempt's first report counts, over the time it took; the setup before that report (the
+    scene, numba's compiled kernels) is not the run's pace either. None until 1 % has been made.
+    """
+
+    def __init__(self):
+        self.first = None      # (progress, time) of the first report
+
+    def __call__(self, progress, t):
+        if self.first is None:
+            self.first = (progress, t)
+        progress0, t0 = self.first
+        made = progress - progress0
+        return (t - t0) * (1.0 - progress) / made if made >= 0.01 else None

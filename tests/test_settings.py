@@ -108,7 +108,7 @@ def test_a_job_s_eta_is_this_attempt_s_pace_over_what_is_left():
     """The ETA of a job resumed from a checkpoint counts only what this attempt did: resumed at half
     way (the checkpoint's stages done), 60 % after 100 s leaves 40 % at 10 % per 100 s, 400 s. (Its
     elapsed time over the run's progress, as until 2026-12-14, read 100 x 0.4 / 0.6 = 67 s.)"""
-    from worker.execute import RemainingTime
+    from engine.progress import RemainingTime
     resumed = RemainingTime()
     assert resumed(0.5, 1000.0) is None              # the first report: no pace yet
     assert resumed(0.502, 1002.0) is None            # under 1 % made

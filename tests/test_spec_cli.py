@@ -291,6 +291,31 @@ def test_the_cli_prints_what_a_run_does_before_its_bar_and_shows_it_on_the_bar_a
     assert "building" not in capsys.readouterr().err
 
 
+def test_the_run_bar_s_time_left_is_this_run_s_pace_over_what_is_left(capsys):
+    """`fibredem run`'s bar shows engine.progress.RemainingTime, the estimator a service job's ETA is
+    (and benchmarks/eta.py measures): "?" before 1 % is made since the first report, then the time
+    since that report over the progress made, times what is left. Here the demo's three stages in
+    equal shares: the first report at a third (stage 2 begun, as a resumed run's), then half way 60 s
+    later: 1/6 made in 60 s, 1/2 left, 180 s (03:00); at the end 00:00. Not tqdm's smoothed rate."""
+    from engine.cli import _ProgressBar
+    spec = Spec.model_validate_json((ROOT / "examples" / "demo.json").read_text())
+    now = [1000.0]
+    bar = _ProgressBar(spec, clock=lambda: now[0])
+
+    def line():
+        return capsys.readouterr().err.split("\r")[-1].rstrip()
+
+    bar(1, 0.0, "compressing")
+    assert bar.bar.n == 333 and line().endswith("<?")
+    now[0] += 60.0
+    bar(1, 0.5, "compressing")
+    assert bar.bar.n == 500 and line().endswith("<03:00")
+    now[0] += 60.0
+    bar(2, 1.0, "unloading")
+    assert bar.bar.n == 1000 and line().endswith("<00:00")
+    bar.close()
+
+
 def _leaves(node, path=()):
     """(path, number) of every number in a JSON document."""
     if isinstance(node, dict):

@@ -51,27 +51,6 @@ def job_threads(numba_threads, concurrent_jobs, cpus, max_threads=None):
     return threads if max_threads is None else min(threads, max_threads)
 
 
-class RemainingTime:
-    """A job's ETA from its progress: this attempt's pace since its first report, over what is left.
-
-    An attempt that resumes from a checkpoint starts part-way through the run. Its elapsed time over
-    the run's progress (the estimate until 2026-12-14) credited it with the earlier attempts' work: a
-    job resumed at half way read an ETA 6x short after a tenth more. Here only the progress made since
-    this attempt's first report counts, over the time it took; the setup before that report (the
-    scene, numba's compiled kernels) is not the run's pace either. None until 1 % has been made.
-    """
-
-    def __init__(self):
-        self.first = None      # (progress, time) of the first report
-
-    def __call__(self, progress, t):
-        if self.first is None:
-            self.first = (progress, t)
-        progress0, t0 = self.first
-        made = progress - progress0
-        return (t - t0) * (1.0 - progress) / made if made >= 0.01 else None
-
-
 def earlier_progress(catalog, job_id, spec_json, _raced=False):
     """What job ``job_id``'s progress and ETA are read by (engine.progress.RunProgress): what the
     owner's latest successful job of the same spec recorded of its stages (``latest_same_run``;
@@ -194,7 +173,7 @@ def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
     worker claimed the job meanwhile, and the job's status when it was not runnable.
     ``concurrent_jobs``: how many jobs this worker runs at once (they share its host's CPUs)."""
     from engine.errors import TimeStepError
-    from engine.progress import RunProgress
+    from engine.progress import RemainingTime, RunProgress
     from engine.protocol import SUSPEND, SUSPEND_NOW
     from engine.runner import run_spec
     from engine.spec import Spec
