@@ -61,6 +61,9 @@ def status_document(job, base=""):
             "message": job.message, "created": _iso(job.created), "started": _iso(job.started),
             "finished": _iso(job.finished), "updated": _iso(job.updated), "eta_s": job.eta_s,
             "attempts": job.attempts, "tags": job.tags, "sweepID": job.sweep_id,
+            # The owner's earlier job of the same spec the progress and ETA are read by; null for
+            # equal shares (no such job), or before the job's first attempt chose.
+            "progress_read_by": job.progress_read_by or None,
             # The catalog's columns, so that a job reads the same alone as in a listing.
             "fibre_length_m": job.fibre_length_m, "fibre_count": job.fibre_count, "spheres": job.spheres,
             "metrics": {m: getattr(job, m) for m in METRICS}, "links": links}

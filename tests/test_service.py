@@ -791,6 +791,8 @@ def test_a_job_reads_its_progress_by_its_owner_s_latest_job_of_the_same_spec(tmp
     assert execute_job(second, settings, catalog) == "successful"
     assert made == [expected]
     monkeypatch.undo()
+    assert client.get(f"/jobs/{second}").json()["progress_read_by"] == first
+    assert client.get(f"/jobs/{first}").json()["progress_read_by"] is None       # equal shares
 
     # Jobs recorded later, each in turn the latest: which of them a job of FAST is read by.
     def changed(block, key, value):
