@@ -70,7 +70,7 @@ class Job(Base):
     sweep_values: Mapped[dict | None] = mapped_column(JSON, nullable=True)
     spec: Mapped[dict] = mapped_column(JSON)
     #: engine.progress.run_key of the spec: the jobs that computed the same steps, by one indexed query
-    #: (worker.execute.earlier_progress). Set from the spec whenever a row is inserted; catalogs made
+    #: (worker.execute.latest_same_run). Set from the spec whenever a row is inserted; catalogs made
     #: before 2026-12-22 get it for their jobs from ``upgrade_schema``.
     run_key: Mapped[str | None] = mapped_column(String(64), nullable=True, index=True, default=_run_key_of_row)
     #: The job whose records an earlier attempt of this job read its progress by (its id; "" for none,

@@ -79,12 +79,19 @@ _count = _whole_number(1, None, "a whole number of at least 1")
 def _progress_printer():
     """A bar of the job's progress whose time left is the job's own ETA (``eta_s``, the worker's pace
     of this attempt): tqdm's would be the progress over the time since submitting, the wait in the
-    queue, the set-up and a first run's compiling included."""
+    queue, the set-up and a first run's compiling included. Once the job names the earlier job its
+    progress is read by (``progress_read_by``), a line says so, as `fibredem run`'s does."""
     from tqdm import tqdm
     layout = "{l_bar}{bar}| {elapsed}<"
     bar = tqdm(total=100.0, file=sys.stderr, bar_format=layout + "?")
+    said = set()
 
     def show(doc):
+        read_by = doc.get("progress_read_by")
+        if read_by and read_by not in said:
+            said.add(read_by)
+            bar.write(f"  progress: read by the steps each stage took in job {read_by}, which ran the same spec",
+                      file=sys.stderr)
         bar.n = min(float(doc.get("progress") or 0.0), 100.0)
         bar.set_description_str(f"{doc['status']} {doc.get('stage') or ''} {doc.get('message') or ''}"[:60],
                                 refresh=False)

@@ -1283,4 +1283,10 @@ def test_the_submit_and_demo_bar_shows_the_job_s_own_eta(capsys):
     assert line.startswith("running 1/3 deposit falling:  12%|") and line.endswith("| 00:00<01:23")
     show({"status": "running", "stage": "1/3 deposit", "message": "falling", "progress": 13.0, "eta_s": None})
     assert capsys.readouterr().err.rstrip().endswith("| 00:00<?")
+    # A job read by an earlier one of its spec says so once, on a line of its own above the bar.
+    for progress in (14.0, 15.0):
+        show({"status": "running", "stage": "1/3 deposit", "message": "falling", "progress": progress,
+              "eta_s": 80.0, "progress_read_by": "0123abcd"})
+    err = capsys.readouterr().err
+    assert err.count("progress: read by the steps each stage took in job 0123abcd, which ran the same spec\n") == 1
     bar.close()
