@@ -861,6 +861,21 @@ def test_a_job_reads_its_progress_by_its_owner_s_latest_job_of_the_same_spec(tmp
     with catalog.session() as s:
         assert s.get(Job, third).progress_read_by != twelve
 
+    # Two attempts of one job choosing at once: the one whose choice lands second reads by the first's.
+    import worker.execute
+    fourth, lookup = new_job(spec_json), worker.execute.latest_same_run
+
+    def raced(*args, **kwargs):
+        found = lookup(*args, **kwargs)
+        with catalog.session() as s, s.begin():
+            s.get(Job, fourth).progress_read_by = ""      # the other attempt chose first: equal shares
+        return found
+
+    monkeypatch.setattr(worker.execute, "latest_same_run", raced)
+    assert attempt(fourth) is None
+    monkeypatch.undo()
+    assert attempt(fourth) is None
+
 
 def test_a_drawn_network_above_the_server_s_sphere_limit_fails_before_it_runs(tmp_path):
     """POST /jobs checks FIBREDEM_MAX_SPHERES against Spec.sphere_count, the expected count of a length
