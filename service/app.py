@@ -18,15 +18,31 @@ import h5py
 from fastapi import Depends, FastAPI, Header, HTTPException, Query, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, Response, StreamingResponse
+from fastapi.responses import JSONResponse as _StarletteJSONResponse
+from fastapi.responses import Response, StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from sqlalchemy import func, select
 from sqlalchemy.orm import defer
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from engine.spec import ECHO_LIMIT_CHARS, Spec, check_stage_times, field_errors, json_safe
 
 from .catalog import ACTIVE, METRICS, STATUSES, Catalog, Job, JobTag, Sweep, indexed_fields, now, tag_rows
 from .settings import Settings
+
+
+class JSONResponse(_StarletteJSONResponse):
+    """Starlette's JSON response, able to write every string a request can carry.
+
+    JSON's ``"\\ud800"`` reads as a lone surrogate, a Python string that has no UTF-8 form; pydantic
+    refuses it (``string_unicode``), but the 422 that echoes it, and a 404 or 422 naming a key or a path
+    that holds one, failed to encode it and answered 500 instead. Here such a character is written back
+    as the same escape (``backslashreplace`` gives exactly JSON's ``\\uXXXX``); it can only stand inside
+    a JSON string, where the escape means what the request sent."""
+
+    def render(self, content):
+        return json.dumps(content, ensure_ascii=False, allow_nan=False, indent=None,
+                          separators=(",", ":")).encode("utf-8", "backslashreplace")
 
 
 #: A job's label, filterable with GET /jobs?tag=.
@@ -154,7 +170,7 @@ def create_app(settings: Settings | None = None, dispatcher=None):
     """The API on ``settings``' catalog. ``dispatcher(job_id)`` queues a job (Celery or embedded)."""
     settings = settings or Settings()
     catalog = Catalog(settings.database_url)
-    app = FastAPI(title="fibredem", version="0.1.0",
+    app = FastAPI(title="fibredem", version="0.1.0", default_response_class=JSONResponse,
                   description="DEM simulations of fibre networks: submit a spec, follow the job, fetch results.")
     app.state.settings = settings
     app.state.catalog = catalog
@@ -168,6 +184,14 @@ def create_app(settings: Settings | None = None, dispatcher=None):
         handler answered 500 for a NaN in a spec (Python's JSON reader takes NaN, the response's
         writer refuses it) and echoed a whole spec back for a check across its fields."""
         return JSONResponse(status_code=422, content={"detail": request_errors(exc.errors(), exc.body)})
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request, exc):
+        """FastAPI's own handler (``fastapi.exception_handlers.http_exception_handler``) with this
+        module's JSONResponse: a 404 naming a path, or a 422 a key, may hold any string."""
+        if exc.status_code in (204, 304) or exc.status_code < 200:
+            return Response(status_code=exc.status_code, headers=exc.headers)
+        return JSONResponse({"detail": exc.detail}, status_code=exc.status_code, headers=exc.headers)
 
     def user(authorization: str | None = Header(None)):
         if not settings.auth:

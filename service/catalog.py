@@ -8,7 +8,7 @@ import sqlite3
 import time
 import uuid
 
-from sqlalchemy import (JSON, Boolean, DateTime, Float, ForeignKey, Integer, String, Text,
+from sqlalchemy import (JSON, Boolean, DateTime, Float, ForeignKey, Integer, String, Text, TypeDecorator,
                         UniqueConstraint, create_engine, event, inspect, select, text, update)
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship, sessionmaker
@@ -26,6 +26,34 @@ SPEC_FIELDS = ("fibre_count", "fibre_length_m", "spheres", "friction", "adhesion
 
 def now():
     return dt.datetime.now(dt.timezone.utc)
+
+
+class UTCDateTime(TypeDecorator):
+    """A moment in time, stored and read back in UTC on every database.
+
+    ``DateTime(timezone=True)`` keeps the offset on PostgreSQL, but SQLite has no time zone type: it
+    stores a value's clock reading whatever its offset, and reads back a naive datetime. So on SQLite
+    (the embedded default) GET /jobs/{id} wrote times without an offset where POST wrote "+00:00",
+    and ``created_after=...T08:40+01:00`` was compared as 08:40 UTC, an hour late. Here a value is
+    turned to UTC before it is written or compared (a naive one is taken as UTC, as the API says), and
+    every value read is UTC."""
+
+    impl = DateTime(timezone=True)
+    cache_ok = True
+
+    def process_bind_param(self, value, dialect):
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            return value.replace(tzinfo=dt.timezone.utc)
+        return value.astimezone(dt.timezone.utc)
+
+    def process_result_value(self, value, dialect):
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            return value.replace(tzinfo=dt.timezone.utc)
+        return value.astimezone(dt.timezone.utc)
 
 
 def _run_key_of_row(context):
@@ -49,7 +77,7 @@ class User(Base):
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     name: Mapped[str] = mapped_column(String(200), unique=True)
     token_hash: Mapped[str] = mapped_column(String(64), unique=True, index=True)
-    created: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=now)
+    created: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=now)
 
 
 class Sweep(Base):
@@ -57,7 +85,7 @@ class Sweep(Base):
     id: Mapped[str] = mapped_column(String(32), primary_key=True, default=lambda: uuid.uuid4().hex)
     owner_id: Mapped[int] = mapped_column(ForeignKey("users.id"), index=True)
     parameters: Mapped[dict] = mapped_column(JSON)
-    created: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=now)
+    created: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=now)
 
 
 class Job(Base):
@@ -86,10 +114,10 @@ class Job(Base):
     eta_s: Mapped[float | None] = mapped_column(Float, nullable=True)
     cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
     attempts: Mapped[int] = mapped_column(Integer, default=0)
-    created: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=now, index=True)
-    started: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
-    finished: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
-    updated: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=now)
+    created: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=now, index=True)
+    started: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    finished: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    updated: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=now)
     result_path: Mapped[str | None] = mapped_column(Text, nullable=True)
     result_sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
     result_bytes: Mapped[int | None] = mapped_column(Integer, nullable=True)

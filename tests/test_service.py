@@ -1,6 +1,7 @@
 """The service end to end: real HTTP server processes, a real Redis broker and Celery worker process, a
 real catalog on SQLite and on PostgreSQL. Nothing is mocked."""
 import base64
+import datetime as dt
 import json
 import os
 import signal
@@ -958,6 +959,63 @@ def test_a_nan_and_a_check_across_fields_are_422s_at_their_field(api):
     assert advice.startswith("this server's engine now refuses the job's spec: box.periodic: ")
 
 
+def test_a_string_with_no_utf8_form_is_a_422_at_its_place_not_a_500(api):
+    """JSON's "\\ud800" reads as a lone surrogate, which has no UTF-8 form. pydantic refuses it, but
+    the answer that echoed it failed to encode and was a 500: in a tag, a spec's key, a union's kind,
+    a sweep's parameter name (2026-12-25). Each is a 422 at its place, valid UTF-8, echoing the
+    input as the escape that was sent; the server stores nothing and goes on serving."""
+    client, tokens = api
+    h = {**_auth(tokens["alice"]), "content-type": "application/json"}
+    spec = json.dumps(FAST)
+    kind = spec.replace('"kind": "generated"', '"kind": "\\ud800"')
+    assert kind != spec
+    for path, body, loc in (
+            ("/jobs", '{"spec": %s, "tags": ["\\ud800"]}' % spec, ["body", "tags", 0]),
+            ("/jobs", '{"spec": {"\\ud800": 1}}', ["body", "spec"]),
+            ("/jobs", '{"spec": %s, "\\udfff": 1}' % spec, ["body"]),
+            ("/jobs", '{"spec": %s}' % kind, ["body", "spec", "network"]),
+            ("/sweeps", '{"base": %s, "parameters": {"material.\\ud800": [1, 2]}}' % spec, ["body", "base", "material"]),
+            ("/sweeps", '{"base": %s, "parameters": {"network.kind": ["\\udbff"]}}' % spec, ["body", "base", "network"])):
+        r = client.post(path, content=body.encode(), headers=h)
+        assert r.status_code == 422, (body[:80], r.status_code, r.text)
+        r.content.decode("utf-8")                                   # valid UTF-8 throughout
+        (detail,) = r.json()["detail"]
+        assert detail["loc"] == loc, detail
+    r = client.post("/jobs", content=b'{"spec": %s, "tags": ["\\ud800"]}' % spec.encode(), headers=h)
+    assert b'"input":"\\ud800"' in r.content                      # the escape it was sent
+    assert client.get("/jobs", headers=h).json()["total"] == 0
+    assert client.post("/jobs", json={"spec": FAST, "tags": ["\U0001f600"]}, headers=h).status_code == 201
+    assert client.get("/jobs", headers=h).json()["jobs"][0]["tags"] == ["\U0001f600"]   # a surrogate pair is a character
+
+
+def test_a_job_s_times_are_utc_with_their_offset_and_filter_by_any_offset(api):
+    """SQLite keeps no time zone: on it (the embedded default) GET /jobs/{id} wrote times without an
+    offset where POST /jobs wrote "+00:00", and created_after=...+01:00 was compared as UTC, an hour
+    late (2026-12-25). On either catalog a job reads the same times, in UTC with their offset, from
+    POST, GET and the listing, and a bound in any offset (or none, taken as UTC) means that moment."""
+    client, tokens = api
+    h = _auth(tokens["alice"])
+    posted = client.post("/jobs", json={"spec": FAST}, headers=h).json()
+    got = client.get(f"/jobs/{posted['jobID']}", headers=h).json()
+    (listed,) = client.get("/jobs", headers=h).json()["jobs"]
+    for name in ("created", "updated"):
+        assert posted[name] == got[name] == listed[name] and posted[name].endswith("+00:00"), name
+    assert got["started"] is None and got["finished"] is None
+    created = dt.datetime.fromisoformat(posted["created"])
+    plus_one = dt.timezone(dt.timedelta(hours=1))
+    minus_five = dt.timezone(dt.timedelta(hours=-5))
+
+    def found(**bound):
+        return client.get("/jobs", headers=h, params=bound).json()["total"] == 1
+
+    for zone in (dt.timezone.utc, plus_one, minus_five):
+        early, late = ((created + dt.timedelta(minutes=m)).astimezone(zone).isoformat() for m in (-30, 30))
+        assert found(created_after=early) and not found(created_after=late), zone
+        assert found(created_before=late) and not found(created_before=early), zone
+    naive = (created - dt.timedelta(minutes=30)).replace(tzinfo=None).isoformat()
+    assert found(created_after=naive) and not found(created_before=naive)
+
+
 def test_fibredem_submit_says_what_the_server_refused_and_that_it_is_not_there(tmp_path):
     """``fibredem submit`` printed a traceback for a 422 (with the raw JSON body), for a server that is
     not running and for a missing spec file. Now: one line per refused field, placed as the API places
@@ -1142,7 +1200,6 @@ def test_a_catalog_made_before_the_run_key_column_gains_it_from_its_jobs_specs(d
     column added and each job's key computed from its stored spec (engine.progress.run_key), in more
     than one batch; a row an older process inserts without one gets it at the next open; and the
     worker's lookup (worker.execute.latest_same_run) finds the old jobs by it."""
-    import datetime as dt
 
     import sqlalchemy as sa
 
