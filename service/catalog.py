@@ -214,13 +214,22 @@ class Catalog:
             return s.scalar(select(User).where(User.token_hash == hash_token(token)))
 
     def local_user(self):
-        """The user an unauthenticated loopback server acts as."""
-        with self.session() as s, s.begin():
-            user = s.scalar(select(User).where(User.name == "local"))
-            if user is None:
-                user = User(name="local", token_hash=hash_token(secrets.token_urlsafe(32)))
-                s.add(user)
-            return user
+        """The user an unauthenticated loopback server acts as, made by its first request. Requests
+        arriving together at a new catalog all make it: the unique name refuses all but one insert
+        (a 500 for the others until 2026-12-25), and those read the one that landed."""
+        try:
+            with self.session() as s, s.begin():
+                user = s.scalar(select(User).where(User.name == "local"))
+                if user is None:
+                    user = User(name="local", token_hash=hash_token(secrets.token_urlsafe(32)))
+                    s.add(user)
+                return user
+        except IntegrityError:
+            with self.session() as s:
+                user = s.scalar(select(User).where(User.name == "local"))
+                if user is None:
+                    raise
+                return user
 
 
 def _create_tables(engine, tries=5):

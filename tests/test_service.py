@@ -1089,6 +1089,33 @@ def test_quota_idempotency_and_ownership(api):
     assert client.get(f"/jobs/{job_id}/results", headers=a).status_code == 409
 
 
+def test_requests_arriving_together_at_a_new_unauthenticated_server_all_act_as_its_one_user(database_url,
+                                                                                              tmp_path):
+    """An unauthenticated loopback server (``fibredem demo``'s) makes its user at its first request;
+    eight arriving together all made it, and all but one answered 500 (2026-12-25)."""
+    import threading
+
+    import sqlalchemy as sa
+
+    from service.catalog import User
+
+    app = create_app(Settings(data_dir=str(tmp_path / "data"), database_url=database_url, broker_url="", auth=False))
+    client, codes, start = TestClient(app), [], threading.Barrier(8)
+
+    def send():
+        start.wait()
+        codes.append(client.get("/jobs").status_code)
+    threads = [threading.Thread(target=send) for _ in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert codes == [200] * 8
+    with app.state.catalog.session() as s:
+        assert len(s.scalars(sa.select(User)).all()) == 1
+    app.state.catalog.engine.dispose()
+
+
 def test_catalog_tokens_are_stored_hashed(database_url):
     catalog = Catalog(database_url)
     token = catalog.add_user(f"carol-{uuid.uuid4().hex[:6]}")
