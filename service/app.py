@@ -6,6 +6,7 @@ limits, read or write the catalog, hand job ids to the dispatcher. Results are s
 """
 import csv
 import datetime as dt
+import hashlib
 import io
 import itertools
 import json
@@ -22,6 +23,7 @@ from fastapi.responses import JSONResponse as _StarletteJSONResponse
 from fastapi.responses import Response, StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from sqlalchemy import func, select
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import defer
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
@@ -138,6 +140,13 @@ class _TooLarge(Exception):
     pass
 
 
+def request_fingerprint(spec_json, tags):
+    """SHA-256 (hex) of what a POST /jobs asks for: the spec after defaults (``spec_json``, a dict) and
+    its tags in order. Two bodies that differ only in spelling a default out are the same request."""
+    text = json.dumps({"spec": spec_json, "tags": list(tags)}, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
 def _advisories_of_stored(document):
     """The advisories of a job's stored spec; a spec accepted by an earlier build that this one refuses
     (a check added since) says so instead of failing the request: its worker will refuse it by name."""
@@ -240,30 +249,53 @@ def create_app(settings: Settings | None = None, dispatcher=None):
         if active + adding > settings.max_queued_per_user:
             raise HTTPException(429, f"{active} jobs queued or running; the quota is {settings.max_queued_per_user}")
 
-    def new_job(session, owner, spec, tags, **extra):
-        job = Job(owner_id=owner.id, spec=json.loads(spec.model_dump_json()), tags=tags, tag_rows=tag_rows(tags),
-                  **indexed_fields(spec), **extra)
+    def new_job(session, owner, spec, tags, spec_json=None, **extra):
+        job = Job(owner_id=owner.id, spec=spec_json or json.loads(spec.model_dump_json()), tags=tags,
+                  tag_rows=tag_rows(tags), **indexed_fields(spec), **extra)
         session.add(job)
         return job
+
+    def replay(existing, idempotency_key, request_sha256):
+        """The answer to a key sent again: its job (200), if the request is the one it was first sent
+        with (draft-ietf-httpapi-idempotency-key-header-06, "Error Scenarios": a key reused with
+        another payload is a 422). A job submitted before its request was kept is answered as it was."""
+        if existing.request_sha256 is not None and existing.request_sha256 != request_sha256:
+            raise HTTPException(422, [{"loc": ["header", "idempotency-key"], "input": idempotency_key,
+                                       "msg": f"already used for job {existing.id}, which was submitted with "
+                                              "another spec or other tags: a new job needs a new key"}])
+        doc = {**status_document(existing), "advisories": _advisories_of_stored(existing.spec)}
+        return JSONResponse(doc, status_code=200, headers={"Location": f"/jobs/{existing.id}"})
 
     @app.post("/jobs", status_code=201)
     def submit(body: JobRequest, request: Request, owner=Depends(user),
                idempotency_key: str | None = Header(None, max_length=200)):
         check_limits(body.spec)
-        with catalog.session() as s, s.begin():
-            if idempotency_key:
-                existing = s.scalar(select(Job).where(Job.owner_id == owner.id,
-                                                      Job.idempotency_key == idempotency_key))
-                if existing is not None:
-                    doc = {**status_document(existing), "advisories": _advisories_of_stored(existing.spec)}
-                    return JSONResponse(doc, status_code=200,
-                                        headers={"Location": f"/jobs/{existing.id}"})
-            check_quota(s, owner)
-            job = new_job(s, owner, body.spec, body.tags, idempotency_key=idempotency_key)
-            s.flush()
-            # Valid but doubtful settings (engine.spec.Spec.advisories), said where the user still acts.
-            doc = {**status_document(job), "advisories": body.spec.advisories()}
-            job_id = job.id
+        spec_json = json.loads(body.spec.model_dump_json())
+        request_sha256 = request_fingerprint(spec_json, body.tags) if idempotency_key else None
+
+        def with_key(s):
+            return s.scalar(select(Job).where(Job.owner_id == owner.id, Job.idempotency_key == idempotency_key))
+        try:
+            with catalog.session() as s, s.begin():
+                if idempotency_key and (existing := with_key(s)) is not None:
+                    return replay(existing, idempotency_key, request_sha256)
+                check_quota(s, owner)
+                job = new_job(s, owner, body.spec, body.tags, spec_json=spec_json,
+                              idempotency_key=idempotency_key, request_sha256=request_sha256)
+                s.flush()
+                # Valid but doubtful settings (engine.spec.Spec.advisories), said where the user still acts.
+                doc = {**status_document(job), "advisories": body.spec.advisories()}
+                job_id = job.id
+        except IntegrityError:
+            # The same key sent twice at once: the other request inserted its job between this one's
+            # look and its insert (the unique owner and key refused this one's). That job is the answer.
+            if not idempotency_key:
+                raise
+            with catalog.session() as s:
+                existing = with_key(s)
+                if existing is None:
+                    raise
+                return replay(existing, idempotency_key, request_sha256)
         app.state.dispatch(job_id)
         return JSONResponse(doc, status_code=201, headers={"Location": f"/jobs/{job_id}"})
 

@@ -94,6 +94,10 @@ class Job(Base):
     id: Mapped[str] = mapped_column(String(32), primary_key=True, default=lambda: uuid.uuid4().hex)
     owner_id: Mapped[int] = mapped_column(ForeignKey("users.id"), index=True)
     idempotency_key: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    #: SHA-256 of the request a key was sent with (service.app.request_fingerprint): a key sent again
+    #: with another request is refused, not answered with this job. Added 2026-12-25; NULL for the jobs
+    #: submitted before, whose replays are answered as they were.
+    request_sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
     sweep_id: Mapped[str | None] = mapped_column(ForeignKey("sweeps.id"), nullable=True, index=True)
     sweep_values: Mapped[dict | None] = mapped_column(JSON, nullable=True)
     spec: Mapped[dict] = mapped_column(JSON)

@@ -1089,6 +1089,61 @@ def test_quota_idempotency_and_ownership(api):
     assert client.get(f"/jobs/{job_id}/results", headers=a).status_code == 409
 
 
+def test_a_key_sent_again_with_another_request_is_a_422_and_sent_at_once_makes_one_job(database_url, tmp_path):
+    """An Idempotency-Key sent again with another spec or other tags answered with the first job as if
+    it were that request (2026-12-25); it is a 422 at the header naming that job
+    (draft-ietf-httpapi-idempotency-key-header-06, "Error Scenarios"). The same spec spelled with
+    its defaults written out is the same request. A job submitted before requests were kept (no
+    request_sha256) is answered as before. The same key sent by eight clients at once makes one job,
+    and each gets it: the unique owner and key refused the later inserts, which answered 500."""
+    import threading
+
+    from service.catalog import Job
+    from engine.spec import Spec
+
+    settings = Settings(data_dir=str(tmp_path / "data"), database_url=database_url, broker_url="",
+                        max_queued_per_user=50)
+    app = create_app(settings)
+    h = _auth(app.state.catalog.add_user("alice"))
+    client = TestClient(app)
+    first = client.post("/jobs", json={"spec": FAST, "tags": ["a"]}, headers={**h, "Idempotency-Key": "k"})
+    assert first.status_code == 201
+    job_id = first.json()["jobID"]
+    spelled_out = json.loads(Spec.model_validate(FAST).model_dump_json())
+    assert spelled_out != FAST
+    again = client.post("/jobs", json={"spec": spelled_out, "tags": ["a"]}, headers={**h, "Idempotency-Key": "k"})
+    assert again.status_code == 200 and again.json()["jobID"] == job_id
+    other_seed = {**FAST, "seed": FAST.get("seed", 0) + 1}
+    for body in ({"spec": other_seed, "tags": ["a"]}, {"spec": FAST, "tags": ["b"]}, {"spec": FAST}):
+        r = client.post("/jobs", json=body, headers={**h, "Idempotency-Key": "k"})
+        assert r.status_code == 422, r.text
+        (detail,) = r.json()["detail"]
+        assert detail["loc"] == ["header", "idempotency-key"] and detail["input"] == "k"
+        assert f"already used for job {job_id}" in detail["msg"]
+    with app.state.catalog.session() as s, s.begin():
+        s.get(Job, job_id).request_sha256 = None             # as a job submitted before 2026-12-25
+    old = client.post("/jobs", json={"spec": other_seed}, headers={**h, "Idempotency-Key": "k"})
+    assert old.status_code == 200 and old.json()["jobID"] == job_id
+    assert client.get("/jobs", headers=h).json()["total"] == 1
+
+    for round_ in range(3):
+        key, answers, start = f"at-once-{round_}", [], threading.Barrier(8)
+
+        def send():
+            start.wait()
+            r = client.post("/jobs", json={"spec": FAST}, headers={**h, "Idempotency-Key": key})
+            answers.append((r.status_code, r.json().get("jobID")))
+        threads = [threading.Thread(target=send) for _ in range(8)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert sorted(code for code, _ in answers) == [200] * 7 + [201], answers
+        assert len({j for _, j in answers}) == 1
+    assert client.get("/jobs", headers=h).json()["total"] == 4
+    app.state.catalog.engine.dispose()
+
+
 def test_requests_arriving_together_at_a_new_unauthenticated_server_all_act_as_its_one_user(database_url,
                                                                                               tmp_path):
     """An unauthenticated loopback server (``fibredem demo``'s) makes its user at its first request;
