@@ -47,6 +47,10 @@ class JSONResponse(_StarletteJSONResponse):
                           separators=(",", ":")).encode("utf-8", "backslashreplace")
 
 
+#: The largest whole number a query's filter or page may hold: SQLite's and PostgreSQL's 64-bit
+#: integers (above it, a 500 from the database driver until 2026-12-25).
+SQL_INT_MAX = 2**63 - 1
+
 #: A job's label, filterable with GET /jobs?tag=.
 Tag = Annotated[str, Field(min_length=1, max_length=200)]
 
@@ -312,10 +316,12 @@ def create_app(settings: Settings | None = None, dispatcher=None):
                   created_after: str | None = None, created_before: str | None = None,
                   fibre_length_min: float | None = Query(None, allow_inf_nan=False),
                   fibre_length_max: float | None = Query(None, allow_inf_nan=False),
-                  fibre_count: int | None = None, adhesion: bool | None = None,
-                  spheres_min: int | None = None, spheres_max: int | None = None,
+                  fibre_count: int | None = Query(None, ge=0, le=SQL_INT_MAX), adhesion: bool | None = None,
+                  spheres_min: int | None = Query(None, ge=0, le=SQL_INT_MAX),
+                  spheres_max: int | None = Query(None, ge=0, le=SQL_INT_MAX),
                   metric: list[str] = Query([], description="NAME:MIN:MAX (either bound may be empty)"),
-                  sort: str = "-created", limit: int = Query(50, ge=1, le=500), offset: int = Query(0, ge=0)):
+                  sort: str = "-created", limit: int = Query(50, ge=1, le=500),
+                  offset: int = Query(0, ge=0, le=SQL_INT_MAX)):
         q = select(Job).where(Job.owner_id == owner.id)
         for st in status:
             if st not in STATUSES:
@@ -330,8 +336,11 @@ def create_app(settings: Settings | None = None, dispatcher=None):
                     t = dt.datetime.fromisoformat(value)
                 except ValueError:
                     raise HTTPException(422, [{"loc": ["query", name], "input": value, "msg": "ISO 8601 time"}])
-                if t.tzinfo is None:
-                    t = t.replace(tzinfo=dt.timezone.utc)
+                try:
+                    t = t.replace(tzinfo=dt.timezone.utc) if t.tzinfo is None else t.astimezone(dt.timezone.utc)
+                except OverflowError:           # 0001-01-01T00:00+01:00 is in the year 0
+                    raise HTTPException(422, [{"loc": ["query", name], "input": value,
+                                               "msg": "a time from 0001-01-01 to 9999-12-31 in UTC"}])
                 q = q.where(Job.created >= t if op == "ge" else Job.created <= t)
         if fibre_length_min is not None:
             q = q.where(Job.fibre_length_m >= fibre_length_min)

@@ -690,6 +690,18 @@ def test_errors_name_the_field_and_the_limit(api):
         r = client.get("/jobs", params=params, headers=h)
         assert r.status_code == 422 and "finite" in r.json()["detail"][0]["msg"], (params, r.text)
     assert client.get("/jobs", params={"metric": "unloaded_svf:0.1:"}, headers=h).status_code == 200
+    # Numbers the database cannot hold, and times UTC cannot: each answered 500 until 2026-12-25.
+    for params, words in (({"offset": 2**63}, "less than or equal to 9223372036854775807"),
+                          ({"fibre_count": 10**20}, "less than or equal to 9223372036854775807"),
+                          ({"spheres_min": 10**20}, "less than or equal to 9223372036854775807"),
+                          ({"spheres_max": -10**20}, "greater than or equal to 0"),
+                          ({"created_after": "0001-01-01T00:00:00+14:00"}, "0001-01-01 to 9999-12-31"),
+                          ({"created_before": "9999-12-31T23:59:59-01:00"}, "0001-01-01 to 9999-12-31")):
+        r = client.get("/jobs", params=params, headers=h)
+        assert r.status_code == 422, (params, r.text)
+        (detail,) = r.json()["detail"]
+        assert detail["loc"] == ["query", *params] and words in detail["msg"], detail
+    assert client.get("/jobs", params={"offset": 2**63 - 1, "spheres_min": 0}, headers=h).json()["jobs"] == []
 
 
 def test_the_server_s_simulated_time_limit_holds_for_a_stage_in_steps_as_for_one_in_time(tmp_path):
