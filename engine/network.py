@@ -265,6 +265,10 @@ def _chain(t0, diameter, turns, axes):
     return centres
 
 
+#: Cells of the placement grid (int64 heads: 128 MiB) below which it keeps cells of edge D.
+MAX_PLACEMENT_CELLS = 1 << 24
+
+
 class _HashGrid:
     """Placed sphere centres binned in cells of edge >= D (periodic in x and y, a slab in z), as linked
     lists in arrays that the compiled placement (``_place``) fills and tests (``_grid_add``,
@@ -272,12 +276,23 @@ class _HashGrid:
 
     def __init__(self, box_xy, diameter, z_min, z_max, capacity):
         self.box = np.asarray(box_xy, dtype=float)
-        self.n = np.maximum((self.box // diameter).astype(np.int64), 1)
-        self.cell = self.box / self.n
         self.dz = float(diameter)
         # Cells from one below the lowest possible centre to one above the highest.
         self.z0 = math.floor(z_min / self.dz) - 1
         nz = math.floor(z_max / self.dz) + 2 - self.z0
+        # Cells of edge >= D in x and y, but not more than MAX_PLACEMENT_CELLS or a few per sphere to
+        # place, whichever is more: 60 fibres in a 1 m box asked for 55,555^2 x 5 cells of D, 115 GiB
+        # (2026-12-25). The grid finds the placed spheres near a new one in the 27 cells around it. A
+        # grid within the budget is the one it was and places the same network; a coarser one looks
+        # further, so it refuses every try a grid of D refuses, and may refuse one whose spheres lie
+        # 1-1.05 D (the clearance) apart across two cells of D, which that grid let through.
+        n = np.maximum(self.box // diameter, 1.0)
+        budget = max(4 * capacity + 64, MAX_PLACEMENT_CELLS)
+        while n[0] * n[1] * nz > budget and max(n[0], n[1]) > 1.0:
+            k = 0 if n[0] >= n[1] else 1
+            n[k] = max(1.0, math.floor(n[k] / 2.0))
+        self.n = n.astype(np.int64)
+        self.cell = self.box / self.n
         self.head = np.full((int(self.n[0]), int(self.n[1]), nz), -1, dtype=np.int64)
         self.next = np.full(capacity, -1, dtype=np.int64)
         self.points = np.zeros((capacity, 3))

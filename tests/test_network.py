@@ -339,6 +339,32 @@ def test_a_layer_too_dense_for_the_fibres_is_refused_naming_the_fibre():
                      max_tries=200)
 
 
+def test_a_sparse_network_in_a_wide_box_is_placed_in_a_grid_its_spheres_fill():
+    """The placement grid had cells of D over the whole box: for 60 fibres of 12 spheres in a 1 m box,
+    55,555^2 x 5 cells, a 115 GiB allocation that failed (2026-12-25). Above MAX_PLACEMENT_CELLS it
+    is coarsened to a few cells a sphere; the fibres placed still keep the clearance (1.05 D) from
+    each other and their bond length. Within the budget the grid keeps its cells of D."""
+    from engine.network import MAX_PLACEMENT_CELLS, _HashGrid
+
+    wide = _HashGrid((1.0, 1.0), D, D, 3 * D, 720)
+    assert wide.head.size <= MAX_PLACEMENT_CELLS and np.all(wide.cell >= D)
+    thesis = _HashGrid((1e-2, 1e-2), D, D, 24 * D, 330_000)      # the thesis' 1 cm^2 network
+    assert np.array_equal(thesis.n, [555, 555]) and thesis.head.size <= MAX_PLACEMENT_CELLS
+    shape = ShapeSpec(curl=0.2, kink_probability=0.1, kink_angle=0.8)
+    spec = FibresSpec(orientation={"kind": "planar", "tilt": 0.2})
+    box = (1.0, 1.0)
+    fibres = place_fibres([12] * 60, D, box, D, 3 * D, spec.orientation, shape, np.random.default_rng(5))
+    centres = np.concatenate(fibres)
+    fid, idx = np.repeat(np.arange(60), 12), np.tile(np.arange(12), 60)
+    d = centres[:, None, :] - centres[None, :, :]
+    d[..., :2] -= np.asarray(box) * np.round(d[..., :2] / np.asarray(box))
+    r = np.sqrt((d**2).sum(-1))
+    neighbour = (fid[:, None] == fid[None, :]) & (np.abs(idx[:, None] - idx[None, :]) <= 1)
+    assert r[~neighbour].min() >= 1.05 * D * (1 - 1e-12)
+    for f in fibres:
+        assert np.allclose(np.linalg.norm(np.diff(f, axis=0), axis=1), D, rtol=1e-9)
+
+
 def test_placed_fibres_do_not_overlap_and_keep_their_bond_length():
     rng = np.random.default_rng(2)
     shape = ShapeSpec(curl=0.2, kink_probability=0.1, kink_angle=0.8)
