@@ -468,6 +468,11 @@ class QuasiStaticSpec(_Strict):
 #: finds about 1 other within D + skin at the default skin (D / 4) and 14 at 2 D, bonded neighbours
 #: included; a skin of a metre, which the spec took before, would list every pair of the scene.
 MAX_SKIN_PER_DIAMETER = 2.0
+#: The longest box edge, in sphere diameters (180 m at D = 18 um). float64 rounds a position to
+#: 2.2e-16 of its size: at this limit to 2.8e-14 m, 0.4 % of the 7.2e-12 m Hertz overlap that carries
+#: one sphere's weight at the thesis' defaults. A box of 1e300 m was accepted and its fibres, their
+#: spheres rounded onto one point, "could not be placed: the spawn layer is too dense" (2026-12-25).
+MAX_BOX_DIAMETERS = 1e7
 
 
 class NumericsSpec(_Strict):
@@ -566,6 +571,12 @@ class Spec(_Strict):
         net = self.network
         if net.kind == "result":
             return self
+        longest = MAX_BOX_DIAMETERS * self.material.diameter
+        for k, edge in enumerate(self.box.length):
+            if edge > longest:
+                raise ValueError(f"box.length.{k}: {edge:g} m is above {MAX_BOX_DIAMETERS:g} sphere diameters "
+                                 f"({longest:g} m at material.diameter = {self.material.diameter:g} m): "
+                                 f"positions that far out are rounded coarser than the contacts' overlaps")
         axes = "xyz"
         for k, wall in enumerate(self.walls):
             for axis in range(3):

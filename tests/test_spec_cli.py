@@ -383,6 +383,11 @@ _CROSS_FIELD = [
     ({"body.gravity": [0.0, 0.0, 200.0]}, "body.gravity", "protocol.0 (deposit)"),
     ({"body.gravity": [0.0, 0.0, 0.0]}, "body.gravity", "z component must be negative"),
     ({"box.length": [3e-4, 3e-4, -1e-3]}, "box.length.2", "must be > 0 m"),
+    # 1e7 diameters (engine.spec.MAX_BOX_DIAMETERS): a 1e300 m box was taken and its fibres "could not
+    # be placed", their spheres rounded onto one point.
+    ({"box.length": [1e300, 3e-4, 1e-3]}, "box.length.0", "above 1e+07 sphere diameters (180 m at "
+                                                          "material.diameter = 1.8e-05 m)"),
+    ({"box.length": [3e-4, 181.0, 1e-3]}, "box.length.1", "above 1e+07 sphere diameters"),
     ({"numerics": {"max_spheres": 100}}, "network", "720 spheres, above numerics.max_spheres = 100"),
     ({"numerics": {"skin": 1.0}}, "numerics.skin", "above 2 x material.diameter = 3.6e-05 m"),
     ({"protocol": [{"kind": "deposit"}, {"kind": "compress", "target_svf": 0.7}]}, "protocol.1.target_svf",
@@ -443,6 +448,7 @@ def test_the_walls_and_gravity_checks_leave_sound_scenes_alone():
     Spec.model_validate(_with(document, ("network", "fibres", "length"),
                               {"kind": "table", "lengths": [1e-4, 2e-4], "weights": [1.0, 1.0]}))
     Spec.model_validate(_with(document, ("body", "gravity"), [5.0, 0.0, -200.0]))
+    Spec.model_validate(_with(document, ("box", "length"), [180.0, 180.0, 1e-3]))      # at the limit
     cantilever = json.loads((ROOT / "examples" / "cantilever.json").read_text())
     assert cantilever.get("walls") in (None, []) and {s["kind"] for s in cantilever["protocol"]} <= {"run", "relax"}
     Spec.model_validate(cantilever)
