@@ -124,10 +124,17 @@ def _submit(args):
     bar, show = _progress_printer()
     final = client.wait(doc["jobID"], progress=show)
     bar.close()
-    if args.output and final["status"] in ("successful", "dismissed"):
+    # A job cancelled before it started has no result file; one that failed or was cancelled while
+    # running keeps what it computed in one, which -o fetches as it does a successful job's.
+    has_result = any(link.get("rel") == "enclosure" for link in final.get("links") or [])
+    if args.output and has_result:
         client.download(doc["jobID"], args.output)
         print(f"result: {args.output}", file=sys.stderr)
-    print(json.dumps(client.results(doc["jobID"])["summary"] if final["status"] != "failed" else final, indent=2))
+    elif args.output:
+        print(f"no result file: the job is {final['status']} ({final.get('message') or 'no message'})",
+              file=sys.stderr)
+    ended = final["status"] == "successful" or (final["status"] == "dismissed" and has_result)
+    print(json.dumps(client.results(doc["jobID"])["summary"] if ended else final, indent=2))
     return 0 if final["status"] == "successful" else 3
 
 

@@ -38,9 +38,10 @@ class Client:
     def _check(self, response):
         if response.status_code >= 400:
             try:
-                detail = response.json().get("detail")
-            except ValueError:
-                detail = None
+                body = response.json()
+            except ValueError:          # not JSON: a proxy's error page, say
+                body = None
+            detail = body.get("detail") if isinstance(body, dict) else None
             where = f"{response.request.method} {response.request.url.path}: {response.status_code}"
             if isinstance(detail, list):
                 lines = [f"{'.'.join(str(p) for p in e.get('loc', []))}: {e.get('msg')}"
@@ -63,11 +64,27 @@ class Client:
     def status(self, job_id):
         return self._check(self.http.get(f"/jobs/{job_id}")).json()
 
-    def wait(self, job_id, progress=None, poll_s=0.5, timeout_s=None):
-        """Poll until the job ends; ``progress(status_document)`` after every poll."""
+    def wait(self, job_id, progress=None, poll_s=0.5, timeout_s=None, reconnect_s=120.0):
+        """Poll until the job ends; ``progress(status_document)`` after every poll.
+
+        A server that cannot be reached (restarted, or a network that drops) is polled again, every
+        ``poll_s`` up to 5 s apart, until it answers: the job goes on without the API, and a `submit
+        --wait` of an hours-long job ended at the first restart. After ``reconnect_s`` without an
+        answer the last error is raised."""
         started = time.monotonic()
+        unreachable_since, pause = None, poll_s
         while True:
-            doc = self.status(job_id)
+            try:
+                doc = self.status(job_id)
+            except httpx.TransportError:
+                now = time.monotonic()
+                unreachable_since = unreachable_since or now
+                if now - unreachable_since > reconnect_s:
+                    raise
+                time.sleep(pause)
+                pause = min(2.0 * pause, 5.0)
+                continue
+            unreachable_since, pause = None, poll_s
             if progress is not None:
                 progress(doc)
             if doc["status"] in ("successful", "failed", "dismissed"):
@@ -84,9 +101,8 @@ class Client:
         tmp = path + ".part"
         h = hashlib.sha256()
         with self.http.stream("GET", f"/jobs/{job_id}/results/result.h5") as r:
-            self._check(r) if r.status_code >= 400 else None
             if r.status_code >= 400:
-                r.read()
+                r.read()                # (a streamed answer's body is read before _check reads it)
                 self._check(r)
             etag = r.headers.get("ETag", "").strip('"')
             with open(tmp, "wb") as f:

@@ -21,7 +21,7 @@ from fastapi.testclient import TestClient
 from conftest import TINY_MAT
 from service.app import create_app
 from service.catalog import Catalog
-from service.client import Client
+from service.client import Client, FibredemError
 from service.settings import Settings
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -131,8 +131,8 @@ def _env(tmp_path, database_url, **extra):
 class Server:
     """``fibredem serve`` in a subprocess (and optionally ``fibredem worker``)."""
 
-    def __init__(self, tmp_path, database_url, broker=None, auth=True, worker=True, **env):
-        self.port = _free_port()
+    def __init__(self, tmp_path, database_url, broker=None, auth=True, worker=True, port=None, **env):
+        self.port = port or _free_port()
         extra = {"FIBREDEM_BROKER_URL": broker or "", **env}
         if not auth:
             extra["FIBREDEM_AUTH"] = "0"
@@ -439,13 +439,23 @@ def test_a_celery_worker_shares_the_cpus_out_among_its_pool_and_warns_of_too_man
 
 
 def test_the_embedded_worker_suspends_its_job_on_shutdown_and_resumes_it_on_start(tmp_path):
+    """A server stopped mid-job suspends it, and one started on the catalog resumes it to the result an
+    uninterrupted run makes. A client that was waiting on the job rides out the restart: it polls the
+    server again until it answers (Client.wait ended at the first restart with a transport error
+    until 2026-12-25)."""
+    import threading
+
     url = "sqlite:///" + str(tmp_path / "catalog.db")
     env = {"FIBREDEM_CHECKPOINT_EVERY_S": "3600"}
     server = Server(tmp_path, url, broker=None, auth=False, **env)
+    waited = {}
     try:
         client = server.client()
         job = client.submit(STAGED)["jobID"]
         _wait_for_stage(client, job, "2/3")
+        waiting = threading.Thread(target=lambda: waited.update(doc=server.client().wait(job, poll_s=0.3,
+                                                                                         timeout_s=300)))
+        waiting.start()
     finally:
         server.stop()
     assert [p.returncode for p in server.procs] in ([0], [-signal.SIGTERM])   # uvicorn re-raises it
@@ -454,10 +464,11 @@ def test_the_embedded_worker_suspends_its_job_on_shutdown_and_resumes_it_on_star
         from service.catalog import Job
         stopped = s.get(Job, job)
         assert stopped.status == "accepted" and stopped.attempts == 0, stopped.message
-    server = Server(tmp_path, url, broker=None, auth=False, **env)
+    server = Server(tmp_path, url, broker=None, auth=False, port=server.port, **env)
     try:
         client = server.client()
-        done = client.wait(job, poll_s=0.3, timeout_s=240)
+        waiting.join(timeout=300)
+        done = waited["doc"]
         assert done["status"] == "successful" and done["attempts"] == 1, done["message"]
         _assert_same_as_uninterrupted(client, job, tmp_path)
     finally:
@@ -606,6 +617,11 @@ def test_embedded_end_to_end_with_range_download(tmp_path):
     try:
         client = server.client()
         job = client.submit(FAST)
+        with pytest.raises(FibredemError, match=r"result.h5: 409 job \w+ has no result file yet") as refused:
+            client.download(job["jobID"], str(tmp_path / "early.h5"))       # (httpx's ResponseNotRead before)
+        assert refused.value.status == 409 and not list(tmp_path.glob("early.h5*"))
+        with pytest.raises(FibredemError, match=r"404 no job nope"):
+            client.download("nope", str(tmp_path / "early.h5"))
         again = client.submit(FAST, idempotency_key="k1")
         assert client.submit(FAST, idempotency_key="k1")["jobID"] == again["jobID"]
         assert client.wait(job["jobID"], poll_s=0.2, timeout_s=300)["status"] == "successful"
@@ -1063,6 +1079,34 @@ def test_fibredem_submit_says_what_the_server_refused_and_that_it_is_not_there(t
     assert r.returncode == 2 and r.stderr.startswith(f"fibredem: cannot reach the server at {closed}: "), r.stderr
     r = submit(str(tmp_path / "missing.json"))
     assert r.returncode == 2 and r.stderr.strip() == f"{tmp_path / 'missing.json'}: no such file"
+
+
+def test_fibredem_submit_wait_on_a_job_cancelled_before_it_started_says_it_has_no_result(tmp_path):
+    """``fibredem submit --wait -o`` on a job cancelled before any worker took it: it has no result
+    file, and the download answered httpx's ResponseNotRead, a traceback (2026-12-25). Now one line
+    says so, the job's document is printed, and the exit status is 3 as for a job that did not
+    succeed. (No worker here: the job stays queued until cancelled.)"""
+    server = _celery_server(tmp_path, worker=False)
+    (tmp_path / "good.json").write_text(json.dumps(FAST))
+    out = tmp_path / "out.h5"
+    try:
+        waiting = subprocess.Popen([sys.executable, "-m", "service.cli", "submit", str(tmp_path / "good.json"),
+                                    "--wait", "-o", str(out), "--server", server.url, "--token", server.token],
+                                   env=server.env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                   text=True)
+        client = server.client()
+        deadline = time.monotonic() + 60
+        while not client.query()["jobs"]:
+            assert time.monotonic() < deadline, "the job was not submitted"
+            time.sleep(0.2)
+        (job,) = client.query()["jobs"]
+        assert client.cancel(job["jobID"])["status"] == "dismissed"
+        stdout, stderr = waiting.communicate(timeout=60)
+    finally:
+        server.stop()
+    assert waiting.returncode == 3 and "Traceback" not in stderr, stderr
+    assert "no result file: the job is dismissed (cancelled before it started)" in stderr
+    assert json.loads(stdout)["status"] == "dismissed" and not list(tmp_path.glob("out.h5*"))
 
 
 def test_a_doubtful_spec_is_accepted_with_its_advice(api):
