@@ -61,6 +61,19 @@ def _validate(args):
     return 0
 
 
+#: The run bar's layout before its time left (``bar_format``), the same on `fibredem run` and on
+#: `fibredem submit --wait` and `demo` (service.cli), whose bar shows a job's ETA.
+BAR_LAYOUT = "{l_bar}{bar}| {elapsed}<"
+
+
+def bar_format(eta_s):
+    """The bar's ``bar_format`` with ``eta_s`` (s, or None: "?") as its time left, to the nearest second.
+    (The two bars wrote it each its own way, one rounded and one cut to the second below.)"""
+    from tqdm import tqdm
+
+    return BAR_LAYOUT + ("?" if eta_s is None else tqdm.format_interval(round(eta_s)))
+
+
 class _ProgressBar:
     """tqdm bar over the whole protocol (engine.progress.RunProgress): each stage an equal share, or
     with ``earlier`` what an earlier run of the same spec recorded of its stages, their steps.
@@ -74,8 +87,6 @@ class _ProgressBar:
     2.31-2.88 on a first run and 1.26-1.30 on a rerun, against 1.99-2.36 and 1.04-1.10 for this one
     (three runs, ``benchmarks/eta.py``, ``benchmarks/results/eta_demo.txt``). ``clock``: the seconds
     it reads (time.monotonic)."""
-
-    LAYOUT = "{l_bar}{bar}| {elapsed}<"
 
     def __init__(self, spec, enabled=True, earlier=None, clock=None):
         from .progress import RemainingTime, RunProgress
@@ -97,8 +108,8 @@ class _ProgressBar:
         if self.bar is None:
             from tqdm import tqdm
             self.bar = tqdm(total=1000, initial=target, desc=description, disable=not self.enabled, unit="‰",
-                            file=sys.stderr, bar_format=self.LAYOUT + "?")
-        self.bar.bar_format = self.LAYOUT + ("?" if eta_s is None else self.bar.format_interval(round(eta_s)))
+                            file=sys.stderr, bar_format=bar_format(None))
+        self.bar.bar_format = bar_format(eta_s)
         if target > self.bar.n:
             self.bar.update(target - self.bar.n)
         self.bar.set_description_str(description)

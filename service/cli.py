@@ -82,8 +82,9 @@ def _progress_printer():
     queue, the set-up and a first run's compiling included. Once the job names the earlier job its
     progress is read by (``progress_read_by``), a line says so, as `fibredem run`'s does."""
     from tqdm import tqdm
-    layout = "{l_bar}{bar}| {elapsed}<"
-    bar = tqdm(total=100.0, file=sys.stderr, bar_format=layout + "?")
+
+    from engine.cli import bar_format
+    bar = tqdm(total=100.0, file=sys.stderr, bar_format=bar_format(None))
     said = set()
 
     def show(doc):
@@ -96,7 +97,7 @@ def _progress_printer():
         bar.set_description_str(f"{doc['status']} {doc.get('stage') or ''} {doc.get('message') or ''}"[:60],
                                 refresh=False)
         eta_s = doc.get("eta_s")
-        bar.bar_format = layout + ("?" if eta_s is None else tqdm.format_interval(eta_s))
+        bar.bar_format = bar_format(eta_s)
         bar.refresh()
     return bar, show
 

@@ -1493,6 +1493,9 @@ def test_the_submit_and_demo_bar_shows_the_job_s_own_eta(capsys):
     assert line.startswith("running 1/3 deposit falling:  12%|") and line.endswith("| 00:00<01:23")
     show({"status": "running", "stage": "1/3 deposit", "message": "falling", "progress": 13.0, "eta_s": None})
     assert capsys.readouterr().err.rstrip().endswith("| 00:00<?")
+    # To the nearest second, as `fibredem run`'s bar (engine.cli.bar_format): this one cut 59.6 s to 00:59.
+    show({"status": "running", "stage": "1/3 deposit", "message": "falling", "progress": 13.5, "eta_s": 59.6})
+    assert capsys.readouterr().err.split("\r")[-1].endswith("| 00:00<01:00")
     # A job read by an earlier one of its spec says so once, on a line of its own above the bar.
     for progress in (14.0, 15.0):
         show({"status": "running", "stage": "1/3 deposit", "message": "falling", "progress": progress,
