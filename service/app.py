@@ -392,8 +392,12 @@ def create_app(settings: Settings | None = None, dispatcher=None):
 
     def finished_result(s, job_id, owner):
         job = own_job(s, job_id, owner)
-        if not job.result_path or not os.path.exists(job.result_path):
+        if not job.result_path:
             raise HTTPException(409, f"job {job_id} has no result file yet (status {job.status})")
+        if not os.path.exists(job.result_path):
+            # Written, then removed from the data directory (by hand, or a clean-up): not "yet".
+            raise HTTPException(410, f"job {job_id}'s result file is gone from the server "
+                                     f"(status {job.status}); submit the spec again to recompute it")
         return job
 
     @app.get("/jobs/{job_id}/results")

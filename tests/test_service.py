@@ -1143,6 +1143,18 @@ def test_quota_idempotency_and_ownership(api):
     assert cancelled["status"] == "dismissed"
     assert client.post("/jobs", json={"spec": FAST}, headers=a).status_code == 201   # quota freed
     assert client.get(f"/jobs/{job_id}/results", headers=a).status_code == 409
+    # A result file written and then removed from the data directory is gone (410), not "not yet" (409).
+    from service.catalog import Job
+    removed = client.app.state.settings.job_dir(job_id) + "/result.h5"
+    os.makedirs(os.path.dirname(removed), exist_ok=True)
+    with open(removed, "wb") as f:
+        f.write(b"\x89HDF\r\n\x1a\n")
+    with client.app.state.catalog.session() as s, s.begin():
+        s.get(Job, job_id).result_path = removed
+    os.unlink(removed)
+    for path in ("results", "results/result.h5", "results/curves", "results/plots/pressure.png"):
+        r = client.get(f"/jobs/{job_id}/{path}", headers=a)
+        assert r.status_code == 410 and "result file is gone from the server" in r.json()["detail"], (path, r.text)
 
 
 def test_a_key_sent_again_with_another_request_is_a_422_and_sent_at_once_makes_one_job(database_url, tmp_path):
