@@ -506,10 +506,17 @@ def create_app(settings: Settings | None = None, dispatcher=None):
     @app.post("/sweeps", status_code=201)
     def sweep(body: SweepRequest, owner=Depends(user)):
         names = list(body.parameters)
+        for n in names:
+            if not body.parameters[n]:
+                raise HTTPException(422, [{"loc": ["body", "parameters", n], "input": [],
+                                           "msg": "at least one value (an empty list makes no combination)"}])
+        # Counted before they are made: 20 parameters of 50 values each fit in a request and are
+        # 50^20 combinations, which the list of them tried to hold (2026-12-25).
+        count = math.prod(len(body.parameters[n]) for n in names)
+        if count > settings.max_sweep_jobs:
+            raise HTTPException(422, [{"loc": ["body", "parameters"], "input": count,
+                                       "msg": f"{count} combinations; at most {settings.max_sweep_jobs}"}])
         combos = list(itertools.product(*[body.parameters[n] for n in names]))
-        if len(combos) > settings.max_sweep_jobs:
-            raise HTTPException(422, [{"loc": ["body", "parameters"], "input": len(combos),
-                                       "msg": f"{len(combos)} combinations; at most {settings.max_sweep_jobs}"}])
         specs = []
         for values in combos:
             document = json.loads(json.dumps(body.base))

@@ -1109,6 +1109,28 @@ def test_fibredem_submit_wait_on_a_job_cancelled_before_it_started_says_it_has_n
     assert json.loads(stdout)["status"] == "dismissed" and not list(tmp_path.glob("out.h5*"))
 
 
+def test_a_sweep_is_counted_before_its_combinations_are_made(api):
+    """20 parameters of 50 values each fit in a request's few kB and make 50^20 combinations, which the
+    sweep made as a list before counting them (2026-12-25: a request that held a worker thread and its
+    memory until it died). They are counted first and refused by the count; a parameter with no value
+    makes no combination and is refused by name, where it made a sweep of no jobs."""
+    client, tokens = api
+    h = _auth(tokens["alice"])
+    many = {f"p{k}": list(range(50)) for k in range(20)}
+    r = client.post("/sweeps", json={"base": FAST, "parameters": many}, headers=h)
+    assert r.status_code == 422, r.text
+    (detail,) = r.json()["detail"]
+    assert detail["loc"] == ["body", "parameters"] and detail["input"] == 50**20
+    assert detail["msg"] == f"{50**20} combinations; at most 100"
+    r = client.post("/sweeps", json={"base": FAST, "parameters": {"seed": [1, 2], "material.friction": []}},
+                    headers=h)
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "parameters", "material.friction"]
+    assert "at least one value" in r.json()["detail"][0]["msg"]
+    assert client.get("/jobs", headers=h).json()["total"] == 0
+    r = client.post("/sweeps", json={"base": FAST, "parameters": {"seed": [1, 2]}}, headers=h)
+    assert r.status_code == 201 and len(r.json()["jobs"]) == 2
+
+
 def test_a_doubtful_spec_is_accepted_with_its_advice(api):
     """POST /jobs accepts a valid spec whose rest test cannot tell a falling mat from a resting one
     (engine.spec.Spec.advisories) and says so in the 201 document; a sound spec gets an empty list."""
