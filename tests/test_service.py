@@ -548,6 +548,62 @@ def test_a_run_that_loses_its_claim_after_its_last_report_cannot_overwrite_the_r
     assert not os.path.exists(os.path.join(settings.job_dir(job), "checkpoint.h5"))   # its late checkpoint too
 
 
+def test_a_run_goes_on_through_a_catalog_outage_and_reports_once_it_is_back(tmp_path, caplog):
+    """The catalog (PostgreSQL) refuses every connection (ALLOW_CONNECTIONS false, its sessions
+    terminated) from the second of a job's three stages until after its run has ended: a progress
+    report that could not reach it raised out of the run, which stopped as an internal error
+    (2026-12-25). The reports are skipped, the run goes on to its end, and its outcome is recorded
+    once the catalog is back: successful, with its result. The loss and the return are said once."""
+    import threading
+
+    from service.catalog import Job
+    from worker.execute import execute_job
+
+    if not _postgres_available():
+        pytest.fail(f"PostgreSQL is not reachable at {POSTGRES} (.ci/run starts it)")
+    url = _fresh_postgres()
+    name = url.rsplit("/", 1)[1]
+    settings = Settings(data_dir=str(tmp_path / "data"), database_url=url, auth=False, progress_every_s=0.05)
+    app = create_app(settings)
+    catalog = app.state.catalog
+    job = TestClient(app).post("/jobs", json={"spec": STAGED}).json()["jobID"]
+    ended = {}
+    run = threading.Thread(target=lambda: ended.update(status=execute_job(job, settings, catalog)))
+    run.start()
+    deadline = time.monotonic() + 240
+    while True:
+        with catalog.session() as s:
+            stage = s.get(Job, job).stage or ""
+        if stage.startswith("2/3"):
+            break
+        assert time.monotonic() < deadline and run.is_alive(), stage
+        time.sleep(0.05)
+    # Away from the second stage's start until the run has written its result file and is recording
+    # its outcome, and a second more.
+    result_file = tmp_path / "data" / "jobs" / job / "attempt-1" / "result.h5"
+    try:
+        _admin_statement(f'ALTER DATABASE "{name}" ALLOW_CONNECTIONS false')
+        _admin_statement(f"SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = '{name}'")
+        while not result_file.exists():
+            assert time.monotonic() < deadline and run.is_alive(), "the run ended during the outage"
+            time.sleep(0.05)
+        time.sleep(1.0)
+        assert run.is_alive()                       # waiting for the catalog to record its outcome
+    finally:
+        _admin_statement(f'ALTER DATABASE "{name}" ALLOW_CONNECTIONS true')
+    run.join(timeout=300)
+    assert ended.get("status") == "successful", ended
+    said = [r.getMessage() for r in caplog.records if r.name == "worker.execute"]
+    assert len(said) == 3, said                               # once each, not once a report
+    assert "the catalog cannot be reached" in said[0] and "the run goes on" in said[0]
+    assert "cannot be reached to record the run's outcome" in said[1] and "outcome recorded after" in said[2]
+    with catalog.session() as s:
+        row = s.get(Job, job)
+        assert row.status == "successful" and row.attempts == 1 and row.progress == 100.0
+        assert row.result_path and os.path.exists(row.result_path) and row.result_sha256
+    catalog.engine.dispose()
+
+
 def test_a_job_that_sets_up_or_writes_says_so_in_its_message_without_moving_its_progress(tmp_path,
                                                                                           monkeypatch):
     """Building a thesis-size network and setting it up takes seconds, and minutes where the worker

@@ -25,14 +25,18 @@ beside it, 2026-12-14); ``thread_budget_warning`` says so when a worker starts w
 import datetime as dt
 import hashlib
 import json
+import logging
 import os
 import shutil
 import time
 import traceback
 
 from sqlalchemy import select, update
+from sqlalchemy.exc import InterfaceError, OperationalError
 
 from service.catalog import METRICS, Job, metric_value, now
+
+log = logging.getLogger(__name__)
 
 
 def available_cpus():
@@ -202,7 +206,25 @@ def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
     os.makedirs(output_dir, exist_ok=True)
     output = os.path.join(output_dir, "result.h5")
     started = time.monotonic()
-    state = {"last": 0.0, "cancel": False, "limit": False, "superseded": False, "suspend_asked": None}
+    state = {"last": 0.0, "cancel": False, "limit": False, "superseded": False, "suspend_asked": None,
+             "unreachable_since": None}
+
+    def unreachable(err):
+        """A report that could not reach the catalog: said once, when the catalog is first lost."""
+        if state["unreachable_since"] is None:
+            state["unreachable_since"] = time.monotonic()
+            log.warning("job %s: the catalog cannot be reached (%s); the run goes on and reports again "
+                        "once it can", job_id, _first_line(err))
+
+    def reached():
+        if state["unreachable_since"] is not None:
+            log.warning("job %s: the catalog is reached again, after %.1f s", job_id,
+                        time.monotonic() - state["unreachable_since"])
+            state["unreachable_since"] = None
+
+    def reach(step):
+        """``step()`` (an outcome to record), tried again while the catalog cannot be reached."""
+        return _until_reached(step, job_id, settings.stale_after_s)
 
     def answer():
         if state["superseded"]:
@@ -226,17 +248,22 @@ def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
             return answer()
         state["last"] = t
         elapsed = t - started
-        with catalog.session() as s, s.begin():
-            job = s.get(Job, job_id, with_for_update=True)
-            if job.attempts != attempt or job.status != "running":
-                state["superseded"] = True
-                return answer()
-            job.progress = round(100.0 * overall, 2)
-            job.stage = f"{stage + 1}/{n_stages} {spec.protocol[stage].kind}"
-            job.message = message
-            job.eta_s = eta_s
-            job.updated = now()
-            state["cancel"] = bool(job.cancel_requested)
+        try:
+            with catalog.session() as s, s.begin():
+                job = s.get(Job, job_id, with_for_update=True)
+                if job.attempts != attempt or job.status != "running":
+                    state["superseded"] = True
+                    return answer()
+                job.progress = round(100.0 * overall, 2)
+                job.stage = f"{stage + 1}/{n_stages} {spec.protocol[stage].kind}"
+                job.message = message
+                job.eta_s = eta_s
+                job.updated = now()
+                state["cancel"] = bool(job.cancel_requested)
+        except CATALOG_UNREACHABLE as err:
+            unreachable(err)
+        else:
+            reached()
         if elapsed > settings.max_wall_clock_s:
             state["limit"] = True
         return answer()
@@ -244,13 +271,18 @@ def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
     def activity(message):
         """What the run does outside its stages (building, setting up, resuming, writing) as the job's
         message, so a job that sets up for a minute does not read as stuck; its progress and ETA stay."""
-        with catalog.session() as s, s.begin():
-            job = s.get(Job, job_id, with_for_update=True)
-            if job.attempts != attempt or job.status != "running":
-                state["superseded"] = True
-                return
-            job.message = message
-            job.updated = now()
+        try:
+            with catalog.session() as s, s.begin():
+                job = s.get(Job, job_id, with_for_update=True)
+                if job.attempts != attempt or job.status != "running":
+                    state["superseded"] = True
+                    return
+                job.message = message
+                job.updated = now()
+        except CATALOG_UNREACHABLE as err:
+            unreachable(err)
+        else:
+            reached()
 
     try:
         outcome = run_spec(spec, output=output, progress=progress, checkpoint=checkpoint,
@@ -258,17 +290,19 @@ def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
                            max_simulated_time_s=settings.max_simulated_time_s, max_spheres=settings.max_spheres,
                            adaptive_threads=settings.adaptive_threads)
     except (TimeStepError, ValueError) as err:
-        _finish(catalog, job_id, attempt, "failed", f"{type(err).__name__}: {err}")
+        message = f"{type(err).__name__}: {err}"
+        reach(lambda: _finish(catalog, job_id, attempt, "failed", message))
         return "failed"
     except Exception as err:    # a bug must not leave the job 'running' forever
-        _finish(catalog, job_id, attempt, "failed", f"internal error: {err!r}\n{traceback.format_exc(limit=5)}")
+        message = f"internal error: {err!r}\n{traceback.format_exc(limit=5)}"
+        reach(lambda: _finish(catalog, job_id, attempt, "failed", message))
         raise
     summary = outcome.summary
     if state["superseded"]:
-        _leave_to_the_holder(catalog, job_id, output_dir, checkpoint)
+        reach(lambda: _leave_to_the_holder(catalog, job_id, output_dir, checkpoint))
         return "superseded"
     if summary["status"] == "suspended":
-        _suspended(catalog, job_id, attempt, summary["reason"])
+        reach(lambda: _suspended(catalog, job_id, attempt, summary["reason"]))
         return "suspended"
     if summary["status"] == "completed":
         status, message = "successful", "completed"
@@ -278,12 +312,49 @@ def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
         status, message = "dismissed", "cancelled: the results computed so far are kept"
     else:
         status, message = "failed", summary["reason"]
-    if not _finish(catalog, job_id, attempt, status, message, output, summary):
-        _leave_to_the_holder(catalog, job_id, output_dir, checkpoint)
+    if not reach(lambda: _finish(catalog, job_id, attempt, status, message, output, summary)):
+        reach(lambda: _leave_to_the_holder(catalog, job_id, output_dir, checkpoint))
         return "superseded"
     if os.path.exists(checkpoint) and status in ("successful", "dismissed"):
         os.unlink(checkpoint)
     return status
+
+
+#: What a catalog that cannot be reached raises (a database restarting, a network that drops).
+#: A run's progress report skips it and the run goes on, reporting again at its next report: a
+#: report carries no result, and a run whose job was taken from it meanwhile (lost for longer than
+#: stale_after_s) learns so at its first report that lands. Its outcome (finished, suspended,
+#: superseded) is tried again until the catalog answers, for up to stale_after_s, after which the
+#: job is taken as lost anyway and resumed from its checkpoint. Until 2026-12-25 the run stopped at
+#: the first report as an internal error, its work since the last checkpoint gone.
+CATALOG_UNREACHABLE = (OperationalError, InterfaceError)
+
+
+def _first_line(err):
+    return str(err).splitlines()[0] if str(err) else type(err).__name__
+
+
+def _until_reached(step, job_id, give_up_s):
+    """``step()``'s answer, tried again while it raises CATALOG_UNREACHABLE, every 0.5 s doubling to
+    5 s, until ``give_up_s`` have passed (then the last error is raised)."""
+    deadline = time.monotonic() + give_up_s
+    pause, since = 0.5, None
+    while True:
+        try:
+            answer = step()
+        except CATALOG_UNREACHABLE as err:
+            if since is None:
+                since = time.monotonic()
+                log.warning("job %s: the catalog cannot be reached to record the run's outcome (%s); "
+                            "trying again for up to %g s", job_id, _first_line(err), give_up_s)
+            if time.monotonic() + pause > deadline:
+                raise
+            time.sleep(pause)
+            pause = min(2.0 * pause, 5.0)
+            continue
+        if since is not None:
+            log.warning("job %s: the run's outcome recorded after %.1f s", job_id, time.monotonic() - since)
+        return answer
 
 
 def _leave_to_the_holder(catalog, job_id, output_dir, checkpoint):
