@@ -270,6 +270,29 @@ def create_app(settings: Settings | None = None, dispatcher=None):
         doc = {**status_document(existing), "advisories": _advisories_of_stored(existing.spec)}
         return JSONResponse(doc, status_code=200, headers={"Location": f"/jobs/{existing.id}"})
 
+    def queue(job_ids, sweep_id=None):
+        """Hand the new jobs to the dispatcher. A queue that cannot take them (the broker down) left
+        them stored as accepted with no worker ever to hear of them, behind a 500; and a client that
+        sent its Idempotency-Key again was answered with the stranded job (2026-12-25). Now the jobs
+        (and their sweep) are removed again and the answer is a 503 to try later: nothing is stored
+        that will not run. (A job handed on before the failure finds itself gone and is not run.)"""
+        try:
+            for job_id in job_ids:
+                app.state.dispatch(job_id)
+        except Exception as err:
+            with catalog.session() as s, s.begin():
+                for job_id in job_ids:
+                    job = s.get(Job, job_id)
+                    if job is not None:
+                        s.delete(job)
+                s.flush()
+                if sweep_id is not None and (sw := s.get(Sweep, sweep_id)) is not None:
+                    s.delete(sw)
+            reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+            raise HTTPException(503, f"the job queue cannot be reached ({type(err).__name__}: {reason}); "
+                                     "nothing was stored: submit again later",
+                                headers={"Retry-After": "30"})
+
     @app.post("/jobs", status_code=201)
     def submit(body: JobRequest, request: Request, owner=Depends(user),
                idempotency_key: str | None = Header(None, max_length=200)):
@@ -300,7 +323,7 @@ def create_app(settings: Settings | None = None, dispatcher=None):
                 if existing is None:
                     raise
                 return replay(existing, idempotency_key, request_sha256)
-        app.state.dispatch(job_id)
+        queue([job_id])
         return JSONResponse(doc, status_code=201, headers={"Location": f"/jobs/{job_id}"})
 
     @app.get("/jobs/{job_id}")
@@ -544,8 +567,7 @@ def create_app(settings: Settings | None = None, dispatcher=None):
             s.flush()
             ids = [j.id for j in jobs]
             sweep_id = sw.id
-        for job_id in ids:
-            app.state.dispatch(job_id)
+        queue(ids, sweep_id)
         return JSONResponse({"sweepID": sweep_id, "jobs": ids}, status_code=201,
                             headers={"Location": f"/sweeps/{sweep_id}"})
 

@@ -1187,6 +1187,35 @@ def test_a_sweep_is_counted_before_its_combinations_are_made(api):
     assert r.status_code == 201 and len(r.json()["jobs"]) == 2
 
 
+def test_a_job_the_queue_cannot_take_is_a_503_and_nothing_is_stored(tmp_path):
+    """The broker is down (nothing listens at its port): POST /jobs answered 500 and left the job
+    stored as accepted, which no worker would ever hear of, and the same Idempotency-Key sent again
+    was answered with that stranded job (2026-12-25). Now a 503 with Retry-After, for a job and for
+    a sweep, and the catalog holds none of them: the key is free for the retry."""
+    closed = f"redis://127.0.0.1:{_free_port()}/0"
+    server = Server(tmp_path, "sqlite:///" + str(tmp_path / "catalog.db"), broker=closed, worker=False)
+    try:
+        h = {"Authorization": f"Bearer {server.token}"}
+        for _ in range(2):
+            r = httpx.post(server.url + "/jobs", json={"spec": FAST, "tags": ["t"]},
+                           headers={**h, "Idempotency-Key": "k"}, timeout=60)
+            assert r.status_code == 503 and r.headers["retry-after"] == "30", r.text
+            assert r.json()["detail"].startswith("the job queue cannot be reached (")
+            assert "nothing was stored: submit again later" in r.json()["detail"]
+        r = httpx.post(server.url + "/sweeps", json={"base": FAST, "parameters": {"seed": [1, 2]}}, headers=h,
+                       timeout=60)
+        assert r.status_code == 503, r.text
+        assert server.client().query()["total"] == 0
+    finally:
+        server.stop()
+    catalog = Catalog("sqlite:///" + str(tmp_path / "catalog.db"))
+    import sqlalchemy as sa
+
+    from service.catalog import Job, JobTag, Sweep
+    with catalog.session() as s:
+        assert [s.scalar(sa.select(sa.func.count()).select_from(t)) for t in (Job, JobTag, Sweep)] == [0, 0, 0]
+
+
 def test_a_doubtful_spec_is_accepted_with_its_advice(api):
     """POST /jobs accepts a valid spec whose rest test cannot tell a falling mat from a resting one
     (engine.spec.Spec.advisories) and says so in the 201 document; a sound spec gets an empty list."""
