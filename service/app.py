@@ -23,7 +23,7 @@ from fastapi.responses import JSONResponse as _StarletteJSONResponse
 from fastapi.responses import Response, StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from sqlalchemy import func, select
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import IntegrityError, InterfaceError, OperationalError
 from sqlalchemy.orm import defer
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
@@ -197,6 +197,17 @@ def create_app(settings: Settings | None = None, dispatcher=None):
         handler answered 500 for a NaN in a spec (Python's JSON reader takes NaN, the response's
         writer refuses it) and echoed a whole spec back for a check across its fields."""
         return JSONResponse(status_code=422, content={"detail": request_errors(exc.errors(), exc.body)})
+
+    @app.exception_handler(OperationalError)
+    @app.exception_handler(InterfaceError)
+    async def catalog_unreachable(request, exc):
+        """The catalog's database cannot be reached (restarting, the network down): a 503 to try again
+        later, where it was a 500 with nothing said (2026-12-25). Nothing half-done stays: every route
+        writes in one transaction, rolled back by the error."""
+        reason = str(exc.orig if getattr(exc, "orig", None) is not None else exc).strip().splitlines()
+        return JSONResponse({"detail": f"the catalog cannot be reached ({reason[0] if reason else type(exc).__name__}); "
+                                       "try again later"},
+                            status_code=503, headers={"Retry-After": "10"})
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request, exc):

@@ -1216,6 +1216,32 @@ def test_a_job_the_queue_cannot_take_is_a_503_and_nothing_is_stored(tmp_path):
         assert [s.scalar(sa.select(sa.func.count()).select_from(t)) for t in (Job, JobTag, Sweep)] == [0, 0, 0]
 
 
+def test_a_catalog_that_cannot_be_reached_is_a_503_and_the_api_answers_once_it_is_back(tmp_path):
+    """The catalog's PostgreSQL refuses connections (ALLOW_CONNECTIONS false, sessions terminated):
+    every request answered 500 with nothing said (2026-12-25). Now a 503 with Retry-After naming the
+    catalog, for a read and for a submission (which stores nothing), and the API answers as before
+    once the database takes connections again."""
+    if not _postgres_available():
+        pytest.fail(f"PostgreSQL is not reachable at {POSTGRES} (.ci/run starts it)")
+    url = _fresh_postgres()
+    name = url.rsplit("/", 1)[1]
+    app = create_app(Settings(data_dir=str(tmp_path / "data"), database_url=url, broker_url=""))
+    h = _auth(app.state.catalog.add_user("alice"))
+    client = TestClient(app)
+    assert client.post("/jobs", json={"spec": FAST}, headers=h).status_code == 201
+    try:
+        _admin_statement(f'ALTER DATABASE "{name}" ALLOW_CONNECTIONS false')
+        _admin_statement(f"SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = '{name}'")
+        for r in (client.get("/jobs", headers=h), client.post("/jobs", json={"spec": FAST}, headers=h)):
+            assert r.status_code == 503 and r.headers["retry-after"] == "10", r.text
+            assert r.json()["detail"].startswith("the catalog cannot be reached (")
+            assert r.json()["detail"].endswith("); try again later")
+    finally:
+        _admin_statement(f'ALTER DATABASE "{name}" ALLOW_CONNECTIONS true')
+    assert client.get("/jobs", headers=h).json()["total"] == 1
+    app.state.catalog.engine.dispose()
+
+
 def test_a_doubtful_spec_is_accepted_with_its_advice(api):
     """POST /jobs accepts a valid spec whose rest test cannot tell a falling mat from a resting one
     (engine.spec.Spec.advisories) and says so in the 201 document; a sound spec gets an empty list."""
