@@ -604,6 +604,40 @@ def test_a_run_goes_on_through_a_catalog_outage_and_reports_once_it_is_back(tmp_
     catalog.engine.dispose()
 
 
+def test_a_run_whose_job_was_removed_stops_and_leaves_nothing(tmp_path):
+    """A job is removed from the catalog while it runs (the API takes back the jobs a queue refused,
+    and one handed on before the refusal may have started: service.app's queue). Its run read the
+    missing row as a job and raised AttributeError at its next report (2026-12-25); it stops at that
+    report as superseded and removes its attempt's folder and checkpoint."""
+    import threading
+
+    from service.catalog import Job
+    from worker.execute import attempt_dir, execute_job
+
+    settings = Settings(data_dir=str(tmp_path / "data"), database_url="sqlite:///" + str(tmp_path / "c.db"),
+                        auth=False, progress_every_s=0.05)
+    app = create_app(settings)
+    catalog = app.state.catalog
+    job = TestClient(app).post("/jobs", json={"spec": STAGED}).json()["jobID"]
+    ended = {}
+    run = threading.Thread(target=lambda: ended.update(status=execute_job(job, settings, catalog)))
+    run.start()
+    deadline = time.monotonic() + 240
+    while True:
+        with catalog.session() as s:
+            stage = s.get(Job, job).stage or ""
+        if stage.startswith("2/3"):
+            break
+        assert time.monotonic() < deadline and run.is_alive(), stage
+        time.sleep(0.05)
+    with catalog.session() as s, s.begin():
+        s.delete(s.get(Job, job))
+    run.join(timeout=240)
+    assert ended.get("status") == "superseded", ended
+    assert not os.path.exists(attempt_dir(settings, job, 1))
+    assert not os.path.exists(os.path.join(settings.job_dir(job), "checkpoint.h5"))
+
+
 def test_a_job_that_sets_up_or_writes_says_so_in_its_message_without_moving_its_progress(tmp_path,
                                                                                           monkeypatch):
     """Building a thesis-size network and setting it up takes seconds, and minutes where the worker

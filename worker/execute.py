@@ -251,7 +251,7 @@ def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
         try:
             with catalog.session() as s, s.begin():
                 job = s.get(Job, job_id, with_for_update=True)
-                if job.attempts != attempt or job.status != "running":
+                if job is None or job.attempts != attempt or job.status != "running":
                     state["superseded"] = True
                     return answer()
                 job.progress = round(100.0 * overall, 2)
@@ -274,7 +274,7 @@ def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
         try:
             with catalog.session() as s, s.begin():
                 job = s.get(Job, job_id, with_for_update=True)
-                if job.attempts != attempt or job.status != "running":
+                if job is None or job.attempts != attempt or job.status != "running":
                     state["superseded"] = True
                     return
                 job.message = message
@@ -380,7 +380,7 @@ def attempt_dir(settings, job_id, attempt):
 def _suspended(catalog, job_id, attempt, reason):
     with catalog.session() as s, s.begin():
         job = s.get(Job, job_id, with_for_update=True)
-        if job.attempts != attempt:
+        if job is None or job.attempts != attempt:
             return
         job.status = "accepted"
         job.attempts -= 1            # a clean hand-over is not a lost attempt
@@ -401,7 +401,7 @@ def mark_lost(catalog, job_id):
 def _finish(catalog, job_id, attempt, status, message, output=None, summary=None):
     with catalog.session() as s, s.begin():
         job = s.get(Job, job_id, with_for_update=True)
-        if job.attempts != attempt or job.status != "running":
+        if job is None or job.attempts != attempt or job.status != "running":
             return False        # claimed again meanwhile: the other run writes the outcome
         job.status = status
         job.message = message
