@@ -39,8 +39,8 @@ class JSONResponse(_StarletteJSONResponse):
     JSON's ``"\\ud800"`` reads as a lone surrogate, a Python string that has no UTF-8 form; pydantic
     refuses it (``string_unicode``), but the 422 that echoes it, and a 404 or 422 naming a key or a path
     that holds one, failed to encode it and answered 500 instead. Here such a character is written back
-    as the same escape (``backslashreplace`` gives exactly JSON's ``\\uXXXX``); it can only stand inside
-    a JSON string, where the escape means what the request sent."""
+    as the same escape (``backslashreplace`` writes it as backslash, u and four hex digits, as JSON
+    does); it can only stand inside a JSON string, where the escape means what the request sent."""
 
     def render(self, content):
         return json.dumps(content, ensure_ascii=False, allow_nan=False, indent=None,

@@ -548,16 +548,34 @@ def test_a_run_that_loses_its_claim_after_its_last_report_cannot_overwrite_the_r
     assert not os.path.exists(os.path.join(settings.job_dir(job), "checkpoint.h5"))   # its late checkpoint too
 
 
+def _execute_in_a_thread_to_stage(job, settings, catalog, prefix, timeout_s=240):
+    """worker.execute.execute_job(job) in a thread, returned once the job's stage starts with ``prefix``:
+    (the thread, a dict that gets the run's "status" when it ends)."""
+    import threading
+
+    from service.catalog import Job
+    from worker.execute import execute_job
+
+    ended = {}
+    run = threading.Thread(target=lambda: ended.update(status=execute_job(job, settings, catalog)))
+    run.start()
+    deadline = time.monotonic() + timeout_s
+    while True:
+        with catalog.session() as s:
+            stage = s.get(Job, job).stage or ""
+        if stage.startswith(prefix):
+            return run, ended
+        assert time.monotonic() < deadline and run.is_alive(), stage
+        time.sleep(0.05)
+
+
 def test_a_run_goes_on_through_a_catalog_outage_and_reports_once_it_is_back(tmp_path, caplog):
     """The catalog (PostgreSQL) refuses every connection (ALLOW_CONNECTIONS false, its sessions
     terminated) from the second of a job's three stages until after its run has ended: a progress
     report that could not reach it raised out of the run, which stopped as an internal error
     (2026-12-25). The reports are skipped, the run goes on to its end, and its outcome is recorded
     once the catalog is back: successful, with its result. The loss and the return are said once."""
-    import threading
-
     from service.catalog import Job
-    from worker.execute import execute_job
 
     if not _postgres_available():
         pytest.fail(f"PostgreSQL is not reachable at {POSTGRES} (.ci/run starts it)")
@@ -567,17 +585,8 @@ def test_a_run_goes_on_through_a_catalog_outage_and_reports_once_it_is_back(tmp_
     app = create_app(settings)
     catalog = app.state.catalog
     job = TestClient(app).post("/jobs", json={"spec": STAGED}).json()["jobID"]
-    ended = {}
-    run = threading.Thread(target=lambda: ended.update(status=execute_job(job, settings, catalog)))
-    run.start()
+    run, ended = _execute_in_a_thread_to_stage(job, settings, catalog, "2/3")
     deadline = time.monotonic() + 240
-    while True:
-        with catalog.session() as s:
-            stage = s.get(Job, job).stage or ""
-        if stage.startswith("2/3"):
-            break
-        assert time.monotonic() < deadline and run.is_alive(), stage
-        time.sleep(0.05)
     # Away from the second stage's start until the run has written its result file and is recording
     # its outcome, and a second more.
     result_file = tmp_path / "data" / "jobs" / job / "attempt-1" / "result.h5"
@@ -609,27 +618,15 @@ def test_a_run_whose_job_was_removed_stops_and_leaves_nothing(tmp_path):
     and one handed on before the refusal may have started: service.app's queue). Its run read the
     missing row as a job and raised AttributeError at its next report (2026-12-25); it stops at that
     report as superseded and removes its attempt's folder and checkpoint."""
-    import threading
-
     from service.catalog import Job
-    from worker.execute import attempt_dir, execute_job
+    from worker.execute import attempt_dir
 
     settings = Settings(data_dir=str(tmp_path / "data"), database_url="sqlite:///" + str(tmp_path / "c.db"),
                         auth=False, progress_every_s=0.05)
     app = create_app(settings)
     catalog = app.state.catalog
     job = TestClient(app).post("/jobs", json={"spec": STAGED}).json()["jobID"]
-    ended = {}
-    run = threading.Thread(target=lambda: ended.update(status=execute_job(job, settings, catalog)))
-    run.start()
-    deadline = time.monotonic() + 240
-    while True:
-        with catalog.session() as s:
-            stage = s.get(Job, job).stage or ""
-        if stage.startswith("2/3"):
-            break
-        assert time.monotonic() < deadline and run.is_alive(), stage
-        time.sleep(0.05)
+    run, ended = _execute_in_a_thread_to_stage(job, settings, catalog, "2/3")
     with catalog.session() as s, s.begin():
         s.delete(s.get(Job, job))
     run.join(timeout=240)
