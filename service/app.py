@@ -23,13 +23,14 @@ from fastapi.responses import JSONResponse as _StarletteJSONResponse
 from fastapi.responses import Response, StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from sqlalchemy import func, select
-from sqlalchemy.exc import IntegrityError, InterfaceError, OperationalError
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import defer
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from engine.spec import ECHO_LIMIT_CHARS, Spec, check_stage_times, field_errors, json_safe
 
-from .catalog import ACTIVE, METRICS, STATUSES, Catalog, Job, JobTag, Sweep, indexed_fields, now, tag_rows
+from .catalog import (ACTIVE, METRICS, STATUSES, UNREACHABLE, Catalog, Job, JobTag, Sweep, first_line,
+                      indexed_fields, now, tag_rows)
 from .settings import Settings
 
 
@@ -198,16 +199,15 @@ def create_app(settings: Settings | None = None, dispatcher=None):
         writer refuses it) and echoed a whole spec back for a check across its fields."""
         return JSONResponse(status_code=422, content={"detail": request_errors(exc.errors(), exc.body)})
 
-    @app.exception_handler(OperationalError)
-    @app.exception_handler(InterfaceError)
     async def catalog_unreachable(request, exc):
-        """The catalog's database cannot be reached (restarting, the network down): a 503 to try again
-        later, where it was a 500 with nothing said (2026-12-25). Nothing half-done stays: every route
+        """The catalog's database cannot be reached (catalog.UNREACHABLE): a 503 to try again later,
+        where it was a 500 with nothing said (2026-12-25). Nothing half-done stays: every route
         writes in one transaction, rolled back by the error."""
-        reason = str(exc.orig if getattr(exc, "orig", None) is not None else exc).strip().splitlines()
-        return JSONResponse({"detail": f"the catalog cannot be reached ({reason[0] if reason else type(exc).__name__}); "
-                                       "try again later"},
+        reason = first_line(getattr(exc, "orig", None) or exc)
+        return JSONResponse({"detail": f"the catalog cannot be reached ({reason}); try again later"},
                             status_code=503, headers={"Retry-After": "10"})
+    for kind in UNREACHABLE:
+        app.add_exception_handler(kind, catalog_unreachable)
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request, exc):
@@ -299,8 +299,7 @@ def create_app(settings: Settings | None = None, dispatcher=None):
                 s.flush()
                 if sweep_id is not None and (sw := s.get(Sweep, sweep_id)) is not None:
                     s.delete(sw)
-            reason = str(err).splitlines()[0] if str(err) else type(err).__name__
-            raise HTTPException(503, f"the job queue cannot be reached ({type(err).__name__}: {reason}); "
+            raise HTTPException(503, f"the job queue cannot be reached ({type(err).__name__}: {first_line(err)}); "
                                      "nothing was stored: submit again later",
                                 headers={"Retry-After": "30"})
 

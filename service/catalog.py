@@ -10,7 +10,7 @@ import uuid
 
 from sqlalchemy import (JSON, Boolean, DateTime, Float, ForeignKey, Integer, String, Text, TypeDecorator,
                         UniqueConstraint, create_engine, event, inspect, select, text, update)
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import IntegrityError, InterfaceError, OperationalError
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship, sessionmaker
 
 STATUSES = ("accepted", "running", "successful", "failed", "dismissed")
@@ -22,6 +22,18 @@ METRICS = ("settled_svf", "unloaded_svf", "threshold_svf", "van_wyk_n", "max_pre
            "deposited_sphere_contacts_per_fibre")
 #: Spec fields indexed as columns, filterable by value or range.
 SPEC_FIELDS = ("fibre_count", "fibre_length_m", "spheres", "friction", "adhesion")
+
+
+#: What SQLAlchemy raises where the catalog's database cannot be reached (restarting, the network
+#: down, SQLite locked past its busy timeout): the API answers 503 (service.app), a running job's
+#: progress report is skipped and its outcome tried again (worker.execute).
+UNREACHABLE = (OperationalError, InterfaceError)
+
+
+def first_line(err):
+    """An error's first line, for a message of one line (its type's name where it has no text)."""
+    lines = str(err).strip().splitlines()
+    return lines[0] if lines else type(err).__name__
 
 
 def now():

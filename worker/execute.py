@@ -32,9 +32,8 @@ import time
 import traceback
 
 from sqlalchemy import select, update
-from sqlalchemy.exc import InterfaceError, OperationalError
 
-from service.catalog import METRICS, Job, metric_value, now
+from service.catalog import METRICS, UNREACHABLE, Job, first_line, metric_value, now
 
 log = logging.getLogger(__name__)
 
@@ -214,7 +213,7 @@ def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
         if state["unreachable_since"] is None:
             state["unreachable_since"] = time.monotonic()
             log.warning("job %s: the catalog cannot be reached (%s); the run goes on and reports again "
-                        "once it can", job_id, _first_line(err))
+                        "once it can", job_id, first_line(err))
 
     def reached():
         if state["unreachable_since"] is not None:
@@ -260,7 +259,7 @@ def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
                 job.eta_s = eta_s
                 job.updated = now()
                 state["cancel"] = bool(job.cancel_requested)
-        except CATALOG_UNREACHABLE as err:
+        except UNREACHABLE as err:
             unreachable(err)
         else:
             reached()
@@ -279,7 +278,7 @@ def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
                     return
                 job.message = message
                 job.updated = now()
-        except CATALOG_UNREACHABLE as err:
+        except UNREACHABLE as err:
             unreachable(err)
         else:
             reached()
@@ -320,33 +319,26 @@ def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
     return status
 
 
-#: What a catalog that cannot be reached raises (a database restarting, a network that drops).
-#: A run's progress report skips it and the run goes on, reporting again at its next report: a
-#: report carries no result, and a run whose job was taken from it meanwhile (lost for longer than
-#: stale_after_s) learns so at its first report that lands. Its outcome (finished, suspended,
-#: superseded) is tried again until the catalog answers, for up to stale_after_s, after which the
-#: job is taken as lost anyway and resumed from its checkpoint. Until 2026-12-25 the run stopped at
-#: the first report as an internal error, its work since the last checkpoint gone.
-CATALOG_UNREACHABLE = (OperationalError, InterfaceError)
-
-
-def _first_line(err):
-    return str(err).splitlines()[0] if str(err) else type(err).__name__
-
-
+# Where the catalog cannot be reached (service.catalog.UNREACHABLE: a database restarting, a
+# network that drops), a run's progress report skips it and the run goes on, reporting again at its
+# next report: a report carries no result, and a run whose job was taken from it meanwhile (lost for
+# longer than stale_after_s) learns so at its first report that lands. Its outcome (finished,
+# suspended, superseded) is tried again until the catalog answers, for up to stale_after_s, after
+# which the job is taken as lost anyway and resumed from its checkpoint. Until 2026-12-25 the run
+# stopped at the first report as an internal error, its work since the last checkpoint gone.
 def _until_reached(step, job_id, give_up_s):
-    """``step()``'s answer, tried again while it raises CATALOG_UNREACHABLE, every 0.5 s doubling to
+    """``step()``'s answer, tried again while it raises UNREACHABLE, every 0.5 s doubling to
     5 s, until ``give_up_s`` have passed (then the last error is raised)."""
     deadline = time.monotonic() + give_up_s
     pause, since = 0.5, None
     while True:
         try:
             answer = step()
-        except CATALOG_UNREACHABLE as err:
+        except UNREACHABLE as err:
             if since is None:
                 since = time.monotonic()
                 log.warning("job %s: the catalog cannot be reached to record the run's outcome (%s); "
-                            "trying again for up to %g s", job_id, _first_line(err), give_up_s)
+                            "trying again for up to %g s", job_id, first_line(err), give_up_s)
             if time.monotonic() + pause > deadline:
                 raise
             time.sleep(pause)
