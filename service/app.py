@@ -30,7 +30,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from engine.spec import ECHO_LIMIT_CHARS, Spec, check_stage_times, field_errors, json_safe
 
 from .catalog import (ACTIVE, METRICS, STATUSES, UNREACHABLE, Catalog, Job, JobTag, Sweep, first_line,
-                      indexed_fields, now, tag_rows)
+                      indexed_fields, lock_user, now, tag_rows)
 from .settings import Settings
 
 
@@ -259,6 +259,8 @@ def create_app(settings: Settings | None = None, dispatcher=None):
                                               f"explicitly{after}"}])
 
     def check_quota(session, owner, adding=1):
+        """429 where ``adding`` jobs would take ``owner`` above the quota. The caller holds
+        ``lock_user`` from before this count until its insert commits."""
         active = session.scalar(select(func.count()).select_from(Job).where(
             Job.owner_id == owner.id, Job.status.in_(ACTIVE)))
         if active + adding > settings.max_queued_per_user:
@@ -314,6 +316,7 @@ def create_app(settings: Settings | None = None, dispatcher=None):
             return s.scalar(select(Job).where(Job.owner_id == owner.id, Job.idempotency_key == idempotency_key))
         try:
             with catalog.session() as s, s.begin():
+                lock_user(s, owner.id)
                 if idempotency_key and (existing := with_key(s)) is not None:
                     return replay(existing, idempotency_key, request_sha256)
                 check_quota(s, owner)
@@ -568,6 +571,7 @@ def create_app(settings: Settings | None = None, dispatcher=None):
             check_limits(spec, where="base", combination=dict(zip(names, values)))
             specs.append((spec, dict(zip(names, values))))
         with catalog.session() as s, s.begin():
+            lock_user(s, owner.id)
             check_quota(s, owner, adding=len(specs))
             sw = Sweep(owner_id=owner.id, parameters=body.parameters)
             s.add(sw)

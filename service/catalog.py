@@ -246,6 +246,20 @@ class Catalog:
                 return user
 
 
+def lock_user(session, user_id):
+    """Hold ``user_id``'s row until ``session``'s transaction ends, so that what the transaction counts
+    of that user's jobs (the quota) stays true until its insert commits. Eight submissions at once
+    under a quota of 3 each counted the jobs before any had inserted, and 5 of 8 (PostgreSQL) or 8
+    of 8 (SQLite) were taken (2026-12-25).
+
+    A no-op UPDATE rather than SELECT ... FOR UPDATE because it locks on both backends: PostgreSQL
+    locks the row; SQLite (where Python's sqlite3 begins a transaction before the first write)
+    takes the database's write lock, waiting out the busy timeout for a writer before it. It must be
+    the transaction's first write, and on SQLite it must come before the statements whose answers
+    it protects."""
+    session.execute(update(User).where(User.id == user_id).values(id=User.id))
+
+
 def _create_tables(engine, tries=5):
     """``create_all``, where other processes (API, workers starting together) may be making the same
     tables: one whose CREATE TABLE another beat ("table job_tags already exists", seen when six processes

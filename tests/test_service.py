@@ -1376,6 +1376,40 @@ def test_a_key_sent_again_with_another_request_is_a_422_and_sent_at_once_makes_o
     app.state.catalog.engine.dispose()
 
 
+def test_submissions_arriving_together_never_take_a_user_above_the_quota(database_url, tmp_path):
+    """Each submission counted the user's active jobs and then inserted its own, in separate
+    statements: eight at once under a quota of 3 were all counted before any inserted, and 5 of 8
+    (PostgreSQL) or 8 of 8 (SQLite) were taken (2026-12-25). The count and the insert now hold the
+    user's row (service.catalog.lock_user). Six jobs and two sweeps of two, at once, under a quota
+    of 4: exactly 4 jobs are taken (the singles fill what the sweeps leave), and every other
+    request is a 429."""
+    import threading
+
+    app = create_app(Settings(data_dir=str(tmp_path / "data"), database_url=database_url, broker_url="",
+                              max_queued_per_user=4))
+    h = _auth(app.state.catalog.add_user("alice"))
+    client = TestClient(app)
+    for round_ in range(2):
+        answers, start = [], threading.Barrier(8)
+
+        def send(path, body, size):
+            start.wait()
+            answers.append((client.post(path, json=body, headers=h).status_code, size))
+        requests = [("/jobs", {"spec": FAST}, 1)] * 6 + [("/sweeps", {"base": FAST, "parameters": {"seed": [1, 2]}}, 2)] * 2
+        threads = [threading.Thread(target=send, args=r) for r in requests]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert sorted({code for code, _ in answers}) == [201, 429], answers
+        assert sum(size for code, size in answers if code == 201) == 4, answers
+        listed = client.get("/jobs", headers=h, params={"status": "accepted"}).json()
+        assert listed["total"] == 4, answers
+        for job in listed["jobs"]:
+            assert client.delete(f"/jobs/{job['jobID']}", headers=h).status_code == 200
+    app.state.catalog.engine.dispose()
+
+
 def test_requests_arriving_together_at_a_new_unauthenticated_server_all_act_as_its_one_user(database_url,
                                                                                               tmp_path):
     """An unauthenticated loopback server (``fibredem demo``'s) makes its user at its first request;
