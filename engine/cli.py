@@ -117,13 +117,17 @@ class _ProgressBar:
 
     def activity(self, message):
         """What the run does outside its stages: a line of its own before the bar starts (setting up),
-        the bar's description once it has (writing the result)."""
+        the bar's description once it has (writing the result). A message too long for the
+        description (a checkpoint the disk refused) gets a line of its own above the bar: cut to
+        the description's 60 characters, it lost its reason."""
         if not self.enabled:
             return
         if self.bar is None:
             print(f"  {message}", file=sys.stderr, flush=True)
+        elif len(message) > 60:
+            self.bar.write(f"  {message}", file=sys.stderr)
         else:
-            self.bar.set_description_str(message[:60])
+            self.bar.set_description_str(message)
 
     def close(self):
         if self.bar is not None:
@@ -162,8 +166,29 @@ def _make_folder_of(path):
     return None
 
 
+#: ``fibredem run``'s exit status where the run went to its end and its result file could not be
+#: written (the others: 0 completed, 2 refused before running, 3 failed, 130 stopped on request), and
+#: ``fibredem plot``'s where a plot could not be.
+EXIT_NOT_SAVED = 4
+
+
+def _not_saved(err, checkpoint):
+    """What to tell a user whose run ended and whose result file the file system refused: which file,
+    why, and where the run's state still is."""
+    lines = [f"\n-o: {err}"]
+    if checkpoint is not None and os.path.exists(checkpoint):
+        lines.append(f"the checkpoint {checkpoint} holds the run up to its last save: once there is space, "
+                     "the same command resumes from it and writes the result")
+    elif checkpoint is not None:
+        lines.append(f"the checkpoint {checkpoint} could not be saved either: nothing of the run was saved")
+    else:
+        lines.append("nothing of the run was saved; with --checkpoint a run keeps its state on the way "
+                     "and a rerun after a failed write resumes from it")
+    return "\n".join(lines)
+
+
 def _run(args):
-    from .errors import TimeStepError
+    from .errors import OutputWriteError, TimeStepError
     from .runner import run_spec
 
     spec = _load_spec(args.spec)
@@ -221,6 +246,9 @@ def _run(args):
     except ValueError as err:
         print(f"\n{args.spec}: {err}", file=sys.stderr)
         return 2
+    except OutputWriteError as err:
+        print(_not_saved(err, checkpoint), file=sys.stderr)
+        return EXIT_NOT_SAVED
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
@@ -262,7 +290,8 @@ def _print_summary(summary, paths=None, as_json=False):
             "unloaded_svf_change", "unloaded_svf_sustained_per_loading", "unloaded_svf_sustained_change",
             "unloaded_bulk_svf_per_loading", "unloaded_bulk_svf_change",
             "threshold_svf", "van_wyk_n", "van_wyk_k_pa", "van_wyk_r2", "max_pressure_pa", "final_svf",
-            "final_contacts_per_fibre", "final_sphere_contacts_per_fibre")
+            "final_contacts_per_fibre", "final_sphere_contacts_per_fibre", "checkpoint_saves_refused",
+            "checkpoint_refused_because")
     summary = {**summary, "threads": _threads_of(summary)}
     for k in keys:
         v = summary.get(k)
@@ -311,14 +340,19 @@ def _plot(args):
     from .plots import write_plots
     from .results import read_stages, read_summary
 
-    from .errors import ResultFileError
+    from .errors import OutputWriteError, ResultFileError
 
     try:
         summary, _, curves = read_summary(args.result)
     except ResultFileError as err:
         print(err, file=sys.stderr)
         return 2
-    for p in write_plots(args.result, curves, summary, read_stages(args.result)):
+    try:
+        paths = write_plots(args.result, curves, summary, read_stages(args.result))
+    except OutputWriteError as err:
+        print(err, file=sys.stderr)
+        return EXIT_NOT_SAVED
+    for p in paths:
         print(p)
     return 0
 

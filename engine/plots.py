@@ -23,7 +23,12 @@ def _figure():
 
 
 def _save(fig, path):
-    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"), suffix=".png")
+    """Write ``fig`` to ``path`` and close it, also where the disk refuses it: a worker draws the plots
+    of job after job, and each figure left open kept its memory."""
+    try:
+        atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"), suffix=".png")
+    finally:
+        _figure().close(fig)
 
 
 def _finish(plt, fig, ax, ylabel, path):
@@ -32,7 +37,6 @@ def _finish(plt, fig, ax, ylabel, path):
     ax.legend(fontsize=8)
     ax.grid(True, alpha=0.3)
     _save(fig, path)
-    plt.close(fig)
     return path
 
 
@@ -67,7 +71,6 @@ def write_plots(h5_path, columns, summary, stages):
     ax.grid(True, which="both", alpha=0.3)
     paths.append(base + "_pressure.png")
     _save(fig, paths[-1])
-    plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(6, 4.5))
     ax.plot(columns["svf"], columns["contacts_per_fibre"], "o", ms=3, label="simulated: other fibres touched")

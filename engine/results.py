@@ -21,6 +21,7 @@ import json
 import math
 import os
 import platform
+import re
 import subprocess
 import tempfile
 
@@ -28,7 +29,7 @@ import h5py
 import numpy as np
 
 from . import __version__
-from .errors import CheckpointError, ResultFileError
+from .errors import CheckpointError, OutputWriteError, ResultFileError
 
 STATE_GROUP = "state"
 
@@ -82,15 +83,56 @@ def atomic_write(path, write, suffix=""):
     The finished file gets the mode a plain ``open(path, "w")`` would give it (0666 less the umask):
     mkstemp's 0600 is right while the file is incomplete, but would keep a result from the other
     users and services (a web server, a shared volume) that read it."""
-    tmp = _temporary_beside(path, suffix)
+    try:
+        tmp = _temporary_beside(path, suffix)
+    except OSError as err:
+        raise _refused(path, err) from err
     try:
         write(tmp)
         os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
         if os.path.exists(tmp):
             os.unlink(tmp)
-        raise
+        refused = _refused(path, err)
+        if refused is None:
+            raise
+        raise refused from err
+
+
+def _write_hdf5(tmp, fill):
+    """The HDF5 file that ``fill(file)`` makes, written to ``tmp``: built in memory, then written with
+    one plain write. HDF5 writing to disk that fails to write as it closes the file (a full disk, a
+    file-size limit) leaves a file ID that cannot be closed, and the process crashed: a segfault
+    after the run's 4 minutes, with the temporary left beside the result (2026-12-25; h5py issues
+    914 and 2160, where HDF5's maintainers advise making the file elsewhere and copying it). In
+    memory HDF5 cannot fail to write, and the one write to disk fails as a plain OSError. The cost
+    is the file's size in memory twice while it is written."""
+    with h5py.File(tmp, "w", driver="core", backing_store=False) as f:
+        fill(f)
+        f.flush()
+        image = f.id.get_file_image()
+    with open(tmp, "wb") as out:
+        out.write(image)
+
+
+#: HDF5's words for a failed write() under h5py's RuntimeError (raised where a close flushes:
+#: "file write failed: ..., errno = 28, error message = 'No space left on device', ...").
+_HDF5_WRITE_FAILED = re.compile(r"file write failed:.*?errno = (\d+)", re.S)
+
+
+def _refused(path, err):
+    """An ``OutputWriteError`` for a write the file system refused, or None for any other error (a
+    bug, an interrupt), which goes on as it is. h5py raises a refused write as OSError where a
+    dataset is written and as RuntimeError where closing the file flushes it (seen with a full disk,
+    2026-12-25); both carry the system's errno."""
+    errno = err.errno if isinstance(err, OSError) else None
+    if errno is None and isinstance(err, RuntimeError):
+        found = _HDF5_WRITE_FAILED.search(str(err))
+        errno = int(found.group(1)) if found else None
+    if not errno:
+        return None
+    return OutputWriteError(path, errno, os.strerror(errno))
 
 
 def _json_attr(value):
@@ -121,86 +163,85 @@ def _jsonable(x):
 
 def write_result(path, *, spec, scene, sim, recorder, stages, summary, extra_parameters=None):
     """Write the run's HDF5 file atomically and its XDMF sidecar; returns the XDMF path."""
-    def write(tmp):
-        with h5py.File(tmp, "w") as f:
-            h5md = f.create_group("h5md")
-            h5md.attrs["version"] = np.array([1, 1], dtype=np.int32)
-            f.create_group("h5md/author").attrs["name"] = "fibredem"
-            creator = f.create_group("h5md/creator")
-            creator.attrs["name"] = "fibredem"
-            creator.attrs["version"] = __version__
+    def fill(f):
+        h5md = f.create_group("h5md")
+        h5md.attrs["version"] = np.array([1, 1], dtype=np.int32)
+        f.create_group("h5md/author").attrs["name"] = "fibredem"
+        creator = f.create_group("h5md/creator")
+        creator.attrs["name"] = "fibredem"
+        creator.attrs["version"] = __version__
 
-            part = f.create_group("particles/fibres")
-            box = part.create_group("box")
-            box.attrs["dimension"] = np.int32(3)
-            box.attrs["boundary"] = np.array([b"periodic" if p else b"none" for p in sim.periodic])
-            box.create_dataset("edges", data=np.asarray(sim.box_length, dtype=np.float64)).attrs["unit"] = "m"
-            pos = part.create_group("position")
-            snaps = recorder.snapshots
-            n = scene.n_spheres
-            pos.create_dataset("step", data=np.array([s[0] for s in snaps], dtype=np.int64))
-            pos.create_dataset("time", data=np.array([s[1] for s in snaps], dtype=np.float64)).attrs["unit"] = "s"
-            value = np.stack([s[2] for s in snaps]) if snaps else np.zeros((0, n, 3), dtype=np.float32)
-            pos.create_dataset("value", data=value, chunks=(1, max(n, 1), 3) if snaps else None,
-                               compression="gzip" if snaps else None).attrs["unit"] = "m"
-            part.create_dataset("radius", data=scene.radius).attrs["unit"] = "m"
-            part.create_dataset("species", data=scene.fibre_id.astype(np.int64))
-            part.create_dataset("index_in_fibre", data=scene.index_in_fibre.astype(np.int64))
-            bonds = f.create_dataset("connectivity/fibres_bonds",
-                                     data=np.asarray(scene.bond_pairs, dtype=np.int64).reshape(-1, 2))
-            bonds.attrs["particles_group"] = "fibres"
+        part = f.create_group("particles/fibres")
+        box = part.create_group("box")
+        box.attrs["dimension"] = np.int32(3)
+        box.attrs["boundary"] = np.array([b"periodic" if p else b"none" for p in sim.periodic])
+        box.create_dataset("edges", data=np.asarray(sim.box_length, dtype=np.float64)).attrs["unit"] = "m"
+        pos = part.create_group("position")
+        snaps = recorder.snapshots
+        n = scene.n_spheres
+        pos.create_dataset("step", data=np.array([s[0] for s in snaps], dtype=np.int64))
+        pos.create_dataset("time", data=np.array([s[1] for s in snaps], dtype=np.float64)).attrs["unit"] = "s"
+        value = np.stack([s[2] for s in snaps]) if snaps else np.zeros((0, n, 3), dtype=np.float32)
+        pos.create_dataset("value", data=value, chunks=(1, max(n, 1), 3) if snaps else None,
+                           compression="gzip" if snaps else None).attrs["unit"] = "m"
+        part.create_dataset("radius", data=scene.radius).attrs["unit"] = "m"
+        part.create_dataset("species", data=scene.fibre_id.astype(np.int64))
+        part.create_dataset("index_in_fibre", data=scene.index_in_fibre.astype(np.int64))
+        bonds = f.create_dataset("connectivity/fibres_bonds",
+                                 data=np.asarray(scene.bond_pairs, dtype=np.int64).reshape(-1, 2))
+        bonds.attrs["particles_group"] = "fibres"
 
-            columns = recorder.columns()
-            steps = columns["step"].astype(np.int64)
-            times = columns["time_s"]
-            obs = f.create_group("observables")
-            curves = f.create_group("curves")
-            for name, col in columns.items():
-                if name in ("step", "time_s"):
-                    continue
-                g = obs.create_group(name)
-                g.create_dataset("step", data=steps)
-                g.create_dataset("time", data=times)
-                g.create_dataset("value", data=col)
-            for name, col in columns.items():
-                curves.create_dataset(name, data=col)
-            curves.attrs["columns"] = _json_attr(list(columns))
+        columns = recorder.columns()
+        steps = columns["step"].astype(np.int64)
+        times = columns["time_s"]
+        obs = f.create_group("observables")
+        curves = f.create_group("curves")
+        for name, col in columns.items():
+            if name in ("step", "time_s"):
+                continue
+            g = obs.create_group(name)
+            g.create_dataset("step", data=steps)
+            g.create_dataset("time", data=times)
+            g.create_dataset("value", data=col)
+        for name, col in columns.items():
+            curves.create_dataset(name, data=col)
+        curves.attrs["columns"] = _json_attr(list(columns))
 
-            st = f.create_group("stages")
-            st.attrs["count"] = len(stages)
-            for s in stages:
-                st.attrs[f"{s['index']:03d}"] = _json_attr(s)
+        st = f.create_group("stages")
+        st.attrs["count"] = len(stages)
+        for s in stages:
+            st.attrs[f"{s['index']:03d}"] = _json_attr(s)
 
-            par = f.create_group("parameters")
-            par.attrs["spec"] = spec.model_dump_json()
-            par.attrs["seed"] = spec.seed
-            par.attrs["engine_version"] = __version__
-            par.attrs["git_commit"] = git_commit()
-            par.attrs["machine"] = _json_attr(machine())
-            par.attrs["dt_s"] = sim.dt
-            par.attrs["critical_dt_s"] = sim.critical_dt
-            par.attrs["critical_dt_limited_by"] = sim.critical_dt_limit
-            for k, v in (extra_parameters or {}).items():
-                par.attrs[k] = _json_attr(v) if isinstance(v, (dict, list)) else v
+        par = f.create_group("parameters")
+        par.attrs["spec"] = spec.model_dump_json()
+        par.attrs["seed"] = spec.seed
+        par.attrs["engine_version"] = __version__
+        par.attrs["git_commit"] = git_commit()
+        par.attrs["machine"] = _json_attr(machine())
+        par.attrs["dt_s"] = sim.dt
+        par.attrs["critical_dt_s"] = sim.critical_dt
+        par.attrs["critical_dt_limited_by"] = sim.critical_dt_limit
+        for k, v in (extra_parameters or {}).items():
+            par.attrs[k] = _json_attr(v) if isinstance(v, (dict, list)) else v
 
-            summ = f.create_group("summary")
-            summ.attrs["json"] = _json_attr(summary)
-            for k, v in _flatten(summary).items():
-                if isinstance(v, (float, np.floating)) and not math.isfinite(v):
-                    continue
-                if isinstance(v, (bool, int, float, str, np.floating, np.integer)):
-                    summ.attrs[k] = v
+        summ = f.create_group("summary")
+        summ.attrs["json"] = _json_attr(summary)
+        for k, v in _flatten(summary).items():
+            if isinstance(v, (float, np.floating)) and not math.isfinite(v):
+                continue
+            if isinstance(v, (bool, int, float, str, np.floating, np.integer)):
+                summ.attrs[k] = v
 
-            state = sim.state()
-            group = f.create_group(STATE_GROUP)
-            broken = sorted(k for k, v in state.items() if v.dtype.kind == "f" and not np.isfinite(v).all())
-            if broken:
-                # A blown-up state is of no use to resume from and must not pass for data.
-                group.attrs["omitted"] = ("the state was not finite when the run stopped "
-                                          f"({', '.join(broken)}); see summary.reason")
-            else:
-                write_state(group, state)
-    atomic_write(path, write, suffix=".h5")
+        state = sim.state()
+        group = f.create_group(STATE_GROUP)
+        broken = sorted(k for k, v in state.items() if v.dtype.kind == "f" and not np.isfinite(v).all())
+        if broken:
+            # A blown-up state is of no use to resume from and must not pass for data.
+            group.attrs["omitted"] = ("the state was not finite when the run stopped "
+                                      f"({', '.join(broken)}); see summary.reason")
+        else:
+            write_state(group, state)
+    atomic_write(path, lambda tmp: _write_hdf5(tmp, fill), suffix=".h5")
     xdmf = os.path.splitext(path)[0] + ".xdmf"
     atomic_write(xdmf, lambda tmp: _write_xdmf(tmp, os.path.basename(path), scene.n_spheres,
                                                recorder.snapshots), suffix=".xdmf")
@@ -328,24 +369,23 @@ def save_checkpoint(path, spec, runner):
     """Everything a run needs to continue, written atomically: after a completed stage, or inside a
     compress/unload stage after an increment or a deposit after a check (``runner.stage_state`` holds
     that stage's loop state)."""
-    def write(tmp):
-        with h5py.File(tmp, "w") as f:
-            f.attrs["spec"] = spec.model_dump_json()
-            f.attrs["stage_index"] = runner.stage_index
-            f.attrs["stage_results"] = _json_attr(runner.stage_results)
-            f.attrs["stage_state"] = _json_attr(runner.stage_state)
-            f.attrs["first_step"] = runner.first_step
-            f.attrs["wall_clock_s"] = runner.wall_clock_s()
-            write_state(f.create_group(STATE_GROUP), runner.sim.state())
-            rows = f.create_group("rows")
-            for k, v in runner.recorder.columns().items():
-                rows.create_dataset(k, data=v)
-            snaps = f.create_group("snapshots")
-            for n, (step, time, value) in enumerate(runner.recorder.snapshots):
-                d = snaps.create_dataset(f"{n:06d}", data=value)
-                d.attrs["step"] = step
-                d.attrs["time"] = time
-    atomic_write(path, write, suffix=".h5")
+    def fill(f):
+        f.attrs["spec"] = spec.model_dump_json()
+        f.attrs["stage_index"] = runner.stage_index
+        f.attrs["stage_results"] = _json_attr(runner.stage_results)
+        f.attrs["stage_state"] = _json_attr(runner.stage_state)
+        f.attrs["first_step"] = runner.first_step
+        f.attrs["wall_clock_s"] = runner.wall_clock_s()
+        write_state(f.create_group(STATE_GROUP), runner.sim.state())
+        rows = f.create_group("rows")
+        for k, v in runner.recorder.columns().items():
+            rows.create_dataset(k, data=v)
+        snaps = f.create_group("snapshots")
+        for n, (step, time, value) in enumerate(runner.recorder.snapshots):
+            d = snaps.create_dataset(f"{n:06d}", data=value)
+            d.attrs["step"] = step
+            d.attrs["time"] = time
+    atomic_write(path, lambda tmp: _write_hdf5(tmp, fill), suffix=".h5")
 
 
 def check_checkpoint(path, spec):

@@ -16,7 +16,7 @@ import numba
 
 from . import __version__
 from .analysis import summarize
-from .errors import StabilityError
+from .errors import OutputWriteError, StabilityError
 from .integrator import free_constraints
 from .presets import PRESETS
 from .protocol import Cancelled, ProtocolRunner, Suspended
@@ -109,17 +109,23 @@ def run_spec(spec: Spec, output=None, progress=None, plots=None, checkpoint=None
     With ``checkpoint`` (a path), the full state and everything recorded are saved there (atomically)
     after every completed stage and, inside deposit, compress and unload stages, after the first
     increment (deposit: check) that ends ``checkpoint_every_s`` after the last save; a run that finds the file resumes from it: a redelivered
-    job gives the same result as an uninterrupted one (bitwise: chunked runs are exact).
+    job gives the same result as an uninterrupted one (bitwise: chunked runs are exact). A save the
+    file system refuses does not stop the run (``_checkpoint_saver``; the summary counts them).
+
+    A result file the file system refuses raises ``OutputWriteError`` once the run is done; a
+    checkpoint, if one was saved, holds its final state. A refused XDMF sidecar or plot is said and
+    the run's outcome stands: its result file is written.
     """
     say = activity or _silent
     scene, sim = make_simulation(spec, say, max_simulated_time_s, max_spheres)
     runner = ProtocolRunner(spec, scene, sim, progress=progress)
+    refused_saves = []
     if checkpoint is not None:
-        from .results import load_checkpoint, save_checkpoint
+        from .results import load_checkpoint
         if os.path.exists(checkpoint):
             say("loading the checkpoint")
             load_checkpoint(checkpoint, spec, runner)
-        runner.on_stage_end = lambda r: save_checkpoint(checkpoint, spec, r)
+        runner.on_stage_end = _checkpoint_saver(checkpoint, spec, say, refused_saves)
         runner.on_checkpoint = runner.on_stage_end
         runner.checkpoint_every_s = checkpoint_every_s
     status, reason = "completed", None
@@ -138,18 +144,49 @@ def run_spec(spec: Spec, output=None, progress=None, plots=None, checkpoint=None
         numba.set_num_threads(threads)
     wall = runner.wall_clock_s()
     summary = summary_of(spec, scene, sim, runner, status, reason, wall)
+    if refused_saves:
+        summary["checkpoint_saves_refused"] = len(refused_saves)
+        summary["checkpoint_refused_because"] = refused_saves[-1]
     paths = {}
     if output is not None and status != "suspended":
         from .results import write_result
         say(f"writing the result file {os.path.basename(output)}")
         paths["hdf5"] = os.path.abspath(output)
-        paths["xdmf"] = write_result(output, spec=spec, scene=scene, sim=sim, recorder=runner.recorder,
-                                     stages=runner.stage_results, summary=summary)
+        try:
+            paths["xdmf"] = write_result(output, spec=spec, scene=scene, sim=sim, recorder=runner.recorder,
+                                         stages=runner.stage_results, summary=summary)
+        except OutputWriteError as err:
+            if err.path == output:
+                raise
+            say(f"{err}: the result file is written, without its XDMF sidecar")
         if (spec.outputs.plots if plots is None else plots) and len(runner.recorder):
             from .plots import write_plots
             say("drawing the plots")
-            paths["plots"] = write_plots(output, runner.recorder.columns(), summary, runner.stage_results)
+            try:
+                paths["plots"] = write_plots(output, runner.recorder.columns(), summary, runner.stage_results)
+            except OutputWriteError as err:
+                say(f"{err}: the result file is written; `fibredem plot {os.path.basename(output)}` draws "
+                    "the plots from it")
     return RunOutcome(scene, sim, runner, summary, paths)
+
+
+def _checkpoint_saver(checkpoint, spec, say, refused):
+    """``save_checkpoint`` for the runner's callbacks, where a save that the file system refuses (a
+    full disk) does not stop the run: the run goes on in memory, the checkpoint saved before stays
+    whole under its name (``atomic_write``), and the next save tries again. A refused save raised
+    out of the run, which lost everything computed since the last save (2026-12-25). Each refusal
+    is appended to ``refused``; the first is said."""
+    from .results import save_checkpoint
+
+    def save(runner):
+        try:
+            save_checkpoint(checkpoint, spec, runner)
+        except OutputWriteError as err:
+            if not refused:
+                kept = "; the checkpoint saved before is kept" if os.path.exists(checkpoint) else ""
+                say(f"{err}: the run goes on{kept}; the next save tries again")
+            refused.append(str(err))
+    return save
 
 
 def summary_of(spec, scene, sim, runner, status, reason, wall_clock_s):

@@ -635,6 +635,41 @@ def test_a_run_whose_job_was_removed_stops_and_leaves_nothing(tmp_path):
     assert not os.path.exists(os.path.join(settings.job_dir(job), "checkpoint.h5"))
 
 
+def test_a_job_whose_result_the_disk_refuses_fails_saying_why_and_leaves_no_part_file(tmp_path, monkeypatch):
+    """The server's disk fills as a job writes its result file (ENOSPC half way through the write; the
+    checkpoint saves before it go through). The job failed as "internal error: OSError(28, ...)" with
+    HDF5's message and a traceback, and the worker re-raised it as a bug (2026-12-25). It fails
+    saying which file and why, with no traceback; nothing is left under result.h5 and no temporary
+    beside it."""
+    import errno
+
+    import engine.results
+    from service.catalog import Job
+    from worker.execute import attempt_dir, execute_job
+
+    real = engine.results._write_hdf5
+
+    def disk_full_at_the_result(tmp, fill):
+        real(tmp, fill)
+        if os.path.basename(os.path.dirname(tmp)) == "attempt-1":      # the result, not the checkpoint
+            with open(tmp, "r+b") as half:
+                half.truncate(os.path.getsize(tmp) // 2)
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    monkeypatch.setattr(engine.results, "_write_hdf5", disk_full_at_the_result)
+    settings = Settings(data_dir=str(tmp_path / "data"), database_url="sqlite:///" + str(tmp_path / "c.db"),
+                        auth=False)
+    app = create_app(settings)
+    job = TestClient(app).post("/jobs", json={"spec": FAST}).json()["jobID"]
+    assert execute_job(job, settings, app.state.catalog) == "failed"
+    with app.state.catalog.session() as s:
+        row = s.get(Job, job)
+        assert row.status == "failed" and row.result_path is None
+        assert row.message == ("the server could not write the run's result.h5: No space left on device; its "
+                               "operator can free space and the job be submitted again"), row.message
+    assert os.listdir(attempt_dir(settings, job, 1)) == []
+    assert os.path.exists(os.path.join(settings.job_dir(job), "checkpoint.h5"))
+
+
 def test_a_job_that_sets_up_or_writes_says_so_in_its_message_without_moving_its_progress(tmp_path,
                                                                                           monkeypatch):
     """Building a thesis-size network and setting it up takes seconds, and minutes where the worker

@@ -544,3 +544,81 @@ def test_a_broken_pipe_that_is_not_standard_output_s_is_still_an_error(monkeypat
     monkeypatch.setattr(engine.cli, "_show", lost_socket)
     with pytest.raises(BrokenPipeError):
         engine.cli.main(["show", "any.h5"])
+
+
+def test_a_run_whose_files_the_disk_refuses_says_so_keeps_its_checkpoint_and_resumes_to_write_them(tmp_path):
+    """A file-size limit (RLIMIT_FSIZE, which fails a write as a full disk does, EFBIG for ENOSPC)
+    between the cantilever's checkpoint (about 42 kB) and its result file (about 120 kB). HDF5 that
+    failed to write as it closed the result file crashed the process (a segfault, exit -11, with its
+    temporary left beside the result; h5py issues 914 and 2160), where a full disk after a 4-minute
+    run did the same (2026-12-25). Now: exit 4 and one line naming the file and the reason, nothing
+    under the result's name and no temporary, and the checkpoint that holds the completed run; the
+    same command without the limit resumes from it and writes the result with the steps of a run
+    that never stopped. Under a limit below the checkpoint too, the refused save is said as the run
+    goes on, and the end says that nothing was saved."""
+    import resource
+
+    def limited_to(size_bytes):
+        return lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (size_bytes, size_bytes))
+
+    out, checkpoint = tmp_path / "cantilever.h5", tmp_path / "cantilever.ckpt.h5"
+    command = [sys.executable, "-m", "engine.cli", "run", "examples/cantilever.json", "-o", str(out),
+               "--checkpoint", str(checkpoint)]
+    refused = subprocess.run(command + ["-q"], cwd=ROOT, capture_output=True, text=True,
+                             preexec_fn=limited_to(100_000))
+    assert refused.returncode == 4, refused.stderr
+    assert f"-o: cannot write {out}: File too large" in refused.stderr
+    assert "holds the run up to its last save" in refused.stderr and "Traceback" not in refused.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == [checkpoint.name]
+    resumed = subprocess.run(command + ["-q", "--json"], cwd=ROOT, capture_output=True, text=True)
+    assert resumed.returncode == 0, resumed.stderr
+    assert "resuming from the checkpoint" in resumed.stderr
+    assert json.loads(resumed.stdout)["summary"]["steps"] == 60_000     # its one stage: run, 60,000 steps
+    with h5py.File(out) as f:
+        assert json.loads(f["summary"].attrs["json"])["completed"]
+    assert not checkpoint.exists()
+    plots = sorted(tmp_path.glob("*.png"))
+    for plot in plots:
+        plot.unlink()
+    redrawn = subprocess.run([sys.executable, "-m", "engine.cli", "plot", str(out)], cwd=ROOT, capture_output=True,
+                             text=True, preexec_fn=limited_to(10_000))
+    assert redrawn.returncode == 4 and redrawn.stderr.startswith(f"cannot write {plots[0].parent}"), redrawn.stderr
+    assert not list(tmp_path.glob("*.png")) and not list(tmp_path.glob(".tmp-*"))
+
+    for written in tmp_path.iterdir():
+        written.unlink()
+    nothing = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, preexec_fn=limited_to(20_000))
+    assert nothing.returncode == 4, nothing.stderr
+    assert f"cannot write {checkpoint}: File too large: the run goes on; the next save tries again" in nothing.stderr
+    assert f"the checkpoint {checkpoint} could not be saved either: nothing of the run was saved" in nothing.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_plot_the_disk_refuses_leaves_the_run_and_its_result_file_as_they_are(tmp_path, monkeypatch):
+    """The disk fills after the result file is written, as the plots are drawn (matplotlib's savefig
+    raises ENOSPC). The refusal raised out of the run, which a worker then marked failed although its
+    result file was whole (2026-12-25). Now the run is completed with its result file, the refusal is
+    said, no plot or temporary is left, and every figure is closed."""
+    import errno
+
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.figure
+    import matplotlib.pyplot as plt
+
+    from engine.runner import run_spec
+
+    def full_disk(self, *args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", full_disk)
+    said = []
+    out = tmp_path / "cantilever.h5"
+    spec = Spec.model_validate(json.loads((ROOT / "examples" / "cantilever.json").read_text()))
+    outcome = run_spec(spec, output=str(out), plots=True, activity=said.append)
+    assert outcome.summary["status"] == "completed" and "plots" not in outcome.paths
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cantilever.h5", "cantilever.xdmf"]
+    with h5py.File(out) as f:
+        assert json.loads(f["summary"].attrs["json"])["completed"]
+    assert (f"cannot write {tmp_path}/cantilever_pressure.png: No space left on device: the result file is "
+            "written; `fibredem plot cantilever.h5` draws the plots from it") in said, said
+    assert plt.get_fignums() == []

@@ -175,7 +175,7 @@ def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
     (``suspended``: the job is accepted again). Returns that status; ``superseded`` when another
     worker claimed the job meanwhile, and the job's status when it was not runnable.
     ``concurrent_jobs``: how many jobs this worker runs at once (they share its host's CPUs)."""
-    from engine.errors import TimeStepError
+    from engine.errors import OutputWriteError, TimeStepError
     from engine.progress import RemainingTime, RunProgress
     from engine.protocol import SUSPEND, SUSPEND_NOW
     from engine.runner import run_spec
@@ -290,6 +290,14 @@ def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
                            adaptive_threads=settings.adaptive_threads)
     except (TimeStepError, ValueError) as err:
         message = f"{type(err).__name__}: {err}"
+        reach(lambda: _finish(catalog, job_id, attempt, "failed", message))
+        return "failed"
+    except OutputWriteError as err:
+        # The server's disk, not the spec and not a bug: said as such, without a traceback (it was
+        # "internal error: OSError(28, ...)" and the HDF5 library's message, 2026-12-25).
+        message = (f"the server could not write the run's {os.path.basename(err.path)}: {err.reason}; "
+                   "its operator can free space and the job be submitted again")
+        log.error("job %s: %s", job_id, err)
         reach(lambda: _finish(catalog, job_id, attempt, "failed", message))
         return "failed"
     except Exception as err:    # a bug must not leave the job 'running' forever
