@@ -103,6 +103,8 @@ def _progress_printer():
 
 
 def _submit(args):
+    from engine.cli import EXIT_NOT_SAVED
+
     from .client import Client
 
     try:
@@ -129,7 +131,12 @@ def _submit(args):
     # running keeps what it computed in one, which -o fetches as it does a successful job's.
     has_result = any(link.get("rel") == "enclosure" for link in final.get("links") or [])
     if args.output and has_result:
-        client.download(doc["jobID"], args.output)
+        try:
+            client.download(doc["jobID"], args.output)
+        except OSError as err:              # a full disk, a quota: the job's result stays on the server
+            print(f"-o: cannot write {args.output}: {err.strerror or err}; the result stays on the server: "
+                  f"{str(client.http.base_url).rstrip('/')}/jobs/{doc['jobID']}/results/result.h5", file=sys.stderr)
+            return EXIT_NOT_SAVED
         print(f"result: {args.output}", file=sys.stderr)
     elif args.output:
         print(f"no result file: the job is {final['status']} ({final.get('message') or 'no message'})",

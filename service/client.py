@@ -2,6 +2,7 @@
 import hashlib
 import math
 import os
+import secrets
 import time
 
 import httpx
@@ -97,22 +98,32 @@ class Client:
         return self._check(self.http.get(f"/jobs/{job_id}/results")).json()
 
     def download(self, job_id, path):
-        """Stream the HDF5 result to ``path`` (atomically) and check it against the sha256 ETag."""
-        tmp = path + ".part"
+        """Stream the HDF5 result to ``path`` (atomically) and check it against the sha256 ETag.
+
+        The bytes go to a temporary file of its own beside ``path``, removed if the download fails
+        for any reason (a full disk raises OSError, a dropped connection httpx's error): a fixed
+        ``path + ".part"`` was left behind by a failed one and shared by two at once (2026-12-25)."""
         h = hashlib.sha256()
         with self.http.stream("GET", f"/jobs/{job_id}/results/result.h5") as r:
             if r.status_code >= 400:
                 r.read()                # (a streamed answer's body is read before _check reads it)
                 self._check(r)
             etag = r.headers.get("ETag", "").strip('"')
-            with open(tmp, "wb") as f:
-                for block in r.iter_bytes():
-                    f.write(block)
-                    h.update(block)
-        if etag and h.hexdigest() != etag:
-            os.unlink(tmp)
-            raise FibredemError(f"download of {job_id} does not match its sha256 ETag")
-        os.replace(tmp, path)
+            # (Made by open, not mkstemp, so that the file gets the mode the user's umask gives.)
+            folder, name = os.path.split(os.path.abspath(path))
+            tmp = os.path.join(folder, f".{name}.{secrets.token_hex(6)}.part")
+            try:
+                with open(tmp, "xb") as f:
+                    for block in r.iter_bytes():
+                        f.write(block)
+                        h.update(block)
+                if etag and h.hexdigest() != etag:
+                    raise FibredemError(f"download of {job_id} does not match its sha256 ETag")
+                os.replace(tmp, path)
+            except BaseException:
+                if os.path.exists(tmp):
+                    os.unlink(tmp)
+                raise
         return path
 
     def query(self, **params):

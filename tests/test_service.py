@@ -1231,6 +1231,38 @@ def test_fibredem_submit_wait_on_a_job_cancelled_before_it_started_says_it_has_n
     assert json.loads(stdout)["status"] == "dismissed" and not list(tmp_path.glob("out.h5*"))
 
 
+def test_fibredem_submit_wait_whose_download_the_disk_refuses_says_where_the_result_still_is(tmp_path):
+    """``fibredem submit --wait -o`` under a file-size limit (RLIMIT_FSIZE, which fails a write as a
+    full disk does) smaller than the result: the download raised OSError, a traceback, and left
+    ``out.h5.part`` behind (2026-12-25). Now one line names the file, the reason and the result's URL
+    on the server, the exit status is 4, nothing is left beside ``out.h5``, and that URL serves the
+    result."""
+    import resource
+
+    import httpx
+
+    (tmp_path / "good.json").write_text(json.dumps(FAST))
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    server = Server(tmp_path, "sqlite:///" + str(tmp_path / "catalog.db"))
+    try:
+        refused = subprocess.run(
+            [sys.executable, "-m", "service.cli", "submit", str(tmp_path / "good.json"), "--wait",
+             "-o", str(out_dir / "out.h5"), "--server", server.url, "--token", server.token],
+            env=server.env, cwd=ROOT, capture_output=True, text=True, timeout=300,
+            preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (10_000, 10_000)))
+        assert refused.returncode == 4 and "Traceback" not in refused.stderr, refused.stderr
+        (job,) = server.client().query()["jobs"]
+        url = f"{server.url}/jobs/{job['jobID']}/results/result.h5"
+        assert (f"-o: cannot write {out_dir / 'out.h5'}: File too large; the result stays on the server: "
+                f"{url}") in refused.stderr, refused.stderr
+        assert list(out_dir.iterdir()) == []
+        fetched = httpx.get(url, headers=_auth(server.token))
+        assert fetched.status_code == 200 and len(fetched.content) > 10_000
+    finally:
+        server.stop()
+
+
 def test_a_sweep_is_counted_before_its_combinations_are_made(api):
     """20 parameters of 50 values each fit in a request's few kB and make 50^20 combinations, which the
     sweep made as a list before counting them (2026-12-25: a request that held a worker thread and its
