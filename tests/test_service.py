@@ -670,6 +670,32 @@ def test_a_job_whose_result_the_disk_refuses_fails_saying_why_and_leaves_no_part
     assert os.path.exists(os.path.join(settings.job_dir(job), "checkpoint.h5"))
 
 
+def test_a_job_stopped_by_a_bug_tells_its_owner_what_and_keeps_the_traceback_in_the_log(tmp_path, monkeypatch):
+    """A bug in the engine (here: the run's summary raising KeyError) fails the job, and the worker
+    raises it on for its log. The job's message, which its owner reads over the API, held five frames
+    of traceback naming the server's files and code (2026-12-25); it says the error in one line and
+    that the worker's log has the traceback."""
+    import engine.runner
+    from service.catalog import Job
+    from worker.execute import execute_job
+
+    def broken_summary(*args, **kwargs):
+        raise KeyError("stage_results")
+    monkeypatch.setattr(engine.runner, "summary_of", broken_summary)
+    settings = Settings(data_dir=str(tmp_path / "data"), database_url="sqlite:///" + str(tmp_path / "c.db"),
+                        auth=False)
+    app = create_app(settings)
+    client = TestClient(app)
+    job = client.post("/jobs", json={"spec": FAST}).json()["jobID"]
+    with pytest.raises(KeyError, match="stage_results"):
+        execute_job(job, settings, app.state.catalog)
+    document = client.get(f"/jobs/{job}").json()
+    assert document["status"] == "failed"
+    assert document["message"] == "internal error: KeyError: 'stage_results' (the worker's log has its traceback)"
+    with app.state.catalog.session() as s:
+        assert "Traceback" not in s.get(Job, job).message and ".py" not in s.get(Job, job).message
+
+
 def test_a_job_that_sets_up_or_writes_says_so_in_its_message_without_moving_its_progress(tmp_path,
                                                                                           monkeypatch):
     """Building a thesis-size network and setting it up takes seconds, and minutes where the worker

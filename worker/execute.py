@@ -29,7 +29,6 @@ import logging
 import os
 import shutil
 import time
-import traceback
 
 from sqlalchemy import select, update
 
@@ -301,7 +300,10 @@ def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
         reach(lambda: _finish(catalog, job_id, attempt, "failed", message))
         return "failed"
     except Exception as err:    # a bug must not leave the job 'running' forever
-        message = f"internal error: {err!r}\n{traceback.format_exc(limit=5)}"
+        # The job's owner reads its message over the API: the traceback, which named the server's
+        # files and code (2026-12-25), goes to the worker's log (raised on to Celery or the embedded
+        # worker, which log it) and the message says where it is.
+        message = f"internal error: {type(err).__name__}: {first_line(err)} (the worker's log has its traceback)"
         reach(lambda: _finish(catalog, job_id, attempt, "failed", message))
         raise
     summary = outcome.summary
