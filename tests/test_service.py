@@ -337,7 +337,8 @@ def test_a_job_whose_worker_was_killed_resumes_on_a_worker_already_running(tmp_p
     period does) leaves the job running in the catalog and its message unacknowledged until Redis'
     visibility timeout, a day. A worker that was already running when that happened (so its start-up
     sweep saw nothing stale) requeues the job on its periodic sweep; it resumes from its checkpoint
-    (saved every second here) and ends bitwise where an uninterrupted run ends."""
+    (saved every second here) and ends bitwise where an uninterrupted run ends. The killed attempt's
+    result folder, which stayed as long as the job (2026-12-25), is removed when the job ends."""
     server = _celery_server(tmp_path, FIBREDEM_CHECKPOINT_EVERY_S="1", FIBREDEM_STALE_AFTER_S="3")
     spec = json.loads(json.dumps(STAGED))
     spec["protocol"][1]["strain_increment"] = 0.005                  # a longer job: ~20 s
@@ -362,6 +363,8 @@ def test_a_job_whose_worker_was_killed_resumes_on_a_worker_already_running(tmp_p
         assert done["status"] == "successful", done["message"]
         assert done["attempts"] == 2
         _assert_same_as_uninterrupted(alice, job, tmp_path, spec)
+        # What the killed attempt left (its result folder, a half-saved checkpoint) is gone with it.
+        assert os.listdir(server.env["FIBREDEM_DATA_DIR"] + f"/jobs/{job}") == ["attempt-2"]
     finally:
         _stop_all(workers, server)
 

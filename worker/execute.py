@@ -326,7 +326,26 @@ def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
         return "superseded"
     if os.path.exists(checkpoint) and status in ("successful", "dismissed"):
         os.unlink(checkpoint)
+    _remove_what_lost_attempts_left(settings.job_dir(job_id), output_dir)
     return status
+
+
+def _remove_what_lost_attempts_left(job_dir, own_output_dir):
+    """Once an attempt's outcome is the job's: the result folders of the job's other attempts and the
+    temporaries (``.tmp-*``) of checkpoint saves that a worker was killed in. A job whose first
+    worker was killed (SIGKILL, an out-of-memory kill) kept that attempt's folder, and any
+    half-saved checkpoint, as long as the job (2026-12-25). A run still alive on a claim it lost
+    removes its own folder (``_leave_to_the_holder``), and a checkpoint save whose temporary goes
+    does not stop it (engine.runner's checkpoint saver)."""
+    for name in os.listdir(job_dir):
+        path = os.path.join(job_dir, name)
+        if name.startswith("attempt-") and path != own_output_dir:
+            shutil.rmtree(path, ignore_errors=True)
+        elif name.startswith(".tmp-"):
+            try:
+                os.unlink(path)
+            except FileNotFoundError:
+                pass
 
 
 # Where the catalog cannot be reached (service.catalog.UNREACHABLE: a database restarting, a
