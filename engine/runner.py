@@ -52,6 +52,8 @@ def make_simulation(spec: Spec, activity=None, max_simulated_time_s=None, max_sp
     sim = Simulation(scene, dt=None if n.dt == "auto" else n.dt, safety_factor=n.safety_factor, skin=n.skin,
                      max_overlap_ratio=n.max_overlap_ratio)
     check_stage_times(spec.protocol, sim.dt, max_simulated_time_s)
+    for advice in time_step_advice(spec, sim):
+        say(f"advice: {advice}")
     if scene.initial_state is not None:
         sim.load_state(scene.initial_state, same_dt=False)
     variants = [None]
@@ -73,6 +75,25 @@ FIRST_RUN_BRIEF = "a first run on this machine: its kernels compile as they are 
 #: What a run's set-up says when the step's kernels are not in numba's cache for this machine.
 COMPILING = ("compiling the kernels: a first run on this machine takes minutes more "
              "(`fibredem compile` does it ahead of time)")
+
+
+#: A given dt below this fraction of the stable step is said (advice: the run is accepted). The
+#: thesis' 2e-9 s is 0.27 of its network's 7.3e-9 s; 2e-9 s kept under mass_scaling 1e4, whose
+#: point is a larger step, is 0.0027 of it and takes 180 times the steps of dt = auto.
+SMALL_DT_FRACTION = 0.01
+
+
+def time_step_advice(spec, sim):
+    """A given dt far below the stable step, which ``Spec.advisories`` cannot see (the stable step is
+    known once the simulation is set up): a deposit, which runs until it settles, runs to its step
+    caps instead, and a relaxation to its own. It was accepted without a word down to 1e-300 s
+    (2026-12-25). Advice, not a refusal: a small step is slow, not wrong."""
+    if spec.numerics.dt == "auto" or sim.dt >= SMALL_DT_FRACTION * sim.critical_dt:
+        return []
+    auto = spec.numerics.safety_factor * sim.critical_dt
+    return [f"numerics.dt = {sim.dt:.3g} s is {sim.dt / sim.critical_dt:.3g} of the stable step "
+            f"{sim.critical_dt:.3g} s (set by {sim.critical_dt_limit}): the run takes {auto / sim.dt:.3g} "
+            f"times the steps of dt = auto ({auto:.3g} s) for the same simulated time"]
 
 
 def _silent(message):
@@ -211,7 +232,7 @@ def summary_of(spec, scene, sim, runner, status, reason, wall_clock_s):
         "numerics_preset": spec.numerics.preset,
         "numerics_preset_measured": PRESETS[spec.numerics.preset]["measured"] if spec.numerics.preset else None,
         "mass_scaling": spec.numerics.mass_scaling,
-        "advisories": spec.advisories(),
+        "advisories": spec.advisories() + time_step_advice(spec, sim),
         # The thread count the run was given, and with adaptive_threads the switches it made (from, to).
         "numba_threads": runner.adaptive_threads.most if runner.adaptive_threads else numba.get_num_threads(),
         "adaptive_threads": runner.adaptive_threads is not None,

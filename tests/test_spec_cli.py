@@ -622,3 +622,27 @@ def test_a_plot_the_disk_refuses_leaves_the_run_and_its_result_file_as_they_are(
     assert (f"cannot write {tmp_path}/cantilever_pressure.png: No space left on device: the result file is "
             "written; `fibredem plot cantilever.h5` draws the plots from it") in said, said
     assert plt.get_fignums() == []
+
+
+def test_a_given_dt_far_below_the_stable_step_is_said_before_the_run_and_kept_in_its_summary(tmp_path):
+    """The cantilever's stable step is 4.0e-9 s (its bonds' chain modes). A given dt of 1e-12 s is
+    0.00025 of it: accepted as before, and now said as the run starts and kept in the summary's
+    advisories (engine.runner.time_step_advice), with the factor of steps against dt = auto (0.5 x
+    stable: 2.0e-9 / 1e-12 = 2,000). The same example's dt = auto and a given dt of 0.3 x stable
+    have no such advice."""
+    from engine.runner import SMALL_DT_FRACTION, run_spec
+
+    document = json.loads((ROOT / "examples" / "cantilever.json").read_text())
+    document["protocol"][0]["steps"] = 2_000
+    said = {}
+    for name, dt in (("auto", "auto"), ("0.3 x stable", 0.3 * 3.9968e-9), ("1e-12", 1e-12)):
+        spec = Spec.model_validate({**document, "numerics": {"dt": dt}})
+        messages = []
+        summary = run_spec(spec, activity=messages.append).summary
+        said[name] = ([m for m in messages if m.startswith("advice: numerics.dt")], summary["advisories"])
+    assert said["auto"] == said["0.3 x stable"] == ([], [])
+    (line,), (advice,) = said["1e-12"]
+    assert line == "advice: " + advice
+    assert advice.startswith("numerics.dt = 1e-12 s is 0.00025 of the stable step 4e-09 s (set by bonds "
+                             "(chain modes)): the run takes 2e+03 times the steps of dt = auto (2e-09 s)"), advice
+    assert 1e-12 / 3.9968e-9 < SMALL_DT_FRACTION < 0.3
