@@ -296,8 +296,12 @@ def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
         # "internal error: OSError(28, ...)" and the HDF5 library's message, 2026-12-25).
         message = (f"the server could not write the run's {os.path.basename(err.path)}: {err.reason}; "
                    "its operator can free space and the job be submitted again")
+        if not reach(lambda: _finish(catalog, job_id, attempt, "failed", message)):
+            # Claimed again meanwhile, and the holder may have ended the job and removed this
+            # attempt's folder (_remove_what_lost_attempts_left), which is why the write failed.
+            reach(lambda: _leave_to_the_holder(catalog, job_id, output_dir, checkpoint))
+            return "superseded"
         log.error("job %s: %s", job_id, err)
-        reach(lambda: _finish(catalog, job_id, attempt, "failed", message))
         return "failed"
     except Exception as err:    # a bug must not leave the job 'running' forever
         # The job's owner reads its message over the API: the traceback, which named the server's
