@@ -145,10 +145,11 @@ class _TooLarge(Exception):
     pass
 
 
-def request_fingerprint(spec_json, tags):
-    """SHA-256 (hex) of what a POST /jobs asks for: the spec after defaults (``spec_json``, a dict) and
-    its tags in order. Two bodies that differ only in spelling a default out are the same request."""
-    text = json.dumps({"spec": spec_json, "tags": list(tags)}, sort_keys=True, separators=(",", ":"))
+def request_fingerprint(**request):
+    """SHA-256 (hex) of what a POST asks for, its parts named: for /jobs the spec after defaults
+    (``spec``, a dict) and its ``tags`` in order, so that two bodies that differ only in spelling a
+    default out are the same request; for /sweeps its ``base``, ``parameters`` and ``tags`` as sent."""
+    text = json.dumps(request, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -310,7 +311,7 @@ def create_app(settings: Settings | None = None, dispatcher=None):
                idempotency_key: str | None = Header(None, max_length=200)):
         check_limits(body.spec)
         spec_json = json.loads(body.spec.model_dump_json())
-        request_sha256 = request_fingerprint(spec_json, body.tags) if idempotency_key else None
+        request_sha256 = request_fingerprint(spec=spec_json, tags=list(body.tags)) if idempotency_key else None
 
         def with_key(s):
             return s.scalar(select(Job).where(Job.owner_id == owner.id, Job.idempotency_key == idempotency_key))
@@ -539,8 +540,24 @@ def create_app(settings: Settings | None = None, dispatcher=None):
                 job.updated = now()
             return status_document(job)
 
+    def sweep_document(sw, job_ids):
+        return {"sweepID": sw.id, "jobs": job_ids}
+
+    def replay_sweep(s, existing, idempotency_key, request_sha256):
+        """A sweep's key sent again: as ``replay`` for a job, its sweep and jobs (200; the jobs in its
+        table's order, GET /sweeps/{id}), or a 422 for a key first sent with another request."""
+        if existing.request_sha256 != request_sha256:
+            raise HTTPException(422, [{"loc": ["header", "idempotency-key"], "input": idempotency_key,
+                                       "msg": f"already used for sweep {existing.id}, which was submitted with "
+                                              "another base, other parameters or other tags: a new sweep needs "
+                                              "a new key"}])
+        ids = list(s.scalars(select(Job.id).where(Job.sweep_id == existing.id).order_by(Job.created, Job.id)))
+        return JSONResponse(sweep_document(existing, ids), status_code=200,
+                            headers={"Location": f"/sweeps/{existing.id}"})
+
     @app.post("/sweeps", status_code=201)
-    def sweep(body: SweepRequest, owner=Depends(user)):
+    def sweep(body: SweepRequest, owner=Depends(user),
+              idempotency_key: str | None = Header(None, max_length=200)):
         names = list(body.parameters)
         for n in names:
             if not body.parameters[n]:
@@ -570,20 +587,26 @@ def create_app(settings: Settings | None = None, dispatcher=None):
                                           for e in field_errors(err.errors(include_url=False), document)])
             check_limits(spec, where="base", combination=dict(zip(names, values)))
             specs.append((spec, dict(zip(names, values))))
+        # A client that lost the answer to its POST (a timeout, a dropped connection) and sent it again
+        # made the whole sweep twice; with a key it gets the first one back.
+        request_sha256 = request_fingerprint(base=body.base, parameters=body.parameters,
+                                             tags=list(body.tags)) if idempotency_key else None
         with catalog.session() as s, s.begin():
-            lock_user(s, owner.id)
+            lock_user(s, owner.id)       # (also orders a key sent twice at once: the second finds the first)
+            if idempotency_key and (existing := s.scalar(select(Sweep).where(
+                    Sweep.owner_id == owner.id, Sweep.idempotency_key == idempotency_key))) is not None:
+                return replay_sweep(s, existing, idempotency_key, request_sha256)
             check_quota(s, owner, adding=len(specs))
-            sw = Sweep(owner_id=owner.id, parameters=body.parameters)
+            sw = Sweep(owner_id=owner.id, parameters=body.parameters, idempotency_key=idempotency_key,
+                       request_sha256=request_sha256)
             s.add(sw)
             s.flush()
             jobs = [new_job(s, owner, spec, body.tags, sweep_id=sw.id, sweep_values=values)
                     for spec, values in specs]
             s.flush()
-            ids = [j.id for j in jobs]
-            sweep_id = sw.id
-        queue(ids, sweep_id)
-        return JSONResponse({"sweepID": sweep_id, "jobs": ids}, status_code=201,
-                            headers={"Location": f"/sweeps/{sweep_id}"})
+            doc = sweep_document(sw, [j.id for j in jobs])
+        queue(doc["jobs"], doc["sweepID"])
+        return JSONResponse(doc, status_code=201, headers={"Location": f"/sweeps/{doc['sweepID']}"})
 
     @app.get("/sweeps/{sweep_id}")
     def sweep_table(sweep_id: str, owner=Depends(user)):

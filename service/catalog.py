@@ -8,7 +8,7 @@ import sqlite3
 import time
 import uuid
 
-from sqlalchemy import (JSON, Boolean, DateTime, Float, ForeignKey, Integer, String, Text, TypeDecorator,
+from sqlalchemy import (JSON, Boolean, DateTime, Float, ForeignKey, Index, Integer, String, Text, TypeDecorator,
                         UniqueConstraint, create_engine, event, inspect, select, text, update)
 from sqlalchemy.exc import IntegrityError, InterfaceError, OperationalError
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship, sessionmaker
@@ -92,10 +92,15 @@ class User(Base):
 
 class Sweep(Base):
     __tablename__ = "sweeps"
+    # An index, not a table constraint: upgrade_schema makes it on a catalog made before the key.
+    __table_args__ = (Index("ix_sweeps_owner_idempotency_key", "owner_id", "idempotency_key", unique=True),)
     id: Mapped[str] = mapped_column(String(32), primary_key=True, default=lambda: uuid.uuid4().hex)
     owner_id: Mapped[int] = mapped_column(ForeignKey("users.id"), index=True)
     parameters: Mapped[dict] = mapped_column(JSON)
     created: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=now)
+    idempotency_key: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    #: SHA-256 of the request the key was first sent with (service.app.request_fingerprint).
+    request_sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
 
 
 class Job(Base):

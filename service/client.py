@@ -132,9 +132,10 @@ class Client:
     def cancel(self, job_id):
         return self._check(self.http.delete(f"/jobs/{job_id}")).json()
 
-    def sweep(self, base, parameters, tags=()):
+    def sweep(self, base, parameters, tags=(), idempotency_key=None):
+        headers = {"Idempotency-Key": idempotency_key} if idempotency_key else {}
         return self._check(self.http.post("/sweeps", json={"base": base, "parameters": parameters,
-                                                            "tags": list(tags)})).json()
+                                                            "tags": list(tags)}, headers=headers)).json()
 
     def sweep_table(self, sweep_id):
         return self._check(self.http.get(f"/sweeps/{sweep_id}")).json()

@@ -209,7 +209,9 @@ def test_celery_end_to_end_submit_progress_results_query_cancel_sweep(celery_ser
         assert json.loads(f["summary"].attrs["json"])["settled_svf"] == results["summary"]["settled_svf"]
 
     # A sweep over friction makes two jobs; its table holds their metrics.
-    sweep = alice.sweep(FAST, {"material.friction": [0.1, 0.5]})
+    sweep = alice.sweep(FAST, {"material.friction": [0.1, 0.5]}, idempotency_key="friction")
+    assert alice.sweep(FAST, {"material.friction": [0.1, 0.5]}, idempotency_key="friction")["sweepID"] == \
+        sweep["sweepID"]                                            # sent again: the same sweep
     for job_id in sweep["jobs"]:
         assert alice.wait(job_id, poll_s=0.3, timeout_s=300)["status"] == "successful"
     table = alice.sweep_table(sweep["sweepID"])
@@ -1503,6 +1505,63 @@ def test_submissions_arriving_together_never_take_a_user_above_the_quota(databas
         assert listed["total"] == 4, answers
         for job in listed["jobs"]:
             assert client.delete(f"/jobs/{job['jobID']}", headers=h).status_code == 200
+    app.state.catalog.engine.dispose()
+
+
+def test_a_sweep_sent_again_with_its_idempotency_key_is_answered_with_the_first_one(database_url, tmp_path):
+    """POST /sweeps took no Idempotency-Key: a client that lost the answer and sent it again made the
+    whole sweep twice (2026-12-25). With a key, the same request again answers the first sweep and
+    its jobs (200), another request with that key is a 422 at the header, and four sent at once make
+    one sweep. A catalog made before the key gets its columns and unique index when it is opened."""
+    import threading
+
+    import sqlalchemy as sa
+
+    from service.catalog import Base
+
+    old = sa.create_engine(database_url)
+    Base.metadata.create_all(old)
+    with old.begin() as conn:
+        conn.execute(sa.text("DROP INDEX ix_sweeps_owner_idempotency_key"))
+        for name in ("idempotency_key", "request_sha256"):
+            conn.execute(sa.text(f"ALTER TABLE sweeps DROP COLUMN {name}"))
+    old.dispose()
+    app = create_app(Settings(data_dir=str(tmp_path / "data"), database_url=database_url, broker_url="",
+                              max_queued_per_user=50))
+    upgraded = sa.inspect(app.state.catalog.engine)
+    assert {"idempotency_key", "request_sha256"} <= {c["name"] for c in upgraded.get_columns("sweeps")}
+    assert any(i["unique"] and i["column_names"] == ["owner_id", "idempotency_key"]
+               for i in upgraded.get_indexes("sweeps"))
+    h = _auth(app.state.catalog.add_user("alice"))
+    client = TestClient(app)
+    body = {"base": FAST, "parameters": {"seed": [1, 2]}, "tags": ["s"]}
+    first = client.post("/sweeps", json=body, headers={**h, "Idempotency-Key": "k"})
+    assert first.status_code == 201, first.text
+    again = client.post("/sweeps", json=body, headers={**h, "Idempotency-Key": "k"})
+    assert again.status_code == 200 and again.headers["location"] == f"/sweeps/{first.json()['sweepID']}"
+    assert again.json()["sweepID"] == first.json()["sweepID"]
+    assert sorted(again.json()["jobs"]) == sorted(first.json()["jobs"])
+    for other in ({**body, "parameters": {"seed": [1, 3]}}, {**body, "tags": []}, {**body, "base": {**FAST, "seed": 9}}):
+        r = client.post("/sweeps", json=other, headers={**h, "Idempotency-Key": "k"})
+        assert r.status_code == 422, r.text
+        (detail,) = r.json()["detail"]
+        assert detail["loc"] == ["header", "idempotency-key"]
+        assert f"already used for sweep {first.json()['sweepID']}" in detail["msg"]
+    assert client.post("/sweeps", json=body, headers=h).status_code == 201       # no key: a new sweep
+    answers, start = [], threading.Barrier(4)
+
+    def send():
+        start.wait()
+        r = client.post("/sweeps", json=body, headers={**h, "Idempotency-Key": "at-once"})
+        answers.append((r.status_code, r.json().get("sweepID")))
+    threads = [threading.Thread(target=send) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert sorted(code for code, _ in answers) == [200, 200, 200, 201], answers
+    assert len({sweep for _, sweep in answers}) == 1
+    assert client.get("/jobs", headers=h).json()["total"] == 6
     app.state.catalog.engine.dispose()
 
 
