@@ -669,10 +669,35 @@ def test_a_job_whose_result_the_disk_refuses_fails_saying_why_and_leaves_no_part
     with app.state.catalog.session() as s:
         row = s.get(Job, job)
         assert row.status == "failed" and row.result_path is None
-        assert row.message == ("the server could not write the run's result.h5: No space left on device; its "
-                               "operator can free space and the job be submitted again"), row.message
+        assert row.message == ("the server could not write the run's result.h5: No space left on device; the "
+                               "job's checkpoint on the server holds the run up to its last save, and the job "
+                               "can be submitted again once there is space"), row.message
     assert os.listdir(attempt_dir(settings, job, 1)) == []
     assert os.path.exists(os.path.join(settings.job_dir(job), "checkpoint.h5"))
+
+
+def test_a_job_that_fails_keeps_its_result_and_not_its_checkpoint(tmp_path):
+    """A job stopped by the stability guard in its compression (numerics.max_overlap_ratio 0.02: a
+    contact overlap of 0.0219 x radius at step 708,365), after its deposit's checkpoint: it fails with
+    what it computed in its result file, and no job runs again once ended. It kept its checkpoint
+    too, the size of its whole state, for as long as the job was kept (2026-12-25); it is removed."""
+    from service.catalog import Job
+    from worker.execute import execute_job
+
+    settings = Settings(data_dir=str(tmp_path / "data"), database_url="sqlite:///" + str(tmp_path / "c.db"),
+                        auth=False)
+    app = create_app(settings)
+    spec = json.loads(json.dumps(STAGED))
+    spec.setdefault("numerics", {})["max_overlap_ratio"] = 0.02
+    job = TestClient(app).post("/jobs", json={"spec": spec}).json()["jobID"]
+    assert execute_job(job, settings, app.state.catalog) == "failed"
+    with app.state.catalog.session() as s:
+        row = s.get(Job, job)
+        assert row.message.startswith("stability guard tripped at step"), row.message
+    with h5py.File(row.result_path) as f:
+        summary = json.loads(f["summary"].attrs["json"])
+    assert summary["status"] == "failed" and [st["kind"] for st in summary["stages"]] == ["deposit", "compress"]
+    assert os.listdir(settings.job_dir(job)) == ["attempt-1"]
 
 
 def test_a_job_stopped_by_a_bug_tells_its_owner_what_and_keeps_the_traceback_in_the_log(tmp_path, monkeypatch):

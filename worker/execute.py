@@ -295,7 +295,8 @@ def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
         # The server's disk, not the spec and not a bug: said as such, without a traceback (it was
         # "internal error: OSError(28, ...)" and the HDF5 library's message, 2026-12-25).
         message = (f"the server could not write the run's {os.path.basename(err.path)}: {err.reason}; "
-                   "its operator can free space and the job be submitted again")
+                   "the job's checkpoint on the server holds the run up to its last save, and the job can "
+                   "be submitted again once there is space")
         if not reach(lambda: _finish(catalog, job_id, attempt, "failed", message)):
             # Claimed again meanwhile, and the holder may have ended the job and removed this
             # attempt's folder (_remove_what_lost_attempts_left), which is why the write failed.
@@ -328,7 +329,10 @@ def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
     if not reach(lambda: _finish(catalog, job_id, attempt, status, message, output, summary)):
         reach(lambda: _leave_to_the_holder(catalog, job_id, output_dir, checkpoint))
         return "superseded"
-    if os.path.exists(checkpoint) and status in ("successful", "dismissed"):
+    # Every ended job's result file holds what its run computed, a failed one's too, and no job runs
+    # again once ended: a failed job kept its checkpoint, the size of its whole state, as long as it
+    # was kept (2026-12-25). (A result file the disk refused keeps it: OutputWriteError above.)
+    if os.path.exists(checkpoint):
         os.unlink(checkpoint)
     _remove_what_lost_attempts_left(settings.job_dir(job_id), output_dir)
     return status
