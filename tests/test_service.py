@@ -1444,6 +1444,24 @@ def test_quota_idempotency_and_ownership(api):
         assert r.status_code == 410 and "result file is gone from the server" in r.json()["detail"], (path, r.text)
 
 
+def _at_once(*calls):
+    """Each call in a thread of its own, all let go together (a barrier): their answers, in the order
+    they came back."""
+    import threading
+
+    answers, start = [], threading.Barrier(len(calls))
+
+    def run(call):
+        start.wait()
+        answers.append(call())
+    threads = [threading.Thread(target=run, args=(call,)) for call in calls]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return answers
+
+
 def test_a_key_sent_again_with_another_request_is_a_422_and_sent_at_once_makes_one_job(database_url, tmp_path):
     """An Idempotency-Key sent again with another spec or other tags answered with the first job as if
     it were that request (2026-12-25); it is a 422 at the header naming that job
@@ -1451,8 +1469,6 @@ def test_a_key_sent_again_with_another_request_is_a_422_and_sent_at_once_makes_o
     its defaults written out is the same request. A job submitted before requests were kept (no
     request_sha256) is answered as before. The same key sent by eight clients at once makes one job,
     and each gets it: the unique owner and key refused the later inserts, which answered 500."""
-    import threading
-
     from service.catalog import Job
     from engine.spec import Spec
 
@@ -1482,17 +1498,10 @@ def test_a_key_sent_again_with_another_request_is_a_422_and_sent_at_once_makes_o
     assert client.get("/jobs", headers=h).json()["total"] == 1
 
     for round_ in range(3):
-        key, answers, start = f"at-once-{round_}", [], threading.Barrier(8)
-
-        def send():
-            start.wait()
+        def send(key=f"at-once-{round_}"):
             r = client.post("/jobs", json={"spec": FAST}, headers={**h, "Idempotency-Key": key})
-            answers.append((r.status_code, r.json().get("jobID")))
-        threads = [threading.Thread(target=send) for _ in range(8)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
+            return r.status_code, r.json().get("jobID")
+        answers = _at_once(*[send] * 8)
         assert sorted(code for code, _ in answers) == [200] * 7 + [201], answers
         assert len({j for _, j in answers}) == 1
     assert client.get("/jobs", headers=h).json()["total"] == 4
@@ -1506,24 +1515,15 @@ def test_submissions_arriving_together_never_take_a_user_above_the_quota(databas
     user's row (service.catalog.lock_user). Six jobs and two sweeps of two, at once, under a quota
     of 4: exactly 4 jobs are taken (the singles fill what the sweeps leave), and every other
     request is a 429."""
-    import threading
-
     app = create_app(Settings(data_dir=str(tmp_path / "data"), database_url=database_url, broker_url="",
                               max_queued_per_user=4))
     h = _auth(app.state.catalog.add_user("alice"))
     client = TestClient(app)
+    def send(path, body, size):
+        return lambda: (client.post(path, json=body, headers=h).status_code, size)
     for round_ in range(2):
-        answers, start = [], threading.Barrier(8)
-
-        def send(path, body, size):
-            start.wait()
-            answers.append((client.post(path, json=body, headers=h).status_code, size))
-        requests = [("/jobs", {"spec": FAST}, 1)] * 6 + [("/sweeps", {"base": FAST, "parameters": {"seed": [1, 2]}}, 2)] * 2
-        threads = [threading.Thread(target=send, args=r) for r in requests]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
+        answers = _at_once(*[send("/jobs", {"spec": FAST}, 1)] * 6,
+                           *[send("/sweeps", {"base": FAST, "parameters": {"seed": [1, 2]}}, 2)] * 2)
         assert sorted({code for code, _ in answers}) == [201, 429], answers
         assert sum(size for code, size in answers if code == 201) == 4, answers
         listed = client.get("/jobs", headers=h, params={"status": "accepted"}).json()
@@ -1538,8 +1538,6 @@ def test_a_sweep_sent_again_with_its_idempotency_key_is_answered_with_the_first_
     whole sweep twice (2026-12-25). With a key, the same request again answers the first sweep and
     its jobs (200), another request with that key is a 422 at the header, and four sent at once make
     one sweep. A catalog made before the key gets its columns and unique index when it is opened."""
-    import threading
-
     import sqlalchemy as sa
 
     from service.catalog import Base
@@ -1573,17 +1571,10 @@ def test_a_sweep_sent_again_with_its_idempotency_key_is_answered_with_the_first_
         assert detail["loc"] == ["header", "idempotency-key"]
         assert f"already used for sweep {first.json()['sweepID']}" in detail["msg"]
     assert client.post("/sweeps", json=body, headers=h).status_code == 201       # no key: a new sweep
-    answers, start = [], threading.Barrier(4)
-
     def send():
-        start.wait()
         r = client.post("/sweeps", json=body, headers={**h, "Idempotency-Key": "at-once"})
-        answers.append((r.status_code, r.json().get("sweepID")))
-    threads = [threading.Thread(target=send) for _ in range(4)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+        return r.status_code, r.json().get("sweepID")
+    answers = _at_once(*[send] * 4)
     assert sorted(code for code, _ in answers) == [200, 200, 200, 201], answers
     assert len({sweep for _, sweep in answers}) == 1
     assert client.get("/jobs", headers=h).json()["total"] == 6
@@ -1594,24 +1585,13 @@ def test_requests_arriving_together_at_a_new_unauthenticated_server_all_act_as_i
                                                                                               tmp_path):
     """An unauthenticated loopback server (``fibredem demo``'s) makes its user at its first request;
     eight arriving together all made it, and all but one answered 500 (2026-12-25)."""
-    import threading
-
     import sqlalchemy as sa
 
     from service.catalog import User
 
     app = create_app(Settings(data_dir=str(tmp_path / "data"), database_url=database_url, broker_url="", auth=False))
-    client, codes, start = TestClient(app), [], threading.Barrier(8)
-
-    def send():
-        start.wait()
-        codes.append(client.get("/jobs").status_code)
-    threads = [threading.Thread(target=send) for _ in range(8)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    assert codes == [200] * 8
+    client = TestClient(app)
+    assert _at_once(*[lambda: client.get("/jobs").status_code] * 8) == [200] * 8
     with app.state.catalog.session() as s:
         assert len(s.scalars(sa.select(User)).all()) == 1
     app.state.catalog.engine.dispose()
