@@ -154,7 +154,7 @@ def _earlier_progress(path, spec):
     return earlier_progress(json.loads(spec.model_dump_json()), earlier_spec, summary.get("stages"))
 
 
-def _make_folder_of(path):
+def make_folder_of(path):
     """None once the folder of ``path`` exists and this user can write to it, else what is wrong."""
     folder = os.path.dirname(os.path.abspath(path))
     try:
@@ -217,7 +217,7 @@ def _run(args):
             print(f"resuming from the checkpoint {checkpoint}", file=sys.stderr)
     # The folders are made now: a run must not find out at its end, hours on, that it cannot write.
     for option, path in (("-o", args.output), ("--checkpoint", checkpoint)):
-        problem = path and _make_folder_of(path)
+        problem = path and make_folder_of(path)
         if problem:
             print(f"{option}: {problem}", file=sys.stderr)
             return 2

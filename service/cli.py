@@ -103,7 +103,7 @@ def _progress_printer():
 
 
 def _submit(args):
-    from engine.cli import EXIT_NOT_SAVED
+    from engine.cli import EXIT_NOT_SAVED, make_folder_of
 
     from .client import Client
 
@@ -115,6 +115,11 @@ def _submit(args):
         return 2
     except (OSError, ValueError) as err:        # a folder, no permission, not UTF-8, not JSON
         print(f"{args.spec}: cannot read it as a JSON spec ({err})", file=sys.stderr)
+        return 2
+    # As `fibredem run` does: a wait of hours must not end in finding that -o cannot be written.
+    problem = args.output and make_folder_of(args.output)
+    if problem:
+        print(f"-o: {problem}", file=sys.stderr)
         return 2
     client = Client(args.server, token=args.token)
     doc = client.submit(spec, tags=args.tag or [], idempotency_key=args.idempotency_key)

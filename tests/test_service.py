@@ -1225,7 +1225,8 @@ def test_a_job_s_times_are_utc_with_their_offset_and_filter_by_any_offset(api):
 def test_fibredem_submit_says_what_the_server_refused_and_that_it_is_not_there(tmp_path):
     """``fibredem submit`` printed a traceback for a 422 (with the raw JSON body), for a server that is
     not running and for a missing spec file. Now: one line per refused field, placed as the API places
-    it; one line naming the server it could not reach; exit status 2 each time."""
+    it; one line naming the server it could not reach; exit status 2 each time. An -o whose folder
+    cannot be made is refused the same way before anything is submitted."""
     def submit(*args, env=None):
         return subprocess.run([sys.executable, "-m", "service.cli", "submit", *args], env=env, cwd=ROOT,
                               capture_output=True, text=True)
@@ -1242,8 +1243,15 @@ def test_fibredem_submit_says_what_the_server_refused_and_that_it_is_not_there(t
     try:
         r = submit(str(tmp_path / "bad.json"), "--server", server.url, "--token", server.token, env=server.env)
         not_json = submit(str(tmp_path / "nan.json"), "--server", server.url, "--token", server.token, env=server.env)
+        # An -o that cannot be written is refused before the job is submitted, not after its wait.
+        unwritable = tmp_path / "good.json" / "out.h5"
+        no_folder = submit(str(tmp_path / "good.json"), "--wait", "-o", str(unwritable), "--server", server.url,
+                           "--token", server.token, env=server.env)
+        submitted = server.client().query()["total"]
     finally:
         server.stop()
+    assert no_folder.returncode == 2 and submitted == 0, no_folder.stderr
+    assert no_folder.stderr.strip() == f"-o: cannot make the folder {unwritable.parent}: File exists"
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
     assert r.stderr.splitlines() == ["fibredem: POST /jobs: 422",
                                      "body.spec.network.fibres.count: Input should be greater than or equal to 1 (got 0)",
