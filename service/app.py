@@ -538,7 +538,53 @@ def create_app(settings: Settings | None = None, dispatcher=None):
             else:
                 job.status = "dismissed"
                 job.updated = now()
+                if resumable:       # a failed job's kept checkpoint: its owner will not resume it now
+                    try:
+                        os.unlink(os.path.join(settings.job_dir(job.id), "checkpoint.h5"))
+                    except FileNotFoundError:
+                        pass
             return status_document(job)
+
+    @app.post("/jobs/{job_id}/resume")
+    def resume(job_id: str, owner=Depends(user)):
+        """A failed job whose checkpoint the server kept (its result file was refused by a full disk,
+        or its worker failed on an internal error) queued again: a worker resumes it from that
+        checkpoint and writes its result. Such a job's message told its owner the checkpoint was
+        there, and nothing could use it but an operator by hand (2026-12-25)."""
+        with catalog.session() as s, s.begin():
+            lock_user(s, owner.id)
+            job = own_job(s, job_id, owner)
+            checkpoint = os.path.join(settings.job_dir(job.id), "checkpoint.h5")
+            if job.status != "failed":
+                raise HTTPException(409, f"job {job_id} is {job.status}: only a failed job can be resumed")
+            if not os.path.exists(checkpoint):
+                raise HTTPException(409, f"job {job_id} failed with no checkpoint kept on the server, so "
+                                         "there is nothing to resume from: submit its spec again")
+            check_quota(s, owner)
+            before = {"message": job.message, "finished": job.finished, "cancel_requested": job.cancel_requested}
+            job.status = "accepted"
+            job.cancel_requested = False    # (asked before it failed: resuming is the owner's later word)
+            job.attempts -= 1       # the attempt ended with its run whole: not a lost one (as a suspension)
+            job.message = "resumed by its owner: a worker resumes it from its checkpoint"
+            job.finished = None
+            job.updated = now()
+        try:
+            app.state.dispatch(job_id)
+        except Exception as err:
+            # As a submission the queue refused: nothing stays queued that will not run.
+            with catalog.session() as s, s.begin():
+                job = s.get(Job, job_id, with_for_update=True)
+                if job is not None and job.status == "accepted":
+                    job.status = "failed"
+                    job.attempts += 1
+                    job.message, job.finished = before["message"], before["finished"]
+                    job.cancel_requested = before["cancel_requested"]
+                    job.updated = now()
+            raise HTTPException(503, f"the job queue cannot be reached ({type(err).__name__}: {first_line(err)}); "
+                                     "the job stays failed with its checkpoint: resume it later",
+                                headers={"Retry-After": "30"})
+        with catalog.session() as s:
+            return status_document(s.get(Job, job_id))
 
     def sweep_document(sw, job_ids):
         return {"sweepID": sw.id, "jobs": job_ids}

@@ -132,6 +132,10 @@ class Client:
     def cancel(self, job_id):
         return self._check(self.http.delete(f"/jobs/{job_id}")).json()
 
+    def resume(self, job_id):
+        """Queue a failed job again from the checkpoint the server kept (POST /jobs/{id}/resume)."""
+        return self._check(self.http.post(f"/jobs/{job_id}/resume")).json()
+
     def sweep(self, base, parameters, tags=(), idempotency_key=None):
         headers = {"Idempotency-Key": idempotency_key} if idempotency_key else {}
         return self._check(self.http.post("/sweeps", json={"base": base, "parameters": parameters,

@@ -669,11 +669,166 @@ def test_a_job_whose_result_the_disk_refuses_fails_saying_why_and_leaves_no_part
     with app.state.catalog.session() as s:
         row = s.get(Job, job)
         assert row.status == "failed" and row.result_path is None
-        assert row.message == ("the server could not write the run's result.h5: No space left on device; the "
-                               "job's checkpoint on the server holds the run up to its last save, and the job "
-                               "can be submitted again once there is space"), row.message
+        assert row.message.startswith("the server could not write the run's result.h5: No space left on "
+                                      "device; the job's checkpoint on the server holds the run"), row.message
     assert os.listdir(attempt_dir(settings, job, 1)) == []
     assert os.path.exists(os.path.join(settings.job_dir(job), "checkpoint.h5"))
+
+
+def test_a_job_whose_result_the_disk_refused_resumes_from_its_checkpoint_once_there_is_space(tmp_path,
+                                                                                            monkeypatch):
+    """A job whose result file the disk refused (ENOSPC) kept its checkpoint, and its message said so,
+    but nothing could use it: the owner could only submit the spec again and compute it all again
+    (2026-12-25). POST /jobs/{id}/resume queues it again; a worker resumes it from the checkpoint,
+    which holds the run's end, computes no step again, and writes that state as its result (that a
+    resumed run ends bitwise as an uninterrupted one: test_determinism). The endpoint refuses
+    (409, saying why) a job that has not failed and a failed job with no checkpoint, and a job of
+    another user does not exist for it (404)."""
+    import errno
+
+    import engine.results
+    from engine.results import read_state
+    from service.catalog import Job
+    from worker.execute import attempt_dir, execute_job
+
+    real = engine.results._write_hdf5
+
+    def disk_full_at_the_result(tmp, fill):
+        if os.path.basename(os.path.dirname(tmp)) == "attempt-1":      # the result, not the checkpoint
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real(tmp, fill)
+    monkeypatch.setattr(engine.results, "_write_hdf5", disk_full_at_the_result)
+    settings = Settings(data_dir=str(tmp_path / "data"), database_url="sqlite:///" + str(tmp_path / "c.db"),
+                        auth=False)
+    app = create_app(settings)
+    client = TestClient(app)
+    job = client.post("/jobs", json={"spec": FAST}).json()["jobID"]
+    answer = client.post(f"/jobs/{job}/resume")
+    assert answer.status_code == 409 and answer.json()["detail"] == (
+        f"job {job} is accepted: only a failed job can be resumed")
+    assert execute_job(job, settings, app.state.catalog) == "failed"
+    message = client.get(f"/jobs/{job}").json()["message"]
+    assert message == ("the server could not write the run's result.h5: No space left on device; the job's "
+                       "checkpoint on the server holds the run up to its last save: once there is space, "
+                       f"POST /jobs/{job}/resume resumes it from there and writes the result"), message
+
+    monkeypatch.undo()                                              # space again
+    loaded_at = []
+    load_checkpoint = engine.results.load_checkpoint
+
+    def load_and_note_the_step(path, spec, runner):
+        load_checkpoint(path, spec, runner)
+        loaded_at.append(runner.sim.step)
+    monkeypatch.setattr(engine.results, "load_checkpoint", load_and_note_the_step)
+    with h5py.File(os.path.join(settings.job_dir(job), "checkpoint.h5")) as f:
+        kept = read_state(f["state"])["particles/position"]
+    assert client.post("/jobs/nosuchjob/resume").status_code == 404
+    resumed = client.post(f"/jobs/{job}/resume")
+    assert resumed.status_code == 200, resumed.text
+    assert resumed.json()["status"] == "accepted"
+    assert resumed.json()["message"] == "resumed by its owner: a worker resumes it from its checkpoint"
+    again = client.post(f"/jobs/{job}/resume")
+    assert again.status_code == 409 and "is accepted" in again.json()["detail"]
+    assert execute_job(job, settings, app.state.catalog) == "successful"
+    with app.state.catalog.session() as s:
+        row = s.get(Job, job)
+        assert row.status == "successful" and row.attempts == 1 and row.finished is not None
+        assert row.result_path == os.path.join(attempt_dir(settings, job, 1), "result.h5")
+    assert loaded_at == [row.summary["steps"]]                      # resumed at the end: no step again
+    assert os.listdir(settings.job_dir(job)) == ["attempt-1"]        # the checkpoint went with the end
+    with h5py.File(row.result_path) as f:
+        assert np.array_equal(read_state(f["state"])["particles/position"], kept)
+
+    # A failed job with no checkpoint (every save refused too) has nothing to resume from.
+    job = client.post("/jobs", json={"spec": {**LONG, "protocol": [{"kind": "run", "steps": 1000}]}}).json()["jobID"]
+    monkeypatch.setattr(engine.results, "_write_hdf5",
+                        lambda tmp, fill: (_ for _ in ()).throw(OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))))
+    assert execute_job(job, settings, app.state.catalog) == "failed"
+    message = client.get(f"/jobs/{job}").json()["message"]
+    assert message.endswith("no checkpoint of the run could be saved either: the job can be submitted again "
+                            "once there is space"), message
+    answer = client.post(f"/jobs/{job}/resume")
+    assert answer.status_code == 409 and answer.json()["detail"] == (
+        f"job {job} failed with no checkpoint kept on the server, so there is nothing to resume from: "
+        "submit its spec again")
+
+
+def test_resuming_a_failed_job_counts_against_the_quota_and_a_refusing_queue_leaves_it_failed(tmp_path,
+                                                                                             monkeypatch):
+    """POST /jobs/{id}/resume puts a job back in the queue, so it counts against the owner's quota as
+    a submission does (429 at the quota); a queue that cannot take it (503) leaves it failed as it
+    was, with its checkpoint, to resume later; a cancel asked before it failed does not stop the run
+    resumed after; and DELETE of such a job removes its checkpoint, which nothing would use after
+    (it stayed as long as the job, 2026-12-25)."""
+    import errno
+
+    import engine.results
+    from service.catalog import Job
+    from worker.execute import execute_job
+
+    real = engine.results._write_hdf5
+
+    def disk_full_at_the_result(tmp, fill):
+        if os.path.basename(os.path.dirname(tmp)) == "attempt-1":
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real(tmp, fill)
+    monkeypatch.setattr(engine.results, "_write_hdf5", disk_full_at_the_result)
+    settings = Settings(data_dir=str(tmp_path / "data"), database_url="sqlite:///" + str(tmp_path / "c.db"),
+                        auth=False, max_queued_per_user=1)
+    app = create_app(settings)
+    client = TestClient(app)
+    short = {**LONG, "protocol": [{"kind": "run", "steps": 1000}]}
+    job = client.post("/jobs", json={"spec": short}).json()["jobID"]
+    assert execute_job(job, settings, app.state.catalog) == "failed"
+    checkpoint = os.path.join(settings.job_dir(job), "checkpoint.h5")
+    failed = client.get(f"/jobs/{job}").json()
+    assert os.path.exists(checkpoint)
+
+    other = client.post("/jobs", json={"spec": short}).json()["jobID"]     # the quota's one job
+    api = Client("http://testserver")
+    api.http = client                                                   # service.client over this app
+    with pytest.raises(FibredemError) as refused:
+        api.resume(job)
+    assert refused.value.status == 429 and refused.value.detail == "1 jobs queued or running; the quota is 1"
+    assert str(refused.value) == f"POST /jobs/{job}/resume: 429 1 jobs queued or running; the quota is 1"
+    assert client.delete(f"/jobs/{other}").json()["status"] == "dismissed"
+
+    def broker_down(job_id):
+        raise ConnectionError("Error 111 connecting to 127.0.0.1:6379. Connection refused.")
+    app.state.dispatch = broker_down
+    answer = client.post(f"/jobs/{job}/resume")
+    assert answer.status_code == 503 and answer.headers["Retry-After"] == "30"
+    assert answer.json()["detail"] == ("the job queue cannot be reached (ConnectionError: Error 111 connecting "
+                                       "to 127.0.0.1:6379. Connection refused.); the job stays failed with its "
+                                       "checkpoint: resume it later")
+    after = client.get(f"/jobs/{job}").json()
+    assert {k: after[k] for k in ("status", "message", "finished")} == \
+        {k: failed[k] for k in ("status", "message", "finished")}
+    with app.state.catalog.session() as s:
+        assert s.get(Job, job).attempts == 1
+    assert os.path.exists(checkpoint)
+
+    # A cancel asked while it ran, before it failed, does not stop the run its owner resumes later
+    # (a worker stops a run at its first report where the job has a cancel asked).
+    with app.state.catalog.session() as s, s.begin():
+        s.get(Job, job).cancel_requested = True
+    app.state.dispatch = lambda job_id: None
+    monkeypatch.undo()
+    assert client.post(f"/jobs/{job}/resume").status_code == 200
+    with app.state.catalog.session() as s:
+        assert s.get(Job, job).cancel_requested is False
+    assert execute_job(job, settings, app.state.catalog) == "successful"
+
+    monkeypatch.setattr(engine.results, "_write_hdf5", disk_full_at_the_result)
+    job = client.post("/jobs", json={"spec": short}).json()["jobID"]
+    assert execute_job(job, settings, app.state.catalog) == "failed"
+    checkpoint = os.path.join(settings.job_dir(job), "checkpoint.h5")
+    assert os.path.exists(checkpoint)
+    assert client.delete(f"/jobs/{job}").json()["status"] == "dismissed"
+    assert not os.path.exists(checkpoint)
+    answer = client.post(f"/jobs/{job}/resume")
+    assert answer.status_code == 409 and answer.json()["detail"] == (
+        f"job {job} is dismissed: only a failed job can be resumed")
 
 
 def test_a_job_that_fails_keeps_its_result_and_not_its_checkpoint(tmp_path):
@@ -721,9 +876,33 @@ def test_a_job_stopped_by_a_bug_tells_its_owner_what_and_keeps_the_traceback_in_
         execute_job(job, settings, app.state.catalog)
     document = client.get(f"/jobs/{job}").json()
     assert document["status"] == "failed"
-    assert document["message"] == "internal error: KeyError: 'stage_results' (the worker's log has its traceback)"
+    assert document["message"] == ("internal error: KeyError: 'stage_results' (the worker's log has its traceback); "
+                                   f"its checkpoint is kept, and POST /jobs/{job}/resume tries again from it")
     with app.state.catalog.session() as s:
         assert "Traceback" not in s.get(Job, job).message and ".py" not in s.get(Job, job).message
+
+
+def test_a_job_refused_by_the_engine_keeps_no_checkpoint_to_resume(tmp_path, monkeypatch):
+    """A ValueError out of the run (the engine refusing what the spec asks, after its first stage saved
+    a checkpoint: here raised where the run is summed up) fails the job, and the same run would fail
+    the same way: its checkpoint is removed, as any ended job's, where it stayed (2026-12-25), and
+    POST /jobs/{id}/resume says there is nothing to resume from."""
+    import engine.runner
+    from worker.execute import execute_job
+
+    def refusing_summary(*args, **kwargs):
+        raise ValueError("fibres.length: 0.2 m is longer than the box allows")
+    monkeypatch.setattr(engine.runner, "summary_of", refusing_summary)
+    settings = Settings(data_dir=str(tmp_path / "data"), database_url="sqlite:///" + str(tmp_path / "c.db"),
+                        auth=False)
+    app = create_app(settings)
+    client = TestClient(app)
+    job = client.post("/jobs", json={"spec": {**LONG, "protocol": [{"kind": "run", "steps": 1000}]}}).json()["jobID"]
+    assert execute_job(job, settings, app.state.catalog) == "failed"
+    assert client.get(f"/jobs/{job}").json()["message"] == (
+        "ValueError: fibres.length: 0.2 m is longer than the box allows")
+    assert not os.path.exists(os.path.join(settings.job_dir(job), "checkpoint.h5"))
+    assert client.post(f"/jobs/{job}/resume").status_code == 409
 
 
 def test_a_job_that_sets_up_or_writes_says_so_in_its_message_without_moving_its_progress(tmp_path,

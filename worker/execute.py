@@ -288,15 +288,26 @@ def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
                            max_simulated_time_s=settings.max_simulated_time_s, max_spheres=settings.max_spheres,
                            adaptive_threads=settings.adaptive_threads)
     except (TimeStepError, ValueError) as err:
+        # The spec's own doing: the same run fails the same way, so nothing is kept to resume from.
         message = f"{type(err).__name__}: {err}"
-        reach(lambda: _finish(catalog, job_id, attempt, "failed", message))
+        if not reach(lambda: _finish(catalog, job_id, attempt, "failed", message)):
+            reach(lambda: _leave_to_the_holder(catalog, job_id, output_dir, checkpoint))
+            return "superseded"
+        if os.path.exists(checkpoint):
+            os.unlink(checkpoint)
         return "failed"
     except OutputWriteError as err:
         # The server's disk, not the spec and not a bug: said as such, without a traceback (it was
-        # "internal error: OSError(28, ...)" and the HDF5 library's message, 2026-12-25).
-        message = (f"the server could not write the run's {os.path.basename(err.path)}: {err.reason}; "
-                   "the job's checkpoint on the server holds the run up to its last save, and the job can "
-                   "be submitted again once there is space")
+        # "internal error: OSError(28, ...)" and the HDF5 library's message, 2026-12-25). The
+        # checkpoint is kept for POST /jobs/{id}/resume; the message said it was there even where
+        # every save had been refused too.
+        if os.path.exists(checkpoint):
+            keeps = ("the job's checkpoint on the server holds the run up to its last save: once there is "
+                     f"space, POST /jobs/{job_id}/resume resumes it from there and writes the result")
+        else:
+            keeps = ("no checkpoint of the run could be saved either: the job can be submitted again once "
+                     "there is space")
+        message = f"the server could not write the run's {os.path.basename(err.path)}: {err.reason}; {keeps}"
         if not reach(lambda: _finish(catalog, job_id, attempt, "failed", message)):
             # Claimed again meanwhile, and the holder may have ended the job and removed this
             # attempt's folder (_remove_what_lost_attempts_left), which is why the write failed.
@@ -309,7 +320,10 @@ def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
         # files and code (2026-12-25), goes to the worker's log (raised on to Celery or the embedded
         # worker, which log it) and the message says where it is.
         message = f"internal error: {type(err).__name__}: {first_line(err)} (the worker's log has its traceback)"
-        reach(lambda: _finish(catalog, job_id, attempt, "failed", message))
+        if os.path.exists(checkpoint):      # kept: an error of the server's (memory, say) may not recur
+            message += f"; its checkpoint is kept, and POST /jobs/{job_id}/resume tries again from it"
+        if not reach(lambda: _finish(catalog, job_id, attempt, "failed", message)):
+            reach(lambda: _leave_to_the_holder(catalog, job_id, output_dir, checkpoint))
         raise
     summary = outcome.summary
     if state["superseded"]:
