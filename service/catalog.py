@@ -254,8 +254,8 @@ class Catalog:
 def lock_user(session, user_id):
     """Hold ``user_id``'s row until ``session``'s transaction ends, so that what the transaction counts
     of that user's jobs (the quota) stays true until its insert commits. Eight submissions at once
-    under a quota of 3 each counted the jobs before any had inserted, and 5 of 8 (PostgreSQL) or 8
-    of 8 (SQLite) were taken (2026-12-25).
+    under a quota of 3 each counted the jobs before any had inserted, and 5 to 7 of 8 (PostgreSQL)
+    or 7 to 8 of 8 (SQLite) were taken, over four tries on each (2026-12-25).
 
     A no-op UPDATE rather than SELECT ... FOR UPDATE because it locks on both backends: PostgreSQL
     locks the row; SQLite (where Python's sqlite3 begins a transaction before the first write)
