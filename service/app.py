@@ -557,6 +557,10 @@ def create_app(settings: Settings | None = None, dispatcher=None):
             checkpoint = os.path.join(settings.job_dir(job.id), "checkpoint.h5")
             if job.status != "failed":
                 raise HTTPException(409, f"job {job_id} is {job.status}: only a failed job can be resumed")
+            if job.attempts > settings.max_attempts:
+                # (Its attempt numbers may be held by workers that were only slow: none is reused.)
+                raise HTTPException(409, f"job {job_id} gave up after {settings.max_attempts} attempts, its "
+                                         "worker lost each time: submit its spec again")
             if not os.path.exists(checkpoint):
                 raise HTTPException(409, f"job {job_id} failed with no checkpoint kept on the server, so "
                                          "there is nothing to resume from: submit its spec again")

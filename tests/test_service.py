@@ -806,6 +806,7 @@ def test_resuming_a_failed_job_counts_against_the_quota_and_a_refusing_queue_lea
         {k: failed[k] for k in ("status", "message", "finished")}
     with app.state.catalog.session() as s:
         assert s.get(Job, job).attempts == 1
+    assert execute_job(job, settings, app.state.catalog) == "failed"     # its task delivered again
     assert os.path.exists(checkpoint)
 
     # A cancel asked while it ran, before it failed, does not stop the run its owner resumes later
@@ -880,6 +881,39 @@ def test_a_job_stopped_by_a_bug_tells_its_owner_what_and_keeps_the_traceback_in_
                                    f"its checkpoint is kept, and POST /jobs/{job}/resume tries again from it")
     with app.state.catalog.session() as s:
         assert "Traceback" not in s.get(Job, job).message and ".py" not in s.get(Job, job).message
+
+
+def test_a_job_given_up_after_its_attempts_keeps_nothing_and_is_not_resumed(tmp_path):
+    """A job whose worker was lost at each of FIBREDEM_MAX_ATTEMPTS attempts is failed as given up; it
+    kept its checkpoint, the folders of its attempts and a half-saved checkpoint's temporary for as
+    long as the job (2026-12-25), though nothing could run it again. They are removed, and POST
+    /jobs/{id}/resume refuses it (409): an attempt number of a worker that was only slow is never
+    handed out again."""
+    from engine.runner import run_spec
+    from engine.spec import Spec
+    from service.catalog import Job
+    from worker.execute import claim, execute_job, take_lost_jobs
+
+    settings = Settings(data_dir=str(tmp_path / "data"), database_url="sqlite:///" + str(tmp_path / "c.db"),
+                        auth=False, max_attempts=2)
+    app = create_app(settings)
+    client = TestClient(app)
+    short = {**LONG, "protocol": [{"kind": "run", "steps": 1000}]}
+    job = client.post("/jobs", json={"spec": short}).json()["jobID"]
+    job_dir = settings.job_dir(job)
+    for attempt in (1, 2):                       # each attempt's worker killed after a checkpoint save
+        assert claim(app.state.catalog, job, settings.max_attempts, resumable=attempt > 1)[1] == attempt
+        os.makedirs(os.path.join(job_dir, f"attempt-{attempt}"))
+        run_spec(Spec.model_validate(short), checkpoint=os.path.join(job_dir, "checkpoint.h5"))
+        assert take_lost_jobs(app.state.catalog, stale_after_s=-1.0) == [job]
+    Path(job_dir, ".tmp-checkpoint.h5.1a2b").write_bytes(b"half")
+    assert execute_job(job, settings, app.state.catalog) == "failed"
+    with app.state.catalog.session() as s:
+        assert s.get(Job, job).message == "gave up after 2 attempts (the worker was lost each time)"
+    assert os.listdir(job_dir) == []
+    answer = client.post(f"/jobs/{job}/resume")
+    assert answer.status_code == 409 and answer.json()["detail"] == (
+        f"job {job} gave up after 2 attempts, its worker lost each time: submit its spec again")
 
 
 def test_a_job_refused_by_the_engine_keeps_no_checkpoint_to_resume(tmp_path, monkeypatch):

@@ -190,6 +190,13 @@ def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
     if claimed is None:
         with catalog.session() as s:
             job = s.get(Job, job_id)
+            if job is not None and job.status == "failed" and job.attempts > settings.max_attempts:
+                # Given up: no attempt may run it again (POST /jobs/{id}/resume refuses it), so
+                # its checkpoint went unused for as long as the job was kept (2026-12-25).
+                if os.path.exists(checkpoint):
+                    os.unlink(checkpoint)
+                if os.path.isdir(settings.job_dir(job_id)):
+                    _remove_what_lost_attempts_left(settings.job_dir(job_id), None)
             return job.status if job else "missing"
     spec_json, attempt = claimed
     try:
