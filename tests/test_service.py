@@ -41,6 +41,8 @@ LONG = {
     "protocol": [{"kind": "run", "time": 1.0}],
     "numerics": {"chunk_steps": 5000},
 }
+#: LONG's fibre for 1,000 steps (well under a second): a job that ends, with a checkpoint at its end.
+SHORT = {**LONG, "protocol": [{"kind": "run", "steps": 1000}]}
 
 
 def _free_port():
@@ -740,7 +742,7 @@ def test_a_job_whose_result_the_disk_refused_resumes_from_its_checkpoint_once_th
         assert np.array_equal(read_state(f["state"])["particles/position"], kept)
 
     # A failed job with no checkpoint (every save refused too) has nothing to resume from.
-    job = client.post("/jobs", json={"spec": {**LONG, "protocol": [{"kind": "run", "steps": 1000}]}}).json()["jobID"]
+    job = client.post("/jobs", json={"spec": SHORT}).json()["jobID"]
     monkeypatch.setattr(engine.results, "_write_hdf5",
                         lambda tmp, fill: (_ for _ in ()).throw(OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))))
     assert execute_job(job, settings, app.state.catalog) == "failed"
@@ -777,14 +779,13 @@ def test_resuming_a_failed_job_counts_against_the_quota_and_a_refusing_queue_lea
                         auth=False, max_queued_per_user=1)
     app = create_app(settings)
     client = TestClient(app)
-    short = {**LONG, "protocol": [{"kind": "run", "steps": 1000}]}
-    job = client.post("/jobs", json={"spec": short}).json()["jobID"]
+    job = client.post("/jobs", json={"spec": SHORT}).json()["jobID"]
     assert execute_job(job, settings, app.state.catalog) == "failed"
     checkpoint = os.path.join(settings.job_dir(job), "checkpoint.h5")
     failed = client.get(f"/jobs/{job}").json()
     assert os.path.exists(checkpoint)
 
-    other = client.post("/jobs", json={"spec": short}).json()["jobID"]     # the quota's one job
+    other = client.post("/jobs", json={"spec": SHORT}).json()["jobID"]     # the quota's one job
     api = Client("http://testserver")
     api.http = client                                                   # service.client over this app
     with pytest.raises(FibredemError) as refused:
@@ -821,7 +822,7 @@ def test_resuming_a_failed_job_counts_against_the_quota_and_a_refusing_queue_lea
     assert execute_job(job, settings, app.state.catalog) == "successful"
 
     monkeypatch.setattr(engine.results, "_write_hdf5", disk_full_at_the_result)
-    job = client.post("/jobs", json={"spec": short}).json()["jobID"]
+    job = client.post("/jobs", json={"spec": SHORT}).json()["jobID"]
     assert execute_job(job, settings, app.state.catalog) == "failed"
     checkpoint = os.path.join(settings.job_dir(job), "checkpoint.h5")
     assert os.path.exists(checkpoint)
@@ -898,13 +899,12 @@ def test_a_job_given_up_after_its_attempts_keeps_nothing_and_is_not_resumed(tmp_
                         auth=False, max_attempts=2)
     app = create_app(settings)
     client = TestClient(app)
-    short = {**LONG, "protocol": [{"kind": "run", "steps": 1000}]}
-    job = client.post("/jobs", json={"spec": short}).json()["jobID"]
+    job = client.post("/jobs", json={"spec": SHORT}).json()["jobID"]
     job_dir = settings.job_dir(job)
     for attempt in (1, 2):                       # each attempt's worker killed after a checkpoint save
         assert claim(app.state.catalog, job, settings.max_attempts, resumable=attempt > 1)[1] == attempt
         os.makedirs(os.path.join(job_dir, f"attempt-{attempt}"))
-        run_spec(Spec.model_validate(short), checkpoint=os.path.join(job_dir, "checkpoint.h5"))
+        run_spec(Spec.model_validate(SHORT), checkpoint=os.path.join(job_dir, "checkpoint.h5"))
         assert take_lost_jobs(app.state.catalog, stale_after_s=-1.0) == [job]
     Path(job_dir, ".tmp-checkpoint.h5.1a2b").write_bytes(b"half")
     assert execute_job(job, settings, app.state.catalog) == "failed"
@@ -931,7 +931,7 @@ def test_a_job_refused_by_the_engine_keeps_no_checkpoint_to_resume(tmp_path, mon
                         auth=False)
     app = create_app(settings)
     client = TestClient(app)
-    job = client.post("/jobs", json={"spec": {**LONG, "protocol": [{"kind": "run", "steps": 1000}]}}).json()["jobID"]
+    job = client.post("/jobs", json={"spec": SHORT}).json()["jobID"]
     assert execute_job(job, settings, app.state.catalog) == "failed"
     assert client.get(f"/jobs/{job}").json()["message"] == (
         "ValueError: fibres.length: 0.2 m is longer than the box allows")
@@ -1358,7 +1358,7 @@ def test_a_nan_and_a_check_across_fields_are_422s_at_their_field(api):
     assert r.json()["detail"][0]["input"] == "inf"
     short = json.loads(json.dumps(FAST))
     short["network"]["fibres"]["length"]["value"] = 1e-6
-    r = client.post("/jobs", json={"spec": short}, headers=h)
+    r = client.post("/jobs", json={"spec": SHORT}, headers=h)
     assert r.status_code == 422
     assert r.json()["detail"] == [{"loc": ["body", "spec", "network", "fibres", "length", "value"], "type": "value_error",
                                    "msg": "1e-06 m is shorter than 2 spheres of D = 1.8e-05 m", "input": 1e-06}]
