@@ -1356,9 +1356,9 @@ def test_a_nan_and_a_check_across_fields_are_422s_at_their_field(api):
     r = client.post("/jobs", content=json.dumps({"spec": inf}).encode(), headers=h)
     assert r.status_code == 422 and r.json()["detail"][0]["loc"][-2:] == ["material", "diameter"]
     assert r.json()["detail"][0]["input"] == "inf"
-    short = json.loads(json.dumps(FAST))
-    short["network"]["fibres"]["length"]["value"] = 1e-6
-    r = client.post("/jobs", json={"spec": SHORT}, headers=h)
+    too_short = json.loads(json.dumps(FAST))
+    too_short["network"]["fibres"]["length"]["value"] = 1e-6
+    r = client.post("/jobs", json={"spec": too_short}, headers=h)
     assert r.status_code == 422
     assert r.json()["detail"] == [{"loc": ["body", "spec", "network", "fibres", "length", "value"], "type": "value_error",
                                    "msg": "1e-06 m is shorter than 2 spheres of D = 1.8e-05 m", "input": 1e-06}]
