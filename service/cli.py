@@ -201,6 +201,19 @@ def _demo(args):
     return 0
 
 
+def _job(args):
+    """``fibredem job status|cancel|resume ID``: what the API's GET /jobs/{id}, DELETE /jobs/{id} and
+    POST /jobs/{id}/resume do, for a user at a shell (a failed job's message names the resume)."""
+    from .client import Client
+
+    client = Client(args.server, token=args.token)
+    act = {"status": client.status, "cancel": client.cancel, "resume": client.resume}[args.action]
+    doc = act(args.job_id)
+    print(f"job {doc['jobID']}: {doc['status']} ({doc.get('message') or 'no message'})", file=sys.stderr)
+    print(json.dumps(doc, indent=2))
+    return 0
+
+
 def main(argv=None):
     from engine.cli import build_parser, stdout_gone
 
@@ -228,6 +241,13 @@ def main(argv=None):
     submit.add_argument("--wait", action="store_true", help="follow progress until the job ends")
     submit.add_argument("-o", "--output", help="with --wait: download the HDF5 result here")
     submit.set_defaults(func=_submit)
+    job = sub.add_parser("job", help="a submitted job: its status, cancel it, or resume a failed one "
+                                     "from the checkpoint the server kept")
+    job.add_argument("action", choices=("status", "cancel", "resume"))
+    job.add_argument("job_id")
+    job.add_argument("--server", default=os.environ.get("FIBREDEM_SERVER", "http://127.0.0.1:8000"))
+    job.add_argument("--token", default=None, help="API token (default: FIBREDEM_TOKEN)")
+    job.set_defaults(func=_job)
     args = parser.parse_args(argv)
     import httpx
 

@@ -1435,6 +1435,35 @@ def test_a_job_s_times_are_utc_with_their_offset_and_filter_by_any_offset(api):
     assert found(created_after=naive) and not found(created_before=naive)
 
 
+def test_fibredem_job_shows_cancels_and_resumes_a_job_saying_what_the_server_refused(tmp_path):
+    """``fibredem job status|cancel|resume ID``: a job's status document, as GET /jobs/{id}, DELETE
+    and POST /jobs/{id}/resume answer it, for a user at a shell, where the API alone could resume a
+    failed job (2026-12-25). A refusal is one line with exit status 2: a job that has not failed
+    cannot be resumed (409), another user's job does not exist (404)."""
+    def job(*args, token):
+        return subprocess.run([sys.executable, "-m", "service.cli", "job", *args, "--server", server.url,
+                               "--token", token], env=server.env, cwd=ROOT, capture_output=True, text=True)
+
+    server = Server(tmp_path, "sqlite:///" + str(tmp_path / "catalog.db"))
+    try:
+        job_id = server.client().submit(SHORT)["jobID"]
+        assert server.client().wait(job_id, timeout_s=120)["status"] == "successful"
+        status = job("status", job_id, token=server.token)
+        resume = job("resume", job_id, token=server.token)
+        not_bobs = job("cancel", job_id, token=server.other)
+        cancel = job("cancel", job_id, token=server.token)
+    finally:
+        server.stop()
+    assert status.returncode == 0, status.stderr
+    assert json.loads(status.stdout)["status"] == "successful"
+    assert status.stderr == f"job {job_id}: successful (completed)\n"
+    assert resume.returncode == 2 and resume.stdout == ""
+    assert resume.stderr == (f"fibredem: POST /jobs/{job_id}/resume: 409 job {job_id} is successful: only a "
+                             "failed job can be resumed\n")
+    assert not_bobs.returncode == 2 and not_bobs.stderr == f"fibredem: DELETE /jobs/{job_id}: 404 no job {job_id}\n"
+    assert cancel.returncode == 0 and json.loads(cancel.stdout)["status"] == "dismissed", cancel.stderr
+
+
 def test_fibredem_submit_says_what_the_server_refused_and_that_it_is_not_there(tmp_path):
     """``fibredem submit`` printed a traceback for a 422 (with the raw JSON body), for a server that is
     not running and for a missing spec file. Now: one line per refused field, placed as the API places
