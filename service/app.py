@@ -521,7 +521,8 @@ def create_app(settings: Settings | None = None, dispatcher=None):
     def cancel(job_id: str, owner=Depends(user)):
         with catalog.session() as s, s.begin():
             job = own_job(s, job_id, owner)
-            resumable = os.path.exists(os.path.join(settings.job_dir(job.id), "checkpoint.h5"))
+            checkpoint = settings.checkpoint_path(job.id)
+            resumable = os.path.exists(checkpoint)
             if job.status == "accepted" and resumable:
                 job.cancel_requested = True     # a suspended job: a worker writes what its checkpoint holds
                 job.message = "cancel requested; the results computed so far are being written"
@@ -540,7 +541,7 @@ def create_app(settings: Settings | None = None, dispatcher=None):
                 job.updated = now()
                 if resumable:       # a failed job's kept checkpoint: its owner will not resume it now
                     try:
-                        os.unlink(os.path.join(settings.job_dir(job.id), "checkpoint.h5"))
+                        os.unlink(checkpoint)
                     except FileNotFoundError:
                         pass
             return status_document(job)
@@ -554,7 +555,7 @@ def create_app(settings: Settings | None = None, dispatcher=None):
         with catalog.session() as s, s.begin():
             lock_user(s, owner.id)
             job = own_job(s, job_id, owner)
-            checkpoint = os.path.join(settings.job_dir(job.id), "checkpoint.h5")
+            checkpoint = settings.checkpoint_path(job.id)
             if job.status != "failed":
                 raise HTTPException(409, f"job {job_id} is {job.status}: only a failed job can be resumed")
             if job.attempts > settings.max_attempts:

@@ -110,6 +110,10 @@ class Settings:
     def job_dir(self, job_id):
         return os.path.join(self.jobs_dir, job_id)
 
+    def checkpoint_path(self, job_id):
+        """Where a job's checkpoint is: written by its worker, read by the API (cancel, resume)."""
+        return os.path.join(self.job_dir(job_id), "checkpoint.h5")
+
     def _check(self):
         """Raise ``SettingsError`` for the first value outside its range (see ``_LOWER_BOUNDS``)."""
         types = {f.name: f.type for f in fields(self)}

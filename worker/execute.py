@@ -184,8 +184,7 @@ def execute_job(job_id, settings, catalog, suspend=None, concurrent_jobs=1):
     # Per calling thread in numba: each of an embedded worker's job threads sets its own.
     numba.set_num_threads(job_threads(settings.numba_threads, concurrent_jobs, available_cpus(),
                                       numba.config.NUMBA_NUM_THREADS))
-    directory = settings.job_dir(job_id)
-    checkpoint = os.path.join(directory, "checkpoint.h5")
+    checkpoint = settings.checkpoint_path(job_id)
     claimed = claim(catalog, job_id, settings.max_attempts, resumable=os.path.exists(checkpoint))
     if claimed is None:
         with catalog.session() as s:
