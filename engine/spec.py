@@ -6,21 +6,70 @@ allowed range (pydantic's ValidationError names the field path); every number mu
 across fields (a fibre too long for the box, a wall across a periodic axis, a stage without the walls
 it needs) names the field to change, and ``field_errors`` places it there for the CLI and the API.
 
-This first version covers explicit scenes (fibres given as sphere centres, with per-sphere constraints
-and loads) and ``run`` stages; the network generators and the compression protocols extend it.
+A number is a JSON number and a switch is true or false, as the schema says: ``"60"`` or ``true`` for a
+fibre count, ``"no"`` or ``0`` for a switch, are refused at the field rather than read as 60, 1 and false
+(pydantic's lax mode reads them so). A number with nothing after its point (``1e6``, ``60.0``, what
+Python's json writes for a float) is a whole number, so an integer field takes it, as JSON Schema's
+"integer" does; so does a numpy integer, and a switch a numpy bool.
 """
+import functools
 import json
 import math
 import re
-from typing import Annotated, Literal, Union
+import types
+from typing import Annotated, Literal, Union, get_args, get_origin
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, Strict, StrictBool, model_validator
 
 from .presets import PRESETS, apply_preset
 from .scene import Box, FibreMaterial, Scene, Wall
 
-Vector = Annotated[list[float], Field(min_length=3, max_length=3)]
+
+
+#: The spec's number and switch types (see the module docstring): every field of a spec uses these.
+#: pydantic's strict mode refuses text and true/false for a number (a float takes an integer) and
+#: anything but true/false for a switch, and keeps each field's bounds in the JSON Schema;
+#: ``_Strict`` first turns a whole float, a numpy integer and a numpy bool into what they stand for.
+Float = Annotated[float, Strict()]
+Int = Annotated[int, Strict()]
+Bool = StrictBool
+
+Vector = Annotated[list[Float], Field(min_length=3, max_length=3)]
+
+
+@functools.cache
+def _exact_fields(model):
+    """{field name: (int or bool, whether a list of them)} of a model's Int and Bool fields."""
+    kinds = {name: _exact_kind(field.annotation) for name, field in model.model_fields.items()}
+    return {name: kind for name, kind in kinds.items() if kind is not None}
+
+
+def _exact_kind(annotation):
+    """(int or bool, whether a list of them) where an annotation takes an integer or a switch (or null)."""
+    origin, args = get_origin(annotation), get_args(annotation)
+    if annotation is int or annotation is bool:
+        return annotation, False
+    if origin is Annotated:
+        return _exact_kind(args[0])
+    if origin is Union or origin is types.UnionType:
+        kinds = {_exact_kind(a) for a in args if a is not type(None)}
+        return kinds.pop() if len(kinds) == 1 else None
+    if origin is list:
+        kind = _exact_kind(args[0])
+        return (kind[0], True) if kind is not None and not kind[1] else None
+    return None
+
+
+def _as_exact(value, kind):
+    """``value`` as a Python int or bool where it is one written otherwise: a whole number with a
+    point (1e6, 60.0: what Python's json writes for a float; JSON Schema's "integer" takes it), a
+    numpy integer or numpy bool. Else ``value`` itself, for strict mode to judge."""
+    if kind is int and ((type(value) is float and value.is_integer()) or isinstance(value, np.integer)):
+        return int(value)
+    if kind is bool and isinstance(value, np.bool_):
+        return bool(value)
+    return value
 
 
 class _Strict(BaseModel):
@@ -29,28 +78,46 @@ class _Strict(BaseModel):
     # infinite target pressure is a run that fails hours on, or never ends, rather than a clear 422.
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
+    @model_validator(mode="before")
+    @classmethod
+    def _exact_numbers(cls, data):
+        if not isinstance(data, dict):
+            return data
+        fixed = None
+        for name, (kind, many) in _exact_fields(cls).items():
+            value = data.get(name)
+            if many and isinstance(value, list):
+                exact = [_as_exact(v, kind) for v in value]
+                changed = any(e is not v for e, v in zip(exact, value))
+            else:
+                exact = _as_exact(value, kind)
+                changed = exact is not value
+            if changed:
+                fixed = dict(data) if fixed is None else fixed
+                fixed[name] = exact
+        return data if fixed is None else fixed
 
 class MaterialSpec(_Strict):
     """Fibre material; defaults are the thesis' typical inputs."""
 
-    diameter: float = Field(18e-6, gt=0, le=1e-3, description="sphere (fibre) diameter D, m")
-    density: float = Field(1000.0, gt=0, le=1e5, description="particle density, kg/m^3")
-    contact_modulus: float = Field(1.0e9, gt=0, le=1e12, description="E_c, contact Young's modulus, Pa")
-    bond_modulus: float = Field(4.0e9, gt=0, le=1e12, description="E_b, bond Young's modulus, Pa")
-    poisson_ratio: float = Field(0.3, ge=0, lt=0.5, description="nu; bond shear modulus E_b / (2 (1 + nu))")
-    friction: float = Field(0.3, ge=0, le=10, description="fibre-fibre friction coefficient mu")
-    restitution: float = Field(1.0, gt=0, le=1, description="fibre-fibre coefficient of restitution")
-    bond_damping_ratio: float = Field(0.0, ge=0, le=10, description="damping ratio of the bond dashpots")
+    diameter: Float = Field(18e-6, gt=0, le=1e-3, description="sphere (fibre) diameter D, m")
+    density: Float = Field(1000.0, gt=0, le=1e5, description="particle density, kg/m^3")
+    contact_modulus: Float = Field(1.0e9, gt=0, le=1e12, description="E_c, contact Young's modulus, Pa")
+    bond_modulus: Float = Field(4.0e9, gt=0, le=1e12, description="E_b, bond Young's modulus, Pa")
+    poisson_ratio: Float = Field(0.3, ge=0, lt=0.5, description="nu; bond shear modulus E_b / (2 (1 + nu))")
+    friction: Float = Field(0.3, ge=0, le=10, description="fibre-fibre friction coefficient mu")
+    restitution: Float = Field(1.0, gt=0, le=1, description="fibre-fibre coefficient of restitution")
+    bond_damping_ratio: Float = Field(0.0, ge=0, le=10, description="damping ratio of the bond dashpots")
 
 
 class WallSpec(_Strict):
     origin: Vector = Field([0.0, 0.0, 0.0], description="a point of the plane, m")
     normal: Vector = Field([0.0, 0.0, 1.0], description="unit normal into the domain")
     velocity: Vector = Field([0.0, 0.0, 0.0], description="prescribed velocity, m/s")
-    modulus: float = Field(10.0e9, gt=0, le=1e13, description="E_w, wall Young's modulus, Pa")
-    poisson_ratio: float = Field(0.3, ge=0, lt=0.5)
-    friction: float = Field(0.3, ge=0, le=10, description="sphere-wall friction coefficient")
-    restitution: float = Field(1.0, gt=0, le=1, description="sphere-wall coefficient of restitution")
+    modulus: Float = Field(10.0e9, gt=0, le=1e13, description="E_w, wall Young's modulus, Pa")
+    poisson_ratio: Float = Field(0.3, ge=0, lt=0.5)
+    friction: Float = Field(0.3, ge=0, le=10, description="sphere-wall friction coefficient")
+    restitution: Float = Field(1.0, gt=0, le=1, description="sphere-wall coefficient of restitution")
 
     @property
     def unit_normal(self):
@@ -71,7 +138,7 @@ class WallSpec(_Strict):
 
 class BoxSpec(_Strict):
     length: Vector = Field([1e-3, 1e-3, 1e-3], description="box edge lengths, m")
-    periodic: Annotated[list[bool], Field(min_length=3, max_length=3)] = Field(
+    periodic: Annotated[list[Bool], Field(min_length=3, max_length=3)] = Field(
         [True, True, False], description="periodic axes (x, y, z)")
 
     @model_validator(mode="after")
@@ -85,8 +152,8 @@ class BoxSpec(_Strict):
 class SphereConstraint(_Strict):
     """Constraint or load on spheres of one fibre (indices along the fibre, from 0)."""
 
-    spheres: list[Annotated[int, Field(ge=0)]] = Field(description="indices along the fibre")
-    clamp: bool = Field(False, description="fix position and rotation")
+    spheres: list[Annotated[Int, Field(ge=0)]] = Field(description="indices along the fibre")
+    clamp: Bool = Field(False, description="fix position and rotation")
     velocity: Vector | None = Field(None, description="prescribed velocity, m/s (translation then fixed)")
     angular_velocity: Vector | None = Field(None, description="prescribed angular velocity, rad/s")
     force: Vector | None = Field(None, description="applied force, N")
@@ -124,8 +191,8 @@ class ExplicitNetwork(_Strict):
 
 
 class _Length(_Strict):
-    min: float = Field(36e-6, gt=0, description="shortest fibre kept, m: a draw below is drawn again")
-    max: float = Field(10e-3, gt=0, description="longest fibre kept, m: a draw above is drawn again")
+    min: Float = Field(36e-6, gt=0, description="shortest fibre kept, m: a draw below is drawn again")
+    max: Float = Field(10e-3, gt=0, description="longest fibre kept, m: a draw above is drawn again")
 
     @model_validator(mode="after")
     def _min_not_above_max(self):
@@ -149,13 +216,13 @@ def _range_holds_the_distribution(length):
 
 class FixedLength(_Strict):
     kind: Literal["fixed"] = "fixed"
-    value: float = Field(0.36e-3, gt=0, le=0.1, description="fibre length, m")
+    value: Float = Field(0.36e-3, gt=0, le=0.1, description="fibre length, m")
 
 
 class NormalLength(_Length):
     kind: Literal["normal"] = "normal"
-    mean: float = Field(gt=0, le=0.1, description="mean fibre length, m")
-    std: float = Field(ge=0, description="standard deviation, m")
+    mean: Float = Field(gt=0, le=0.1, description="mean fibre length, m")
+    std: Float = Field(ge=0, description="standard deviation, m")
 
     @model_validator(mode="after")
     def _range(self):
@@ -164,8 +231,8 @@ class NormalLength(_Length):
 
 class LognormalLength(_Length):
     kind: Literal["lognormal"] = "lognormal"
-    mean: float = Field(gt=0, le=0.1, description="mean of the length (not of its log), m")
-    std: float = Field(ge=0, description="standard deviation of the length, m")
+    mean: Float = Field(gt=0, le=0.1, description="mean of the length (not of its log), m")
+    std: Float = Field(ge=0, description="standard deviation of the length, m")
 
     @model_validator(mode="after")
     def _range(self):
@@ -174,8 +241,8 @@ class LognormalLength(_Length):
 
 class TableLength(_Length):
     kind: Literal["table"] = "table"
-    lengths: list[Annotated[float, Field(gt=0, le=0.1)]] = Field(min_length=1, description="m")
-    weights: list[Annotated[float, Field(ge=0)]] = Field(min_length=1, description="relative frequency")
+    lengths: list[Annotated[Float, Field(gt=0, le=0.1)]] = Field(min_length=1, description="m")
+    weights: list[Annotated[Float, Field(ge=0)]] = Field(min_length=1, description="relative frequency")
 
     @model_validator(mode="after")
     def _match(self):
@@ -204,14 +271,14 @@ class TableLength(_Length):
 
 
 class ShapeSpec(_Strict):
-    curl: float = Field(0.0, ge=0, le=0.5, description="spread of the turn per segment, rad (0: straight)")
-    kink_probability: float = Field(0.0, ge=0, le=1, description="chance of a kink at each inner sphere")
-    kink_angle: float = Field(0.5, ge=0, le=math.pi / 2, description="turn at a kink, rad")
+    curl: Float = Field(0.0, ge=0, le=0.5, description="spread of the turn per segment, rad (0: straight)")
+    kink_probability: Float = Field(0.0, ge=0, le=1, description="chance of a kink at each inner sphere")
+    kink_angle: Float = Field(0.5, ge=0, le=math.pi / 2, description="turn at a kink, rad")
 
 
 class PlanarOrientation(_Strict):
     kind: Literal["planar"] = "planar"
-    tilt: float = Field(0.1, ge=0, le=math.pi / 2,
+    tilt: Float = Field(0.1, ge=0, le=math.pi / 2,
                         description="spread (std) of the out-of-plane angle, rad")
 
 
@@ -220,7 +287,7 @@ class IsotropicOrientation(_Strict):
 
 
 class FibresSpec(_Strict):
-    count: int = Field(100, ge=1, le=1_000_000, description="number of fibres")
+    count: Int = Field(100, ge=1, le=1_000_000, description="number of fibres")
     length: Union[FixedLength, NormalLength, LognormalLength, TableLength] = Field(
         FixedLength(), discriminator="kind", description="fibre length (distribution), m")
     shape: ShapeSpec = ShapeSpec()
@@ -235,8 +302,8 @@ class GeneratedNetwork(_Strict):
 
     kind: Literal["generated"] = "generated"
     fibres: FibresSpec = FibresSpec()
-    spawn_svf: float = Field(0.03, gt=0, le=0.2, description="SVF of the layer the fibres spawn in")
-    clearance: float = Field(1.05, ge=1.0, le=2.0, description="closest sphere approach at spawn, in D")
+    spawn_svf: Float = Field(0.03, gt=0, le=0.2, description="SVF of the layer the fibres spawn in")
+    clearance: Float = Field(1.05, ge=1.0, le=2.0, description="closest sphere approach at spawn, in D")
     numbering: Literal["placement", "spatial"] = Field(
         "placement",
         description="how the fibres are numbered: 'placement' in the order they were placed (as every "
@@ -293,8 +360,8 @@ def check_stage_times(protocol, dt, max_time_s=None):
 
 
 class _Steps(_Strict):
-    steps: int | None = Field(None, ge=1, le=MAX_STAGE_STEPS, description="number of steps")
-    time: float | None = Field(None, gt=0, description=f"simulated time, s (instead of steps); at most "
+    steps: Int | None = Field(None, ge=1, le=MAX_STAGE_STEPS, description="number of steps")
+    time: Float | None = Field(None, gt=0, description=f"simulated time, s (instead of steps); at most "
                                f"{MAX_STAGE_STEPS:.0e} x dt")
 
     @model_validator(mode="after")
@@ -320,7 +387,7 @@ class RelaxStage(_Strict):
     """Run until quasi-static (numerics.quasi_static) or max_steps."""
 
     kind: Literal["relax"] = "relax"
-    max_steps: int = Field(1_000_000, ge=1, le=MAX_STAGE_STEPS)
+    max_steps: Int = Field(1_000_000, ge=1, le=MAX_STAGE_STEPS)
 
 
 class DepositStage(_Strict):
@@ -329,9 +396,9 @@ class DepositStage(_Strict):
     fibre; then the network settles under the spec's gravity (engine.protocol)."""
 
     kind: Literal["deposit"] = "deposit"
-    fall_speed: float = Field(1.0, gt=0, le=20, description="terminal speed of falling fibres, m/s")
-    fall_damping_time: float = Field(2e-5, gt=0, le=1, description="drag time constant while falling, s")
-    max_steps: int = Field(5_000_000, ge=1, le=MAX_STAGE_STEPS, description="cap on each of fall and settle")
+    fall_speed: Float = Field(1.0, gt=0, le=20, description="terminal speed of falling fibres, m/s")
+    fall_damping_time: Float = Field(2e-5, gt=0, le=1, description="drag time constant while falling, s")
+    max_steps: Int = Field(5_000_000, ge=1, le=MAX_STAGE_STEPS, description="cap on each of fall and settle")
 
 
 #: The speed-up fields of compress and unload stages (engine.protocol.move_speed), declared once.
@@ -375,27 +442,27 @@ class CompressStage(_Strict):
     relaxing to quasi-static after each; stops at exactly one target."""
 
     kind: Literal["compress"] = "compress"
-    target_svf: float | None = Field(None, gt=0, lt=1, description="stop at this SVF")
-    target_strain: float | None = Field(None, gt=0, lt=1, description="stop at this engineering strain")
-    target_pressure: float | None = Field(None, gt=0, description="stop when the mean pressure reaches, Pa")
-    target_pressure_tolerance: float | None = Field(
+    target_svf: Float | None = Field(None, gt=0, lt=1, description="stop at this SVF")
+    target_strain: Float | None = Field(None, gt=0, lt=1, description="stop at this engineering strain")
+    target_pressure: Float | None = Field(None, gt=0, description="stop when the mean pressure reaches, Pa")
+    target_pressure_tolerance: Float | None = Field(
         None, gt=0, le=10, description="null: every step is strain_increment, and the last row may land "
         "far above target_pressure (a stiff mat multiplies its pressure by 10-1000 in one 2 % step). A "
         "fraction f: a step that the local power law of the last two rows predicts to overshoot the "
         "target by more than f is shortened to land on it (not below the stage's smallest step); "
         "the rows before are unchanged (engine.protocol)")
-    strain_increment: float = Field(0.02, gt=0, le=0.5, description="wall step / initial gap")
-    wall_speed: float = Field(0.0625, gt=0, le=50, description="top wall speed during a step, m/s; at "
+    strain_increment: Float = Field(0.02, gt=0, le=0.5, description="wall step / initial gap")
+    wall_speed: Float = Field(0.0625, gt=0, le=50, description="top wall speed during a step, m/s; at "
                               "the default halving it moves the pressure at a given SVF by < 5 % (3.0 % "
                               "max on the thesis-like mat, docs/validation.md); 0.5 m/s is 1.7x cheaper "
                               "but 54 % off in pressure at matched SVF (docs/performance.md)")
-    speed_up_to_inertial_number: float | None = _SPEED_UP
-    max_wall_speed: float = _MAX_WALL_SPEED
-    low_pressure_wall_speed: float | None = _LOW_PRESSURE_WALL_SPEED
-    low_pressure: float = _LOW_PRESSURE
-    ke_ratio: float | None = _STAGE_KE_RATIO
-    max_svf: float = Field(0.6, gt=0, lt=1, description="never compress beyond this SVF")
-    max_increments: int = Field(1000, ge=1, le=100_000)
+    speed_up_to_inertial_number: Float | None = _SPEED_UP
+    max_wall_speed: Float = _MAX_WALL_SPEED
+    low_pressure_wall_speed: Float | None = _LOW_PRESSURE_WALL_SPEED
+    low_pressure: Float = _LOW_PRESSURE
+    ke_ratio: Float | None = _STAGE_KE_RATIO
+    max_svf: Float = Field(0.6, gt=0, lt=1, description="never compress beyond this SVF")
+    max_increments: Int = Field(1000, ge=1, le=100_000)
 
     @model_validator(mode="after")
     def _one_target(self):
@@ -412,17 +479,17 @@ class UnloadStage(_Strict):
     """Top wall up in increments until it loses contact with the network, or to a target."""
 
     kind: Literal["unload"] = "unload"
-    target_svf: float | None = Field(None, gt=0, lt=1, description="stop at this SVF")
-    target_pressure: float | None = Field(None, ge=0, description="stop when the top pressure falls to, Pa")
-    strain_increment: float = Field(0.02, gt=0, le=0.5, description="wall step / gap at the stage start")
-    wall_speed: float = Field(0.0625, gt=0, le=50, description="top wall speed during a step, m/s (the "
+    target_svf: Float | None = Field(None, gt=0, lt=1, description="stop at this SVF")
+    target_pressure: Float | None = Field(None, ge=0, description="stop when the top pressure falls to, Pa")
+    strain_increment: Float = Field(0.02, gt=0, le=0.5, description="wall step / gap at the stage start")
+    wall_speed: Float = Field(0.0625, gt=0, le=50, description="top wall speed during a step, m/s (the "
                               "compression's default, for the same reason)")
-    speed_up_to_inertial_number: float | None = _SPEED_UP
-    max_wall_speed: float = _MAX_WALL_SPEED
-    low_pressure_wall_speed: float | None = _LOW_PRESSURE_WALL_SPEED
-    low_pressure: float = _LOW_PRESSURE
-    ke_ratio: float | None = _STAGE_KE_RATIO
-    max_increments: int = Field(1000, ge=1, le=100_000)
+    speed_up_to_inertial_number: Float | None = _SPEED_UP
+    max_wall_speed: Float = _MAX_WALL_SPEED
+    low_pressure_wall_speed: Float | None = _LOW_PRESSURE_WALL_SPEED
+    low_pressure: Float = _LOW_PRESSURE
+    ke_ratio: Float | None = _STAGE_KE_RATIO
+    max_increments: Int = Field(1000, ge=1, le=100_000)
 
     @model_validator(mode="after")
     def _speed_cap(self):
@@ -443,23 +510,23 @@ REST_SPEED_PER_TERMINAL_SPEED = 0.25
 class QuasiStaticSpec(_Strict):
     """When a relaxation counts as quasi-static (see engine.protocol)."""
 
-    ke_ratio: float = Field(0.1, gt=0, le=10, description="kinetic / elastic energy below this")
-    rest_speed: float = Field(1e-3, ge=0, description="or KE below that of every sphere moving at this "
+    ke_ratio: Float = Field(0.1, gt=0, le=10, description="kinetic / elastic energy below this")
+    rest_speed: Float = Field(1e-3, ge=0, description="or KE below that of every sphere moving at this "
                               "speed at real density (mass scaling leaves KE unchanged), m/s (well below "
                               "wall speeds: inertia is negligible)")
-    pressure_tolerance: float = Field(0.1, gt=0, le=10, description="relative top/bottom pressure mismatch")
-    pressure_floor: float = Field(5.0, ge=0, description="absolute pressure mismatch allowed, Pa")
-    weight_tolerance: float | None = Field(
+    pressure_tolerance: Float = Field(0.1, gt=0, le=10, description="relative top/bottom pressure mismatch")
+    pressure_floor: Float = Field(5.0, ge=0, description="absolute pressure mismatch allowed, Pa")
+    weight_tolerance: Float | None = Field(
         None, gt=0, le=1, description="null: the pressure test allows pressure_floor. A fraction f: it "
         "allows f x the network's weight per area w instead, and an unconfined relaxation needs the "
         "bottom wall to carry w within f, as at the end of a deposit. For mats whose weight is "
         "below pressure_floor: there a mat bouncing off its walls (slow enough for the kinetic test when "
         "rest_speed is above the terminal speed g x damping_time) passes the pressure test. The runs "
         "recorded in docs/ used null")
-    check_every: int = Field(500, ge=1, le=10**7, description="steps between checks")
-    checks_in_a_row: int = Field(2, ge=1, le=100, description="consecutive passing checks needed")
-    max_relax_steps: int = Field(200_000, ge=1, le=10**9, description="cap per increment")
-    damping_time: float | None = Field(2e-5, gt=0, description="background damping time in quasi-static "
+    check_every: Int = Field(500, ge=1, le=10**7, description="steps between checks")
+    checks_in_a_row: Int = Field(2, ge=1, le=100, description="consecutive passing checks needed")
+    max_relax_steps: Int = Field(200_000, ge=1, le=10**9, description="cap per increment")
+    damping_time: Float | None = Field(2e-5, gt=0, description="background damping time in quasi-static "
                                        "stages, s (F = -(m/tau) v); null: none")
 
 
@@ -479,33 +546,33 @@ class NumericsSpec(_Strict):
     preset: Literal[tuple(PRESETS)] | None = Field(
         None, description="accurate, balanced or fast (engine.presets, docs/performance.md): fills the "
                           "numerics fields and stage wall speeds this spec does not set; null: none")
-    dt: Annotated[float, Field(gt=0)] | Literal["auto"] = Field(
+    dt: Annotated[Float, Field(gt=0)] | Literal["auto"] = Field(
         "auto", description="time step, s, or 'auto' (safety x critical)")
-    safety_factor: float = Field(0.5, gt=0, le=1, description="auto dt as a fraction of the critical step")
-    mass_scaling: float = Field(1.0, ge=1, le=1e6, description="density x this (dt grows as its square "
+    safety_factor: Float = Field(0.5, gt=0, le=1, description="auto dt as a fraction of the critical step")
+    mass_scaling: Float = Field(1.0, ge=1, le=1e6, description="density x this (dt grows as its square "
                                 "root); gravity / this and damping x this keep weights and damping rates")
-    skin: float | None = Field(None, ge=0, description="Verlet skin, m; default half a radius; at most "
+    skin: Float | None = Field(None, ge=0, description="Verlet skin, m; default half a radius; at most "
                                "2 x material.diameter (MAX_SKIN_PER_DIAMETER)")
-    max_spheres: int = Field(2_000_000, ge=1, description="refuse scenes with more spheres than this")
-    max_overlap_ratio: float = Field(0.1, gt=0, le=1, description="guard: stop when a contact overlap "
+    max_spheres: Int = Field(2_000_000, ge=1, description="refuse scenes with more spheres than this")
+    max_overlap_ratio: Float = Field(0.1, gt=0, le=1, description="guard: stop when a contact overlap "
                                      "exceeds this x radius")
-    chunk_steps: int = Field(2000, ge=1, le=10**7, description="steps between progress checks; a chunk "
+    chunk_steps: Int = Field(2000, ge=1, le=10**7, description="steps between progress checks; a chunk "
                              "that would run longer than 5 s (engine.protocol.REPORT_EVERY_S) is reported in "
                              "pieces, with the same numbers")
     quasi_static: QuasiStaticSpec = QuasiStaticSpec()
 
 
 class OutputsSpec(_Strict):
-    snapshot_every: int = Field(5, ge=0, description="position snapshot every this many recorded rows "
+    snapshot_every: Int = Field(5, ge=0, description="position snapshot every this many recorded rows "
                                 "(and at each stage end); 0: stage ends only")
-    bulk_margin: float = Field(2.0, ge=0, description="bulk SVF leaves out this many D at each wall")
-    plots: bool = Field(True, description="write PNG plots beside the HDF5 file")
+    bulk_margin: Float = Field(2.0, ge=0, description="bulk SVF leaves out this many D at each wall")
+    plots: Bool = Field(True, description="write PNG plots beside the HDF5 file")
 
 
 class BodySpec(_Strict):
     gravity: Vector = Field([0.0, 0.0, -9.81], description="m/s^2")
-    damping: float = Field(0.0, ge=0, description="viscous damping gamma, N s/m (F = -gamma v)")
-    angular_damping: float = Field(0.0, ge=0, description="gamma_rot, N m s (T = -gamma_rot w)")
+    damping: Float = Field(0.0, ge=0, description="viscous damping gamma, N s/m (F = -gamma v)")
+    angular_damping: Float = Field(0.0, ge=0, description="gamma_rot, N m s (T = -gamma_rot w)")
 
 
 class Spec(_Strict):
@@ -519,7 +586,7 @@ class Spec(_Strict):
     protocol: list[Stage] = Field(min_length=1)
     numerics: NumericsSpec = NumericsSpec()
     outputs: OutputsSpec = OutputsSpec()
-    seed: int = Field(0, ge=0, le=2**63 - 1, description="random seed")
+    seed: Int = Field(0, ge=0, le=2**63 - 1, description="random seed")
 
     @model_validator(mode="before")
     @classmethod
@@ -853,6 +920,7 @@ def field_errors(errors, document):
         msg = error["msg"]
         if error["type"] == "value_error" and msg.startswith("Value error, "):
             msg = msg[len("Value error, "):]
+        msg += _type_hint(error)
         loc, node, found = _document_path(document, error["loc"])
         match = _FIELD_PATH.match(msg)
         if match and found and isinstance(node, dict):
@@ -870,6 +938,36 @@ def field_errors(errors, document):
             continue
         out.append({"loc": loc, "msg": msg, "type": error["type"], "input": echo, **({"ctx": limits} if limits else {})})
     return out
+
+
+def _type_hint(error):
+    """What to write instead, for a value of the wrong JSON type (strict mode's int_type, float_type,
+    bool_type): text that reads as a number or a switch, true/false for a number, a fraction for an
+    integer, a number for a switch. "" otherwise."""
+    kind, value = error["type"], error.get("input")
+    if kind not in ("int_type", "float_type", "bool_type"):
+        return ""
+    if isinstance(value, str):
+        text = value.strip()
+        means = (text.lower() in ("true", "false") if kind == "bool_type"
+                 else _reads_as_a_number(text, whole=kind == "int_type"))
+        written = text.lower() if kind == "bool_type" else text
+        return f": write {written}, not {json.dumps(value)}" if means else ", not text"
+    if kind == "bool_type":
+        return ": true or false"
+    if isinstance(value, bool):
+        return f", not {str(value).lower()}"
+    if kind == "int_type" and isinstance(value, float):
+        return ", not a number with a fractional part" if math.isfinite(value) else f", not {value}"
+    return ""
+
+
+def _reads_as_a_number(text, whole=False):
+    try:
+        number = float(text)
+    except ValueError:
+        return False
+    return number.is_integer() if whole else math.isfinite(number)
 
 
 def _document_path(document, loc):

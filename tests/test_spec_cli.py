@@ -354,17 +354,74 @@ def test_no_number_of_a_spec_may_be_nan_or_infinite():
     tried = 0
     for document in documents:
         full = Spec.model_validate(document).model_dump(mode="json")     # every field, defaults included
-        for path, _ in _leaves(full):
+        for path, value in _leaves(full):
+            # an integer field (strict: a float is no integer) refuses it as no integer
+            refusal = "int_type" if type(value) is int else "finite_number"
             for bad in (math.nan, math.inf, -math.inf):
                 changed = _with(full, path, bad)
                 with pytest.raises(ValidationError) as err:
                     Spec.model_validate_json(json.dumps(changed))   # NaN / Infinity tokens in the text
                 placed = field_errors(err.value.errors(include_url=False), changed)
-                assert [(e["loc"], e["type"], e["input"]) for e in placed] == [(list(path), "finite_number",
+                assert [(e["loc"], e["type"], e["input"]) for e in placed] == [(list(path), refusal,
                                                                                 str(bad))], (path, bad, placed)
                 tried += 1
     assert tried > 2000
 
+
+
+def _switches(node, path=()):
+    """(path, value) of every true/false in a JSON document."""
+    if isinstance(node, dict):
+        for k, v in node.items():
+            yield from _switches(v, path + (k,))
+    elif isinstance(node, list):
+        for k, v in enumerate(node):
+            yield from _switches(v, path + (k,))
+    elif isinstance(node, bool):
+        yield path, node
+
+
+def test_a_number_is_a_json_number_and_a_switch_true_or_false():
+    """Each number of each example, written as text, and each integer written as true, is refused at its
+    own path, saying what to write; each switch written as 1 or "true" is refused too. Before, pydantic's
+    lax mode read "60" as 60, true as a count of 1 fibre and "no" as false, none of which the schema
+    allows. A whole number written with a point (Python's json writes 1e6 so) or a numpy integer is
+    still an integer, and gives the same spec."""
+    import numpy as np
+
+    from engine.spec import field_errors
+
+    documents = [json.loads(p.read_text()) for p in sorted((ROOT / "examples").glob("*.json"))]
+    tried = 0
+    for document in documents:
+        full = Spec.model_validate(document).model_dump(mode="json")
+        numbers, switches = list(_leaves(full)), list(_switches(full))
+        assert switches, "each spec has switches (box.periodic)"
+        bad = [(path, json.dumps(value), f'write {json.dumps(value)}, not "{json.dumps(value)}"')
+               for path, value in numbers]
+        bad += [(path, True, ", not true") for path, value in numbers if type(value) is int]
+        bad += [(path, wrong, "true or false" if wrong == 1 else f'write {json.dumps(value)}, not "{value}"')
+                for path, value in switches for wrong in (1, str(value))]
+        for path, wrong, says in bad:
+            changed = _with(full, path, wrong)
+            with pytest.raises(ValidationError) as err:
+                Spec.model_validate_json(json.dumps(changed))
+            placed = field_errors(err.value.errors(include_url=False), changed)
+            assert [e["loc"] for e in placed] == [list(path)] and says in placed[0]["msg"], (path, wrong, placed)
+            tried += 1
+        for path, value in numbers:
+            if type(value) is int:
+                for whole in (float(value), np.int64(value)):
+                    same = Spec.model_validate(_with(full, path, whole)).model_dump(mode="json")
+                    assert same == full and type(_at(same, path)) is int, (path, whole)
+                    tried += 1
+    assert tried > 900, tried
+
+
+def _at(document, path):
+    for key in path:
+        document = document[key]
+    return document
 
 #: (change to the demo spec, where the error is placed, what its message says)
 _CROSS_FIELD = [
