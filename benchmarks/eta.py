@@ -140,7 +140,7 @@ def main():
               + ", ".join(str(s["steps"]) for s in read_by["stages"]))
     # (As if the changed run had run this spec: a job or fibredem run reads only a run of the same
     # spec, engine.progress.same_run; this measures what reading another would do.)
-    earlier = earlier_progress(spec_json, spec_json, read_by["stages"])
+    earlier = earlier_progress(spec_json, spec_json, read_by["stages"], read_by["engine_version"])
     ways = {"equal": RunProgress(n),
             "shares": RunProgress(n, [dict(s, progress_steps=None) for s in earlier]),
             "learned": RunProgress(n, earlier)}

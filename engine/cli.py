@@ -137,7 +137,7 @@ class _ProgressBar:
 def _earlier_progress(path, spec):
     """What the result file at ``path`` (the one this run is to replace) recorded of its stages
     (engine.progress.earlier_progress), where that run ran the same spec (apart from its outputs)
-    to its end; else None."""
+    to its end on this engine version; else None."""
     from .errors import ResultFileError
     from .progress import earlier_progress
     from .results import read_summary
@@ -151,7 +151,8 @@ def _earlier_progress(path, spec):
         return None         # not a result file this version reads: the bar has equal shares
     if summary.get("status") != "completed":
         return None
-    return earlier_progress(json.loads(spec.model_dump_json()), earlier_spec, summary.get("stages"))
+    return earlier_progress(json.loads(spec.model_dump_json()), earlier_spec, summary.get("stages"),
+                            summary.get("engine_version"))
 
 
 def make_folder_of(path):

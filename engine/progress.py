@@ -20,7 +20,7 @@ compiling the kernels; a step's cost varies less between stages than their lengt
 deposit: 57 % of its steps, 56 % of its seconds).
 
 Only a run of the same spec (``same_run``: apart from ``outputs``, which change what is written, not
-a step) is read so. A run of the same recipe at another seed or friction is another network, whose
+a step) on the same engine version is read so. A run of the same recipe at another seed or friction is another network, whose
 stages' steps differ by 2-4x: read by one, the demo's ETA was off by a median factor of 1.94-2.51
 against 2.03-2.21 with equal shares, and the demo on 4x its area by 1.34 against 1.30 (2026-12-22).
 """
@@ -29,6 +29,8 @@ import json
 import math
 
 import numpy as np
+
+from . import __version__
 
 #: A stage's ``progress_steps`` has the steps at which its fraction first reached 1/20, 2/20, ... 1.
 PROFILE_LEVELS = 20
@@ -84,12 +86,14 @@ def same_run(spec_json, earlier_spec_json):
     return run_key(spec_json) == run_key(earlier_spec_json)
 
 
-def earlier_progress(spec_json, earlier_spec_json, earlier_stages):
+def earlier_progress(spec_json, earlier_spec_json, earlier_stages, earlier_engine_version):
     """What an earlier run recorded of each stage (``{"steps", "progress_steps"}``, the latter None
     where that run did not record it), where it ran the same spec (``same_run``) through its protocol
-    to its end: ``earlier_stages`` its stage records (``summary["stages"]``), one per stage, in order.
-    Else None."""
-    if not same_run(spec_json, earlier_spec_json):
+    to its end on this engine version: ``earlier_stages`` its stage records (``summary["stages"]``),
+    one per stage, in order, and ``earlier_engine_version`` its ``summary["engine_version"]``. Else
+    None: another version of the engine may take other steps for the same spec (a change to a model
+    or to the quasi-static criteria), and its steps would misplace this run's stages."""
+    if earlier_engine_version != __version__ or not same_run(spec_json, earlier_spec_json):
         return None
     protocol = spec_json.get("protocol")
     if not isinstance(protocol, list) or not isinstance(earlier_stages, list) or len(earlier_stages) != len(protocol):

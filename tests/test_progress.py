@@ -2,6 +2,7 @@
 earlier run of the same spec. (The runs that record ``progress_steps`` are in test_protocol.py.)"""
 import pytest
 
+from engine import __version__ as VERSION
 from engine.progress import (PROFILE_LEVELS, RunProgress, completed_levels, earlier_progress, record_levels,
                              record_levels_of_line, run_key, same_run)
 
@@ -37,7 +38,7 @@ def test_an_earlier_run_gives_each_stage_its_steps_share_and_maps_its_fraction_o
     """Steps 600, 300, 100: the stages are 0.6, 0.3 and 0.1 of the run. The deposit reached half its
     fraction at its 60th step (its fall is quick, its settle slow): a deposit at one half now is 60 of
     its 600 steps, so 0.06 of the run, where equal shares would say 1/6."""
-    earlier = earlier_progress(SPEC, SPEC, _stages([600, 300, 100], [60, 150, 90]))
+    earlier = earlier_progress(SPEC, SPEC, _stages([600, 300, 100], [60, 150, 90]), VERSION)
     progress = RunProgress(3, earlier)
     assert progress.learned
     assert progress(0, 0.5) == pytest.approx(0.6 * 60 / 600)
@@ -55,7 +56,7 @@ def test_a_stage_recorded_before_its_levels_were_kept_keeps_its_steps_share_and_
     stages = _stages([600, 300, 100], [60, 150, 90])
     del stages[0]["progress_steps"]
     stages[1]["progress_steps"] = stages[1]["progress_steps"][:5]       # malformed: too short
-    progress = RunProgress(3, earlier_progress(SPEC, SPEC, stages))
+    progress = RunProgress(3, earlier_progress(SPEC, SPEC, stages, VERSION))
     assert progress(0, 0.5) == pytest.approx(0.3)
     assert progress(1, 0.5) == pytest.approx(0.6 + 0.15)
     assert progress(2, 0.5) == pytest.approx(0.9 + 0.1 * 0.9)
@@ -63,7 +64,8 @@ def test_a_stage_recorded_before_its_levels_were_kept_keeps_its_steps_share_and_
 
 def test_only_a_run_of_the_same_spec_apart_from_its_outputs_is_the_same_run():
     """The same recipe at another seed or friction is another network, whose stages took 2-4x the
-    steps (benchmarks/results/eta_demo.txt): read by one, the ETA came no closer."""
+    steps (benchmarks/results/eta_demo.txt): read by one, the ETA came no closer. A run of the same
+    spec is read only where this engine version made it."""
     assert same_run(SPEC, dict(SPEC, outputs={"snapshot_every": 0, "plots": False}))
     assert same_run(SPEC, {k: v for k, v in SPEC.items() if k != "outputs"})
     assert not same_run(SPEC, dict(SPEC, seed=2))
@@ -72,8 +74,11 @@ def test_only_a_run_of_the_same_spec_apart_from_its_outputs_is_the_same_run():
     assert not same_run(SPEC, {k: v for k, v in SPEC.items() if k != "seed"})
     assert not same_run(SPEC, None)
     stages = _stages([600, 300, 100], [60, 150, 90])
-    assert earlier_progress(SPEC, dict(SPEC, outputs={}), stages) is not None
-    assert earlier_progress(SPEC, dict(SPEC, seed=2), stages) is None
+    assert earlier_progress(SPEC, dict(SPEC, outputs={}), stages, VERSION) is not None
+    assert earlier_progress(SPEC, dict(SPEC, seed=2), stages, VERSION) is None
+    # The same spec run by another engine version (or one that did not say) may have taken other steps.
+    assert earlier_progress(SPEC, SPEC, stages, "0.0.9") is None
+    assert earlier_progress(SPEC, SPEC, stages, None) is None
 
 
 def test_a_spec_s_run_key_is_the_same_where_it_computes_the_same_run():
@@ -109,7 +114,7 @@ def test_an_earlier_run_of_another_protocol_or_without_its_stages_tells_nothing(
         stages = [dict(s, steps=0, progress_steps=None) for s in stages]
     elif change == "out of order":
         stages[0]["index"], stages[1]["index"] = 1, 0
-    assert earlier_progress(dict(SPEC, protocol=protocol), SPEC, stages) is None
+    assert earlier_progress(dict(SPEC, protocol=protocol), SPEC, stages, VERSION) is None
 
 
 def test_a_stage_s_levels_are_the_steps_at_which_its_fraction_first_reached_each_twentieth():

@@ -156,7 +156,7 @@ def test_a_rerun_s_progress_read_by_the_earlier_run_follows_its_steps(tiny_run):
     the machine's pace."""
     spec, whole, _ = tiny_run
     spec_json = json.loads(spec.model_dump_json())
-    earlier = earlier_progress(spec_json, spec_json, whole.summary["stages"])
+    earlier = earlier_progress(spec_json, spec_json, whole.summary["stages"], whole.summary["engine_version"])
     learned, equal = RunProgress(len(spec.protocol), earlier), RunProgress(len(spec.protocol))
     total = sum(stage["steps"] for stage in earlier)
     scene, sim = make_simulation(spec)
@@ -185,7 +185,8 @@ def test_a_cli_run_reads_its_progress_by_the_result_file_it_replaces_where_that_
 
     spec, whole, out = tiny_run
     spec_json = json.loads(spec.model_dump_json())
-    assert _earlier_progress(str(out), spec) == earlier_progress(spec_json, spec_json, whole.summary["stages"])
+    assert _earlier_progress(str(out), spec) == earlier_progress(spec_json, spec_json, whole.summary["stages"],
+                                                                whole.summary["engine_version"])
     assert _earlier_progress(str(out), spec) is not None
     fewer_snapshots = Spec.model_validate({**TINY, "outputs": {"snapshot_every": 0, "plots": False}})
     assert _earlier_progress(str(out), fewer_snapshots) == _earlier_progress(str(out), spec)

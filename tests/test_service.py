@@ -1178,8 +1178,8 @@ def test_a_worker_with_adaptive_threads_runs_its_job_so_and_computes_the_same_nu
 
 def test_a_job_reads_its_progress_by_its_owner_s_latest_job_of_the_same_spec(tmp_path, monkeypatch):
     """worker.execute.latest_same_run: of the owner's successful jobs, the latest that ran the same
-    spec apart from its outputs (engine.progress.run_key, the catalog's column); never another
-    user's, a failed one's, or one of another seed, network or protocol. And execute_job reads the
+    spec apart from its outputs (engine.progress.run_key, the catalog's column) on this engine version;
+    never another user's, a failed one's, or one of another seed, network or protocol. And execute_job reads the
     job's progress by it (engine.progress.RunProgress, watched here as it is made); every later
     attempt of a job reads by what its first chose (worker.execute.earlier_progress), though a newer
     job of its spec finished since, until that job is gone."""
@@ -1198,7 +1198,7 @@ def test_a_job_reads_its_progress_by_its_owner_s_latest_job_of_the_same_spec(tmp
     with catalog.session() as s:
         spec_json, owner = s.get(Job, second).spec, s.get(Job, second).owner_id
         ran = s.get(Job, first).summary["stages"]
-    expected = engine.progress.earlier_progress(spec_json, spec_json, ran)
+    expected = engine.progress.earlier_progress(spec_json, spec_json, ran, engine.__version__)
     assert expected is not None and earlier_progress(catalog, second, spec_json) == expected
     made = []
 
@@ -1228,10 +1228,11 @@ def test_a_job_reads_its_progress_by_its_owner_s_latest_job_of_the_same_spec(tmp
     other_outputs = changed("outputs", "snapshot_every", 0)
     stranger = catalog.user_for_token(catalog.add_user("stranger")).id
 
-    def recorded(steps, spec=spec_json, owner_id=owner, status="successful"):
+    def recorded(steps, spec=spec_json, owner_id=owner, status="successful", version=engine.__version__):
         stages = [dict(ran[0], steps=steps, progress_steps=[steps] * engine.progress.PROFILE_LEVELS)]
+        summary = {"stages": stages, "engine_version": version}
         with catalog.session() as s, s.begin():
-            job = Job(owner_id=owner_id, spec=spec, status=status, summary={"stages": stages}, finished=now())
+            job = Job(owner_id=owner_id, spec=spec, status=status, summary=summary, finished=now())
             s.add(job)
             s.flush()
             return job.id
@@ -1249,6 +1250,8 @@ def test_a_job_reads_its_progress_by_its_owner_s_latest_job_of_the_same_spec(tmp
     recorded(11, spec=other_outputs)                 # the same run, with fewer snapshots
     assert steps_read() == 11
     twelve = recorded(12)
+    assert steps_read() == 12
+    recorded(17, version="0.0.9")        # the same spec on another engine version, whose steps may differ
     assert steps_read() == 12
     assert steps_read(changed(None, "seed", spec_json["seed"] + 2)) is None     # a spec no job ran
 
@@ -1961,6 +1964,7 @@ def test_a_catalog_made_before_the_run_key_column_gains_it_from_its_jobs_specs(d
 
     import sqlalchemy as sa
 
+    from engine import __version__
     from engine.progress import PROFILE_LEVELS, run_key
     from engine.spec import Spec
     from service.catalog import Job
@@ -1971,7 +1975,7 @@ def test_a_catalog_made_before_the_run_key_column_gains_it_from_its_jobs_specs(d
     stages = [{"index": 0, "kind": "deposit", "steps": 7, "progress_steps": [7] * PROFILE_LEVELS}]
     engine = _catalog_of_jobs(database_url, [
         {"id": f"old-{k:03d}", "spec": other if k % 2 else spec, "status": "successful",
-         "summary": {"stages": [dict(stages[0], steps=k)]},
+         "summary": {"stages": [dict(stages[0], steps=k)], "engine_version": __version__},
          "finished": dt.datetime(2026, 12, 1, tzinfo=dt.timezone.utc) + dt.timedelta(minutes=k)}
         for k in range(1, 231)])
     with engine.begin() as conn:

@@ -116,7 +116,9 @@ def _records_of(catalog, earlier_id, spec_json):
     if row is None:
         return None
     spec, summary = row
-    return progress_of(spec_json, spec, summary.get("stages") if isinstance(summary, dict) else None)
+    if not isinstance(summary, dict):
+        return None
+    return progress_of(spec_json, spec, summary.get("stages"), summary.get("engine_version"))
 
 
 def thread_budget_warning(numba_threads, concurrent_jobs, cpus, max_threads=None):
