@@ -316,15 +316,19 @@ def test_the_run_bar_s_time_left_is_this_run_s_pace_over_what_is_left(capsys):
     bar.close()
 
 
-def _leaves(node, path=()):
-    """(path, number) of every number in a JSON document."""
+def _is_number(value):
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _leaves(node, path=(), kept=_is_number):
+    """(path, value) of every number (or other value ``kept`` keeps) in a JSON document."""
     if isinstance(node, dict):
         for k, v in node.items():
-            yield from _leaves(v, path + (k,))
+            yield from _leaves(v, path + (k,), kept)
     elif isinstance(node, list):
         for k, v in enumerate(node):
-            yield from _leaves(v, path + (k,))
-    elif isinstance(node, (int, float)) and not isinstance(node, bool):
+            yield from _leaves(v, path + (k,), kept)
+    elif kept(node):
         yield path, node
 
 
@@ -369,18 +373,6 @@ def test_no_number_of_a_spec_may_be_nan_or_infinite():
 
 
 
-def _switches(node, path=()):
-    """(path, value) of every true/false in a JSON document."""
-    if isinstance(node, dict):
-        for k, v in node.items():
-            yield from _switches(v, path + (k,))
-    elif isinstance(node, list):
-        for k, v in enumerate(node):
-            yield from _switches(v, path + (k,))
-    elif isinstance(node, bool):
-        yield path, node
-
-
 def test_a_number_is_a_json_number_and_a_switch_true_or_false():
     """Each number of each example, written as text, and each integer written as true, is refused at its
     own path, saying what to write; each switch written as 1 or "true" is refused too. Before, pydantic's
@@ -395,7 +387,7 @@ def test_a_number_is_a_json_number_and_a_switch_true_or_false():
     tried = 0
     for document in documents:
         full = Spec.model_validate(document).model_dump(mode="json")
-        numbers, switches = list(_leaves(full)), list(_switches(full))
+        numbers, switches = list(_leaves(full)), list(_leaves(full, kept=lambda v: isinstance(v, bool)))
         assert switches, "each spec has switches (box.periodic)"
         bad = [(path, json.dumps(value), f'write {json.dumps(value)}, not "{json.dumps(value)}"')
                for path, value in numbers]
