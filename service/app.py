@@ -106,6 +106,18 @@ def _set_path(document, path, value):
         node[keys[-1]] = value
 
 
+def _sweep_loc(spec_loc, names, indices):
+    """Where a sweep's request holds the value that an error at ``spec_loc`` (a path into one
+    combination's spec) is about: the parameter value that was set at or above that path, as
+    ["body", "parameters", name, index, *rest], where a client's form shows what the user typed; a
+    field that no parameter sets is the base's, ["body", "base", *spec_loc]."""
+    for name, index in zip(names, indices):
+        keys = name.split(".")
+        if [str(k) for k in spec_loc[:len(keys)]] == keys:
+            return ["body", "parameters", name, index, *spec_loc[len(keys):]]
+    return ["body", "base", *spec_loc]
+
+
 class _BodyLimit:
     """ASGI middleware: 413 for request bodies above the limit (declared or streamed)."""
 
@@ -235,13 +247,14 @@ def create_app(settings: Settings | None = None, dispatcher=None):
             raise HTTPException(404, f"no job {job_id}")     # another user's job does not exist for you
         return job
 
-    def check_limits(spec, where="spec", combination=None):
-        """422 for a spec above this server's limits; ``combination``: the sweep values that made it,
-        named in the message as a sweep's validation errors name them."""
+    def check_limits(spec, loc_of=lambda path: ["body", "spec", *path], combination=None):
+        """422 for a spec above this server's limits; ``loc_of``: a path into the spec as the request's
+        loc; ``combination``: the sweep values that made it, named in the message as a sweep's
+        validation errors name them."""
         after = f" (with {combination})" if combination else ""
         n = spec.sphere_count()
         if n is not None and n > settings.max_spheres:
-            raise HTTPException(422, [{"loc": ["body", where, "network"], "input": n,
+            raise HTTPException(422, [{"loc": loc_of(["network"]), "input": n,
                                        "msg": f"{n} spheres is above this server's limit of "
                                               f"{settings.max_spheres}{after}"}])
         # A stage in steps under an automatic dt is checked by the worker once dt is known (the job
@@ -252,10 +265,10 @@ def create_app(settings: Settings | None = None, dispatcher=None):
         except ValueError as err:
             path, msg = str(err).split(": ", 1)
             k, name = path.split(".")[1:]
-            raise HTTPException(422, [{"loc": ["body", where, "protocol", int(k), name],
+            raise HTTPException(422, [{"loc": loc_of(["protocol", int(k), name]),
                                        "input": getattr(spec.protocol[int(k)], name), "msg": msg + after}])
         if spec.network.kind == "result":
-            raise HTTPException(422, [{"loc": ["body", where, "network", "kind"], "input": "result",
+            raise HTTPException(422, [{"loc": loc_of(["network", "kind"]), "input": "result",
                                        "msg": "result networks read server files: submit the network "
                                               f"explicitly{after}"}])
 
@@ -620,23 +633,24 @@ def create_app(settings: Settings | None = None, dispatcher=None):
         if count > settings.max_sweep_jobs:
             raise HTTPException(422, [{"loc": ["body", "parameters"], "input": count,
                                        "msg": f"{count} combinations; at most {settings.max_sweep_jobs}"}])
-        combos = list(itertools.product(*[body.parameters[n] for n in names]))
         specs = []
-        for values in combos:
+        for indices in itertools.product(*[range(len(body.parameters[n])) for n in names]):
+            values = [body.parameters[n][i] for n, i in zip(names, indices)]
             document = json.loads(json.dumps(body.base))
             try:
-                for n, v in zip(names, values):
+                for n, i, v in zip(names, indices, values):
                     _set_path(document, n, v)
             except (KeyError, IndexError, ValueError, TypeError) as err:
-                raise HTTPException(422, [{"loc": ["body", "parameters", n], "input": v,
+                raise HTTPException(422, [{"loc": ["body", "parameters", n, i], "input": v,
                                            "msg": f"cannot set {n}: {err}"}])
             try:
                 spec = Spec.model_validate(document)
             except ValidationError as err:
-                raise HTTPException(422, [{**e, "loc": ["body", "base", *e["loc"]],
+                raise HTTPException(422, [{**e, "loc": _sweep_loc(e["loc"], names, indices),
                                            "msg": e["msg"] + f" (with {dict(zip(names, values))})"}
                                           for e in field_errors(err.errors(include_url=False), document)])
-            check_limits(spec, where="base", combination=dict(zip(names, values)))
+            check_limits(spec, loc_of=lambda path: _sweep_loc(path, names, indices),
+                         combination=dict(zip(names, values)))
             specs.append((spec, dict(zip(names, values))))
         # A client that lost the answer to its POST (a timeout, a dropped connection) and sent it again
         # made the whole sweep twice; with a key it gets the first one back.

@@ -1138,7 +1138,7 @@ def test_the_server_s_simulated_time_limit_holds_for_a_stage_in_steps_as_for_one
     assert client.post("/jobs", json={"spec": fixed}).status_code == 201
     r = client.post("/sweeps", json={"base": fixed, "parameters": {"protocol.1.steps": [1_000, 200_000]}})
     assert r.status_code == 422, r.text
-    assert r.json()["detail"][0]["loc"] == ["body", "base", "protocol", 1, "steps"]
+    assert r.json()["detail"][0]["loc"] == ["body", "parameters", "protocol.1.steps", 1]
     assert r.json()["detail"][0]["msg"].endswith("at most 100000 steps (with {'protocol.1.steps': 200000})")
     automatic = {**LONG, "protocol": [{"kind": "run", "steps": 10**10}]}
     r = client.post("/jobs", json={"spec": automatic})
@@ -1368,7 +1368,7 @@ def test_a_nan_and_a_check_across_fields_are_422s_at_their_field(api):
     r = client.post("/sweeps", json={"base": FAST, "parameters": {"body.gravity": [[0.0, 0.0, 200.0]]}}, headers=h)
     assert r.status_code == 422
     (detail,) = r.json()["detail"]
-    assert detail["loc"] == ["body", "base", "body", "gravity"] and detail["input"] == [0.0, 0.0, 200.0]
+    assert detail["loc"] == ["body", "parameters", "body.gravity", 0] and detail["input"] == [0.0, 0.0, 200.0]
     assert "z component must be negative" in detail["msg"] and "(with {'body.gravity'" in detail["msg"]
     first = client.post("/jobs", json={"spec": FAST}, headers={**h, "Idempotency-Key": "before"})
     assert first.status_code == 201
@@ -1592,6 +1592,36 @@ def test_a_sweep_is_counted_before_its_combinations_are_made(api):
     assert client.get("/jobs", headers=h).json()["total"] == 0
     r = client.post("/sweeps", json={"base": FAST, "parameters": {"seed": [1, 2]}}, headers=h)
     assert r.status_code == 201 and len(r.json()["jobs"]) == 2
+
+
+def test_a_sweep_error_points_at_the_parameter_value_that_made_it(api):
+    """A sweep's bad combination was reported at ["body", "base", ...], the base's field, where the
+    user wrote the value in a parameter's list (2026-12-25: seed ["1", 2] was refused at body.base.seed,
+    and a form marks a field the user never typed in). Now a value a parameter sets is refused at
+    ["body", "parameters", name, index, ...]; a field of the base that no parameter sets stays at the
+    base, and nothing is stored."""
+    client, tokens = api
+    h = _auth(tokens["alice"])
+
+    def refused(base, parameters):
+        r = client.post("/sweeps", json={"base": base, "parameters": parameters}, headers=h)
+        assert r.status_code == 422, r.text
+        return r.json()["detail"]
+
+    (detail,) = refused(FAST, {"seed": ["1", 2]})
+    assert detail["loc"] == ["body", "parameters", "seed", 0] and detail["input"] == "1"
+    assert detail["msg"] == "Input should be a valid integer: write 1, not \"1\" (with {'seed': '1'})"
+    (detail,) = refused(FAST, {"seed": [1, 2], "material.friction": [0.3, -1.0]})
+    assert detail["loc"] == ["body", "parameters", "material.friction", 1] and detail["input"] == -1.0
+    assert detail["msg"].endswith("(with {'seed': 1, 'material.friction': -1.0})")
+    (detail,) = refused(FAST, {"material": [{"friction": 0.3}, {"friction": 11.0}]})
+    assert detail["loc"] == ["body", "parameters", "material", 1, "friction"] and detail["input"] == 11.0
+    bad_base = {**FAST, "material": {**FAST.get("material", {}), "friction": -1.0}}
+    (detail,) = refused(bad_base, {"seed": [1, 2]})
+    assert detail["loc"] == ["body", "base", "material", "friction"] and detail["input"] == -1.0
+    (detail,) = refused(FAST, {"protocol.3.kind": ["relax"]})
+    assert detail["loc"] == ["body", "parameters", "protocol.3.kind", 0] and "cannot set" in detail["msg"]
+    assert client.get("/jobs", headers=h).json()["total"] == 0
 
 
 def test_a_job_the_queue_cannot_take_is_a_503_and_nothing_is_stored(tmp_path):
