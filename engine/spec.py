@@ -921,7 +921,17 @@ def field_errors(errors, document):
         if error["type"] == "value_error" and msg.startswith("Value error, "):
             msg = msg[len("Value error, "):]
         msg += _type_hint(error)
-        loc, node, found = _document_path(document, error["loc"])
+        raw_loc = error["loc"]
+        if error["type"] in ("union_tag_invalid", "union_tag_not_found"):
+            # pydantic places a union's unknown or missing kind at the union; the user wrote (or
+            # left out) the kind, which is where a form should point
+            discriminator = error.get("ctx", {}).get("discriminator", "").strip("'")
+            expected = error.get("ctx", {}).get("expected_tags") or _union_tags(raw_loc)
+            if discriminator and expected:
+                raw_loc = (*raw_loc, discriminator)
+                msg = ("Input should be one of " if error["type"] == "union_tag_invalid"
+                       else "Field required: one of ") + expected
+        loc, node, found = _document_path(document, raw_loc)
         match = _FIELD_PATH.match(msg)
         if match and found and isinstance(node, dict):
             rest = [int(p) if p.isdigit() else p for p in match.group(1).split(".")]
@@ -938,6 +948,49 @@ def field_errors(errors, document):
             continue
         out.append({"loc": loc, "msg": msg, "type": error["type"], "input": echo, **({"ctx": limits} if limits else {})})
     return out
+
+
+def _union_tags(loc):
+    """The tags of the members of the discriminated union at pydantic's ``loc`` (which names each
+    union member it passes through by its tag), quoted as pydantic's expected_tags quotes them
+    ("'fixed', 'normal'"); None where ``loc`` leads to no such union."""
+    annotation = Spec
+    try:
+        for key in loc:
+            members = _union_members(annotation)
+            if members:
+                annotation = members[key]
+            elif isinstance(key, int):
+                annotation = get_args(_without_annotations(annotation))[0]
+            else:
+                annotation = _without_annotations(annotation).model_fields[key].annotation
+    except (KeyError, IndexError, AttributeError, TypeError):
+        return None
+    members = _union_members(annotation)
+    return ", ".join(repr(tag) for tag in members) if members else None
+
+
+def _without_annotations(annotation):
+    """``annotation`` without Annotated's metadata and without an Optional's None."""
+    while True:
+        origin, args = get_origin(annotation), get_args(annotation)
+        if origin is Annotated:
+            annotation = args[0]
+        elif (origin is Union or origin is types.UnionType) and type(None) in args and len(args) == 2:
+            annotation = next(a for a in args if a is not type(None))
+        else:
+            return annotation
+
+
+def _union_members(annotation):
+    """{kind: model} of a union of models told apart by their ``kind``; {} for any other annotation."""
+    annotation = _without_annotations(annotation)
+    if get_origin(annotation) not in (Union, types.UnionType):
+        return {}
+    members = [a for a in get_args(annotation) if a is not type(None)]
+    if not all(isinstance(m, type) and issubclass(m, BaseModel) and "kind" in m.model_fields for m in members):
+        return {}
+    return {get_args(m.model_fields["kind"].annotation)[0]: m for m in members}
 
 
 def _type_hint(error):

@@ -1395,9 +1395,10 @@ def test_a_string_with_no_utf8_form_is_a_422_at_its_place_not_a_500(api):
             ("/jobs", '{"spec": %s, "tags": ["\\ud800"]}' % spec, ["body", "tags", 0]),
             ("/jobs", '{"spec": {"\\ud800": 1}}', ["body", "spec"]),
             ("/jobs", '{"spec": %s, "\\udfff": 1}' % spec, ["body"]),
-            ("/jobs", '{"spec": %s}' % kind, ["body", "spec", "network"]),
+            ("/jobs", '{"spec": %s}' % kind, ["body", "spec", "network", "kind"]),
             ("/sweeps", '{"base": %s, "parameters": {"material.\\ud800": [1, 2]}}' % spec, ["body", "base", "material"]),
-            ("/sweeps", '{"base": %s, "parameters": {"network.kind": ["\\udbff"]}}' % spec, ["body", "base", "network"])):
+            ("/sweeps", '{"base": %s, "parameters": {"network.kind": ["\\udbff"]}}' % spec,
+             ["body", "parameters", "network.kind", 0])):
         r = client.post(path, content=body.encode(), headers=h)
         assert r.status_code == 422, (body[:80], r.status_code, r.text)
         r.content.decode("utf-8")                                   # valid UTF-8 throughout

@@ -517,6 +517,45 @@ def test_the_cli_names_the_field_of_a_check_across_fields_and_echoes_only_it(tmp
     assert "'box'" not in result.stderr and "Value error" not in result.stderr
 
 
+def test_an_unknown_or_missing_kind_is_refused_at_the_kind_naming_the_kinds(tmp_path):
+    """pydantic places a discriminated union's unknown or missing kind at the union ("network",
+    "protocol.0"), saying "Unable to extract tag using discriminator 'kind'" for a missing one
+    (2026-12-25). The user wrote, or left out, the kind: the error is at it and names the kinds."""
+    from engine.spec import field_errors
+    demo = json.loads((ROOT / "examples" / "demo.json").read_text())
+    cases = (
+        (["network", "kind"], "weave", "Input should be one of 'explicit', 'generated', 'result'"),
+        (["network", "kind"], None, "Field required: one of 'explicit', 'generated', 'result'"),
+        (["protocol", 1, "kind"], "squash",
+         "Input should be one of 'deposit', 'relax', 'compress', 'unload', 'hold', 'run'"),
+        (["protocol", 1, "kind"], None,
+         "Field required: one of 'deposit', 'relax', 'compress', 'unload', 'hold', 'run'"),
+        (["network", "fibres", "length", "kind"], "weibull",
+         "Input should be one of 'fixed', 'normal', 'lognormal', 'table'"),
+        (["network", "fibres", "orientation", "kind"], None, "Field required: one of 'planar', 'isotropic'"),
+    )
+    for path, kind, words in cases:
+        spec = json.loads(json.dumps(demo))
+        node = spec
+        for key in path[:-1]:
+            node = node[key]
+        if kind is None:
+            node.pop("kind")
+        else:
+            node["kind"] = kind
+        with pytest.raises(ValidationError) as raised:
+            Spec.model_validate(spec)
+        (error,) = field_errors(raised.value.errors(include_url=False), spec)
+        assert (error["loc"], error["msg"], error["input"]) == (path, words, kind), error
+    bad = tmp_path / "bad.json"
+    demo["protocol"][1]["kind"] = "squash"
+    bad.write_text(json.dumps(demo))
+    result = _cli("validate", str(bad))
+    assert result.returncode == 2
+    assert ("protocol.1.kind: Input should be one of 'deposit', 'relax', 'compress', 'unload', 'hold', "
+            "'run' (got 'squash')") in result.stderr.splitlines(), result.stderr
+
+
 def test_an_explicit_sphere_behind_a_wall_is_refused_at_its_centre():
     """A sphere that starts on the far side of a wall's plane met the wall's whole modulus at once: the
     run stopped at step 0 on the stability guard, whose words blame the time step. It is refused at the
