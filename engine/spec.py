@@ -12,6 +12,7 @@ fibre count, ``"no"`` or ``0`` for a switch, are refused at the field rather tha
 Python's json writes for a float) is a whole number, so an integer field takes it, as JSON Schema's
 "integer" does; so does a numpy integer, and a switch a numpy bool.
 """
+import difflib
 import functools
 import json
 import math
@@ -922,6 +923,8 @@ def field_errors(errors, document):
             msg = msg[len("Value error, "):]
         msg += _type_hint(error)
         raw_loc = error["loc"]
+        if error["type"] == "extra_forbidden" and raw_loc:
+            msg += _closest_field(raw_loc)
         if error["type"] in ("union_tag_invalid", "union_tag_not_found"):
             # pydantic places a union's unknown or missing kind at the union; the user wrote (or
             # left out) the kind, which is where a form should point
@@ -950,10 +953,9 @@ def field_errors(errors, document):
     return out
 
 
-def _union_tags(loc):
-    """The tags of the members of the discriminated union at pydantic's ``loc`` (which names each
-    union member it passes through by its tag), quoted as pydantic's expected_tags quotes them
-    ("'fixed', 'normal'"); None where ``loc`` leads to no such union."""
+def _annotation_at(loc):
+    """The spec's annotation at pydantic's ``loc`` (which names each union member it passes through
+    by its tag); None where ``loc`` leads nowhere in the spec's models."""
     annotation = Spec
     try:
         for key in loc:
@@ -966,8 +968,24 @@ def _union_tags(loc):
                 annotation = _without_annotations(annotation).model_fields[key].annotation
     except (KeyError, IndexError, AttributeError, TypeError):
         return None
-    members = _union_members(annotation)
+    return annotation
+
+
+def _union_tags(loc):
+    """The tags of the members of the discriminated union at pydantic's ``loc``, quoted as
+    pydantic's expected_tags quotes them ("'fixed', 'normal'"); None where there is no such union."""
+    members = _union_members(_annotation_at(loc))
     return ", ".join(repr(tag) for tag in members) if members else None
+
+
+def _closest_field(loc):
+    """For an unknown field at pydantic's ``loc``: "; did you mean 'friction'?" where the model it
+    stands in has a field of a similar name (difflib's ratio of at least 0.6), "" otherwise."""
+    model = _without_annotations(_annotation_at(loc[:-1]))
+    if not (isinstance(model, type) and issubclass(model, BaseModel)) or not isinstance(loc[-1], str):
+        return ""
+    close = difflib.get_close_matches(loc[-1], list(model.model_fields), n=1, cutoff=0.6)
+    return f"; did you mean {close[0]!r}?" if close else ""
 
 
 def _without_annotations(annotation):

@@ -556,6 +556,39 @@ def test_an_unknown_or_missing_kind_is_refused_at_the_kind_naming_the_kinds(tmp_
             "'run' (got 'squash')") in result.stderr.splitlines(), result.stderr
 
 
+def test_a_misspelt_field_is_refused_naming_the_field_it_is_closest_to(tmp_path):
+    """An unknown field said only "Extra inputs are not permitted" (2026-12-25), and a user who typed
+    target_presure had to read the schema to find the spelling. The field of that model with the
+    closest name is named (difflib ratio >= 0.6); a name like none of them gets no guess."""
+    from engine.spec import field_errors
+    demo = json.loads((ROOT / "examples" / "demo.json").read_text())
+    cases = (
+        (["protocol", 1, "target_presure"], "target_pressure"),
+        (["network", "fibres", "lenght"], "length"),
+        (["network", "fibres", "length", "valu"], "value"),
+        (["numerix"], "numerics"),
+        (["zzz"], None),
+    )
+    for path, meant in cases:
+        spec = json.loads(json.dumps(demo))
+        node = spec
+        for key in path[:-1]:
+            node = node[key]
+        node[path[-1]] = 1.0
+        with pytest.raises(ValidationError) as raised:
+            Spec.model_validate(spec)
+        (error,) = field_errors(raised.value.errors(include_url=False), spec)
+        words = "Extra inputs are not permitted" + (f"; did you mean {meant!r}?" if meant else "")
+        assert (error["loc"], error["msg"]) == (path, words), error
+    bad = tmp_path / "bad.json"
+    demo["material"] = {"fricton": 0.5}
+    bad.write_text(json.dumps(demo))
+    result = _cli("validate", str(bad))
+    assert result.returncode == 2
+    assert "material.fricton: Extra inputs are not permitted; did you mean 'friction'? (got 0.5)" in \
+        result.stderr.splitlines(), result.stderr
+
+
 def test_an_explicit_sphere_behind_a_wall_is_refused_at_its_centre():
     """A sphere that starts on the far side of a wall's plane met the wall's whole modulus at once: the
     run stopped at step 0 on the stability guard, whose words blame the time step. It is refused at the
