@@ -984,7 +984,13 @@ def _closest_field(loc):
     model = _without_annotations(_annotation_at(loc[:-1]))
     if not (isinstance(model, type) and issubclass(model, BaseModel)) or not isinstance(loc[-1], str):
         return ""
-    close = difflib.get_close_matches(loc[-1], list(model.model_fields), n=1, cutoff=0.6)
+    return did_you_mean(loc[-1], model.model_fields)
+
+
+def did_you_mean(name, names):
+    """"; did you mean 'friction'?" for the one of ``names`` closest to ``name`` (difflib's ratio of
+    at least 0.6), "" where none is that close."""
+    close = difflib.get_close_matches(name, list(names), n=1, cutoff=0.6)
     return f"; did you mean {close[0]!r}?" if close else ""
 
 

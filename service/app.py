@@ -27,7 +27,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import defer
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from engine.spec import ECHO_LIMIT_CHARS, Spec, check_stage_times, field_errors, json_safe
+from engine.spec import ECHO_LIMIT_CHARS, Spec, check_stage_times, did_you_mean, field_errors, json_safe
 
 from .catalog import (ACTIVE, METRICS, STATUSES, UNREACHABLE, Catalog, Job, JobTag, Sweep, first_line,
                       indexed_fields, lock_user, now, tag_rows)
@@ -176,9 +176,10 @@ def _advisories_of_stored(document):
                 f"{first['msg']}"]
 
 
-def request_errors(errors, body):
+def request_errors(errors, body, model=None):
     """A request's validation errors for a 422 body: those inside ``body["spec"]`` placed and worded by
-    ``engine.spec.field_errors``, the others with their input made JSON-safe the same way."""
+    ``engine.spec.field_errors``, the others with their input made JSON-safe the same way; an unknown
+    key of the body names the closest of ``model``'s fields (the route's request model)."""
     spec = body.get("spec") if isinstance(body, dict) else None
     out = []
     for error in errors:
@@ -187,8 +188,12 @@ def request_errors(errors, body):
             (placed,) = field_errors([{**error, "loc": loc[2:]}], spec)
             out.append({**placed, "loc": ["body", "spec", *placed["loc"]]})
         else:
-            echo = json_safe(jsonable_encoder(error.get("input")))
-            out.append({"loc": loc, "msg": error["msg"], "type": error["type"],
+            # a missing key's input is the object it is missing from: the whole body, for a key of it
+            echo = None if error["type"] == "missing" else json_safe(jsonable_encoder(error.get("input")))
+            msg = error["msg"]
+            if error["type"] == "extra_forbidden" and model is not None and len(loc) == 2 and loc[0] == "body":
+                msg += did_you_mean(str(loc[1]), model.model_fields)
+            out.append({"loc": loc, "msg": msg, "type": error["type"],
                         "input": echo if len(json.dumps(echo)) <= ECHO_LIMIT_CHARS else None})
     return out
 
@@ -210,7 +215,8 @@ def create_app(settings: Settings | None = None, dispatcher=None):
         words them (the same as ``fibredem validate``), and every input JSON can carry. FastAPI's own
         handler answered 500 for a NaN in a spec (Python's JSON reader takes NaN, the response's
         writer refuses it) and echoed a whole spec back for a check across its fields."""
-        return JSONResponse(status_code=422, content={"detail": request_errors(exc.errors(), exc.body)})
+        model = {"/jobs": JobRequest, "/sweeps": SweepRequest}.get(request.url.path)
+        return JSONResponse(status_code=422, content={"detail": request_errors(exc.errors(), exc.body, model)})
 
     async def catalog_unreachable(request, exc):
         """The catalog's database cannot be reached (catalog.UNREACHABLE): a 503 to try again later,

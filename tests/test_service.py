@@ -1625,6 +1625,30 @@ def test_a_sweep_error_points_at_the_parameter_value_that_made_it(api):
     assert client.get("/jobs", headers=h).json()["total"] == 0
 
 
+def test_a_request_s_misspelt_key_names_the_closest_and_a_missing_one_echoes_nothing(api):
+    """{"spce": ...} said only "Extra inputs are not permitted" at body.spce, and the "Field required"
+    of the sweep's parameters echoed the whole body as its input (2026-12-25). An unknown key of a
+    job's or a sweep's body names the closest key the request has; a missing key echoes nothing."""
+    client, tokens = api
+    h = _auth(tokens["alice"])
+    cases = (("/jobs", {"spce": FAST}, ["body", "spce"], "'spec'"),
+             ("/jobs", {"spec": FAST, "tag": ["x"]}, ["body", "tag"], "'tags'"),
+             ("/sweeps", {"base": FAST, "parameter": {"seed": [1]}}, ["body", "parameter"], "'parameters'"),
+             ("/sweeps", {"base": FAST, "parameters": {"seed": [1]}, "colour": 1}, ["body", "colour"], None))
+    for path, body, loc, meant in cases:
+        r = client.post(path, json=body, headers=h)
+        assert r.status_code == 422, r.text
+        errors = {tuple(e["loc"]): e for e in r.json()["detail"]}
+        words = "Extra inputs are not permitted" + (f"; did you mean {meant}?" if meant else "")
+        assert errors[tuple(loc)]["msg"] == words, errors
+        for e in errors.values():
+            if e["type"] == "missing":
+                assert e["msg"] == "Field required" and e["input"] is None, e
+    assert {tuple(e["loc"]) for e in client.post("/jobs", json={"spce": FAST}, headers=h).json()["detail"]} == \
+        {("body", "spec"), ("body", "spce")}
+    assert client.get("/jobs", headers=h).json()["total"] == 0
+
+
 def test_a_job_the_queue_cannot_take_is_a_503_and_nothing_is_stored(tmp_path):
     """The broker is down (nothing listens at its port): POST /jobs answered 500 and left the job
     stored as accepted, which no worker would ever hear of, and the same Idempotency-Key sent again
