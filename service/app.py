@@ -198,11 +198,38 @@ def request_errors(errors, body, model=None):
     return out
 
 
+def known_query_parameters(request: Request):
+    """422 for a query parameter the route does not take. FastAPI ignores one: ``GET
+    /jobs?stauts=running`` answered every job, a wrong answer that looks right (2026-12-25). Each
+    unknown name is an error at ["query", name], naming the closest parameter the route has."""
+    route = request.scope.get("route")
+    if route is None or not hasattr(route, "dependant"):
+        return
+    allowed = _query_parameter_names(route.dependant)
+    unknown = [name for name in request.query_params if name not in allowed]
+    if unknown:
+        raise HTTPException(422, [{"loc": ["query", name], "input": request.query_params[name],
+                                   "msg": "not a query parameter of this route"
+                                          + (did_you_mean(name, allowed) or
+                                             (f"; it takes {', '.join(sorted(allowed))}" if allowed
+                                              else "; it takes none"))}
+                                  for name in dict.fromkeys(unknown)])
+
+
+def _query_parameter_names(dependant):
+    """The query parameters of a route's ``dependant``, its dependencies' included."""
+    names = {param.alias for param in dependant.query_params}
+    for sub in dependant.dependencies:
+        names |= _query_parameter_names(sub)
+    return names
+
+
 def create_app(settings: Settings | None = None, dispatcher=None):
     """The API on ``settings``' catalog. ``dispatcher(job_id)`` queues a job (Celery or embedded)."""
     settings = settings or Settings()
     catalog = Catalog(settings.database_url)
     app = FastAPI(title="fibredem", version="0.1.0", default_response_class=JSONResponse,
+                  dependencies=[Depends(known_query_parameters)],
                   description="DEM simulations of fibre networks: submit a spec, follow the job, fetch results.")
     app.state.settings = settings
     app.state.catalog = catalog

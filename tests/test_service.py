@@ -1649,6 +1649,32 @@ def test_a_request_s_misspelt_key_names_the_closest_and_a_missing_one_echoes_not
     assert client.get("/jobs", headers=h).json()["total"] == 0
 
 
+def test_a_query_parameter_a_route_does_not_take_is_a_422_not_ignored(api):
+    """FastAPI ignores a query parameter a route does not declare: GET /jobs?stauts=running answered
+    alice's every job, the running one and the others, as if filtered (2026-12-25). Each unknown name
+    is a 422 at ["query", name] naming the closest parameter, or those the route takes; the names the
+    route takes still filter."""
+    client, tokens = api
+    h = _auth(tokens["alice"])
+    assert client.post("/jobs", json={"spec": FAST, "tags": ["x"]}, headers=h).status_code == 201
+    assert client.get("/jobs?status=running", headers=h).json()["total"] == 0
+    r = client.get("/jobs?stauts=running", headers=h)
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"] == [{"loc": ["query", "stauts"], "input": "running",
+                                   "msg": "not a query parameter of this route; did you mean 'status'?"}]
+    r = client.get("/jobs?tag=x&zz=1&zz=2", headers=h)
+    assert r.status_code == 422, r.text
+    ((detail,),) = [r.json()["detail"]]
+    assert detail["loc"] == ["query", "zz"] and detail["msg"].startswith(
+        "not a query parameter of this route; it takes adhesion, created_after,")
+    assert client.get("/jobs?tag=x&limit=5", headers=h).json()["total"] == 1
+    job_id = client.get("/jobs", headers=h).json()["jobs"][0]["jobID"]
+    r = client.get(f"/jobs/{job_id}?verbose=1", headers=h)
+    assert r.status_code == 422 and r.json()["detail"][0]["msg"] == "not a query parameter of this route; it takes none"
+    r = client.get(f"/jobs/{job_id}/results/curves?formt=csv", headers=h)
+    assert r.status_code == 422 and r.json()["detail"][0]["msg"].endswith("did you mean 'format'?")
+
+
 def test_a_job_the_queue_cannot_take_is_a_503_and_nothing_is_stored(tmp_path):
     """The broker is down (nothing listens at its port): POST /jobs answered 500 and left the job
     stored as accepted, which no worker would ever hear of, and the same Idempotency-Key sent again
