@@ -3,8 +3,10 @@
 Every value is checked when the settings are made (``Settings()`` in the API, the worker and the
 CLI): one that does not parse, or lies outside its range, raises ``SettingsError`` naming the variable,
 the value and the limit, so a typo in a deployment stops the process at start instead of running with
-a default or a silently clamped value.
+a default or a silently clamped value. A misspelt variable's name is such a typo too: a ``FIBREDEM_*``
+variable that nothing reads is refused, naming the closest setting.
 """
+import difflib
 import math
 import os
 from dataclasses import dataclass, field, fields
@@ -55,6 +57,27 @@ _LOWER_BOUNDS = {
     "progress_every_s": (0.0, False),
     "embedded_workers": (1, True),
 }
+
+
+#: FIBREDEM_* variables read elsewhere: the client's (service.client, service.cli).
+CLIENT_VARIABLES = ("FIBREDEM_TOKEN", "FIBREDEM_SERVER")
+#: A prefix of FIBREDEM_* variables left to the test suite (tests/test_service.py).
+TEST_PREFIX = "FIBREDEM_TEST_"
+
+
+def _unknown_variables(environ, setting_names):
+    """A line for each ``FIBREDEM_*`` variable of ``environ`` that no setting, the client nor the tests
+    read, naming the closest one: a misspelt FIBREDEM_DATADIR ran the service on the default data
+    directory, as if it were unset (2026-12-25)."""
+    known = [name.upper() for name in setting_names] + [v[len("FIBREDEM_"):] for v in CLIENT_VARIABLES]
+    lines = []
+    for variable in sorted(environ):
+        if variable.startswith("FIBREDEM_") and variable[len("FIBREDEM_"):] not in known \
+                and not variable.startswith(TEST_PREFIX):
+            close = difflib.get_close_matches(variable[len("FIBREDEM_"):], known, n=1, cutoff=0.6)
+            lines.append(f"{variable} is not a setting" + (f" (did you mean FIBREDEM_{close[0]}?)" if close else
+                                                           " (the settings: README.md, service/settings.py)"))
+    return lines
 
 
 @dataclass
@@ -115,8 +138,12 @@ class Settings:
         return os.path.join(self.job_dir(job_id), "checkpoint.h5")
 
     def _check(self):
-        """Raise ``SettingsError`` for the first value outside its range (see ``_LOWER_BOUNDS``)."""
+        """Raise ``SettingsError`` for a ``FIBREDEM_*`` variable that is no setting (``_unknown_variables``)
+        or for the first value outside its range (see ``_LOWER_BOUNDS``)."""
         types = {f.name: f.type for f in fields(self)}
+        unknown = _unknown_variables(os.environ, types)
+        if unknown:
+            raise SettingsError("; ".join(unknown))
         for name, (lowest, inclusive) in _LOWER_BOUNDS.items():
             value = getattr(self, name)
             where = f"FIBREDEM_{name.upper()} ({name}) = {value!r}"

@@ -60,6 +60,24 @@ def test_a_bad_value_is_refused_naming_the_variable_and_the_limit(env, name, val
     assert str(err.value).startswith(message)
 
 
+def test_a_fibredem_variable_that_is_no_setting_is_refused_naming_the_closest(env):
+    """FIBREDEM_DATADIR (for FIBREDEM_DATA_DIR) was read by nothing, and the service ran on the default
+    data directory as if it were unset (2026-12-25). A FIBREDEM_* variable that no setting, the client
+    (TOKEN, SERVER) nor the tests (TEST_*) read is refused, naming the closest setting if one is close."""
+    env.setenv("FIBREDEM_TOKEN", "abc")
+    env.setenv("FIBREDEM_SERVER", "http://127.0.0.1:1")
+    env.setenv("FIBREDEM_TEST_POSTGRES", "postgresql://nowhere")
+    Settings()
+    env.setenv("FIBREDEM_DATADIR", "/elsewhere")
+    env.setenv("FIBREDEM_MAX_SPHERE", "10")
+    env.setenv("FIBREDEM_COLOUR", "blue")
+    with pytest.raises(SettingsError) as err:
+        Settings()
+    assert str(err.value) == ("FIBREDEM_COLOUR is not a setting (the settings: README.md, service/settings.py); "
+                              "FIBREDEM_DATADIR is not a setting (did you mean FIBREDEM_DATA_DIR?); "
+                              "FIBREDEM_MAX_SPHERE is not a setting (did you mean FIBREDEM_MAX_SPHERES?)")
+
+
 def test_values_given_in_code_are_checked_alike(tmp_path):
     with pytest.raises(SettingsError, match=r"FIBREDEM_MAX_QUEUED_PER_USER \(max_queued_per_user\) = 0"):
         Settings(data_dir=str(tmp_path), max_queued_per_user=0)
