@@ -242,7 +242,8 @@ def create_app(settings: Settings | None = None, dispatcher=None):
         words them (the same as ``fibredem validate``), and every input JSON can carry. FastAPI's own
         handler answered 500 for a NaN in a spec (Python's JSON reader takes NaN, the response's
         writer refuses it) and echoed a whole spec back for a check across its fields."""
-        model = {"/jobs": JobRequest, "/sweeps": SweepRequest}.get(request.url.path)
+        route = request.scope.get("route")         # its path as declared, whatever the app is mounted under
+        model = {"/jobs": JobRequest, "/sweeps": SweepRequest}.get(getattr(route, "path", None))
         return JSONResponse(status_code=422, content={"detail": request_errors(exc.errors(), exc.body, model)})
 
     async def catalog_unreachable(request, exc):

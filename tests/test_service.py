@@ -16,6 +16,7 @@ import h5py
 import httpx
 import numpy as np
 import pytest
+from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
 from conftest import TINY_MAT
@@ -1646,6 +1647,10 @@ def test_a_request_s_misspelt_key_names_the_closest_and_a_missing_one_echoes_not
                 assert e["msg"] == "Field required" and e["input"] is None, e
     assert {tuple(e["loc"]) for e in client.post("/jobs", json={"spce": FAST}, headers=h).json()["detail"]} == \
         {("body", "spec"), ("body", "spce")}
+    outer = FastAPI()                                   # the app mounted under a prefix says the same
+    outer.mount("/api", client.app)
+    r = TestClient(outer).post("/api/jobs", json={"spec": FAST, "tag": ["x"]}, headers=h)
+    assert r.status_code == 422 and r.json()["detail"][0]["msg"].endswith("did you mean 'tags'?"), r.text
     assert client.get("/jobs", headers=h).json()["total"] == 0
 
 
