@@ -27,7 +27,6 @@ from .presets import PRESETS, apply_preset
 from .scene import Box, FibreMaterial, Scene, Wall
 
 
-
 #: The spec's number and switch types (see the module docstring): every field of a spec uses these.
 #: pydantic's strict mode refuses text and true/false for a number (a float takes an integer) and
 #: anything but true/false for a switch, and keeps each field's bounds in the JSON Schema;
@@ -97,6 +96,7 @@ class _Strict(BaseModel):
                 fixed = dict(data) if fixed is None else fixed
                 fixed[name] = exact
         return data if fixed is None else fixed
+
 
 class MaterialSpec(_Strict):
     """Fibre material; defaults are the thesis' typical inputs."""
@@ -987,11 +987,18 @@ def _closest_field(loc):
     return did_you_mean(loc[-1], model.model_fields)
 
 
-def did_you_mean(name, names):
-    """"; did you mean 'friction'?" for the one of ``names`` closest to ``name`` (difflib's ratio of
-    at least 0.6), "" where none is that close."""
+def closest_name(name, names):
+    """The one of ``names`` closest to ``name`` (difflib's ratio of at least 0.6), None where none is
+    that close: the guess every misspelt name gets, a spec's field, a request's key or parameter, a
+    setting."""
     close = difflib.get_close_matches(name, list(names), n=1, cutoff=0.6)
-    return f"; did you mean {close[0]!r}?" if close else ""
+    return close[0] if close else None
+
+
+def did_you_mean(name, names):
+    """"; did you mean 'friction'?" for ``closest_name``, "" where there is none."""
+    close = closest_name(name, names)
+    return f"; did you mean {close!r}?" if close else ""
 
 
 def _without_annotations(annotation):

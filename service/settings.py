@@ -6,10 +6,11 @@ the value and the limit, so a typo in a deployment stops the process at start in
 a default or a silently clamped value. A misspelt variable's name is such a typo too: a ``FIBREDEM_*``
 variable that nothing reads is refused, naming the closest setting.
 """
-import difflib
 import math
 import os
 from dataclasses import dataclass, field, fields
+
+from engine.spec import closest_name
 
 
 class SettingsError(ValueError):
@@ -74,8 +75,8 @@ def _unknown_variables(environ, setting_names):
     for variable in sorted(environ):
         if variable.startswith("FIBREDEM_") and variable[len("FIBREDEM_"):] not in known \
                 and not variable.startswith(TEST_PREFIX):
-            close = difflib.get_close_matches(variable[len("FIBREDEM_"):], known, n=1, cutoff=0.6)
-            lines.append(f"{variable} is not a setting" + (f" (did you mean FIBREDEM_{close[0]}?)" if close else
+            close = closest_name(variable[len("FIBREDEM_"):], known)
+            lines.append(f"{variable} is not a setting" + (f" (did you mean FIBREDEM_{close}?)" if close else
                                                            " (the settings: README.md, service/settings.py)"))
     return lines
 
